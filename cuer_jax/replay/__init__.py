@@ -1,0 +1,32 @@
+"""The replay layer: a functional sum-tree, a ring-buffer storage, and the samplers."""
+
+from cuer_jax.replay import storage, sumtree
+from cuer_jax.replay.base import (
+    NonFinitePriorityError,
+    ReplayConfigError,
+    SampleBatch,
+    Sampler,
+    raise_if_unhealthy,
+)
+from cuer_jax.replay.cer import cer
+from cuer_jax.replay.cuer import cuer, default_quota
+from cuer_jax.replay.per import per
+from cuer_jax.replay.stats import SlotStats, reset_window
+from cuer_jax.replay.uniform import uniform
+
+__all__ = [
+    "NonFinitePriorityError",
+    "ReplayConfigError",
+    "SampleBatch",
+    "Sampler",
+    "SlotStats",
+    "cer",
+    "cuer",
+    "default_quota",
+    "per",
+    "raise_if_unhealthy",
+    "reset_window",
+    "storage",
+    "sumtree",
+    "uniform",
+]

@@ -1,0 +1,80 @@
+"""The sampler interface: an optax-style NamedTuple of pure functions over a state pytree.
+
+Every sampler state is a NamedTuple with a ``stats`` field (:class:`SlotStats`), so the
+diagnostics and the CER combinator work on any of them. Static sizes are closed over when
+the sampler is built; the state holds only arrays.
+
+Data flow per gradient step::
+
+    slots = storage.add(...)            -> state = sampler.on_add(state, slots)
+    batch = sampler.sample(state, key)  -> data = storage.gather(batch.indices)
+    td_error = agent.update(data, batch.weights)
+    state = sampler.on_sampled(state, batch.indices, td_error)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+Array = jax.Array
+SamplerState = Any
+
+
+class SampleBatch(NamedTuple):
+    indices: Array  # int32 [B] storage slots
+    weights: Array  # float32 [B] importance weights (ones unless the sampler corrects bias)
+
+
+class Sampler(NamedTuple):
+    """Pure functions; all of them jit, vmap over a leading seed axis, and scan."""
+
+    init: Callable[[], SamplerState]
+    on_add: Callable[[SamplerState, Array], SamplerState]  # (state, slots [E]) -> state
+    sample: Callable[[SamplerState, Array], SampleBatch]  # (state, key) -> batch
+    on_sampled: Callable[[SamplerState, Array, Array], SamplerState]  # (state, idx [B], td [B])
+    diagnostics: Callable[[SamplerState], dict[str, Array]]  # scalars only
+    batch_size: int
+    capacity: int
+    name: str
+
+
+class ReplayConfigError(ValueError):
+    """A sampler setting that cannot work; the message names the setting to change."""
+
+
+class NonFinitePriorityError(FloatingPointError):
+    """A NaN or inf priority (TD error) reached a prioritised sampler."""
+
+
+def validate_sizes(capacity: int, batch_size: int) -> None:
+    """Refuse sizes no sampler can serve, naming the setting to change."""
+    if not isinstance(capacity, (int, np.integer)) or capacity < 1:
+        raise ReplayConfigError(f"capacity must be an integer >= 1, got {capacity!r}: "
+                                "set capacity to the number of transitions to keep")
+    if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ReplayConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+    if batch_size > capacity:
+        raise ReplayConfigError(f"batch_size ({batch_size}) is larger than capacity ({capacity}): "
+                                "lower batch_size or raise capacity")
+
+
+def raise_if_unhealthy(diagnostics: dict[str, Any], where: str = "") -> None:
+    """Host-side check of a sampler's diagnostics; raises on recorded NaN/inf priorities."""
+    bad = diagnostics.get("nonfinite_priorities")
+    if bad is not None and np.any(np.asarray(bad) > 0):
+        counts = np.asarray(bad).reshape(-1)
+        seeds = [int(i) for i in np.nonzero(counts > 0)[0]]
+        raise NonFinitePriorityError(
+            f"PER received {int(counts.sum())} NaN/inf TD errors{where}"
+            + (f" (seed index {seeds})" if counts.size > 1 else "")
+            + ": the critic diverged; lower the learning rate or check rewards/observations. "
+            "The affected leaves kept their previous priority.")
+
+
+def is_concrete(x: Any) -> bool:
+    """True when ``x`` is a concrete array (eager call), False while being traced."""
+    return not isinstance(x, jax.core.Tracer)

@@ -1,0 +1,103 @@
+"""Corrected Uniform Experience Replay (CUER) as exact integer quotas.
+
+Reading of the thesis (Eq. 3.2-3.5, Algorithm 1) in raw units: a new transition arrives with
+quota ``K`` (Eq. 3.2: the initial priority is the batch size, ``P = B / total``); each draw
+lowers its quota by one (Eq. 3.3: ``P' = (P * total - 1) / total``); the draw probability is
+quota / total (Eq. 3.4). Algorithm 1's "max(P) + eps" is the same rule, since no quota ever
+exceeds ``K``. Default ``K = B * G / E`` (batch x gradient steps per iteration / envs), so the
+quota added per iteration equals the quota consumed and every transition gets about ``K``
+uses in its life. A slot drawn twice in one batch loses two; quotas clamp at 0; with a zero
+total the batch is uniform. No importance weights. The int32 tree makes all of this exact.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from cuer_jax.replay import stats as slot_stats
+from cuer_jax.replay import sumtree
+from cuer_jax.replay.base import Array, ReplayConfigError, SampleBatch, Sampler, validate_sizes
+
+INT32_MAX = 2**31 - 1
+
+
+class CUERState(NamedTuple):
+    tree: sumtree.SumTree  # int32 quotas
+    quota_added: Array  # int32 [] K * transitions added (wraps past 2**31; compare mod 2**32)
+    quota_consumed: Array  # int32 [] quota removed by draws (after the clamp at 0)
+    quota_evicted: Array  # int32 [] quota still held by transitions when overwritten
+    fallback_batches: Array  # int32 [] batches drawn uniformly because the total was 0
+    stats: slot_stats.SlotStats
+
+
+def default_quota(batch_size: int, grad_steps: int = 1, num_envs: int = 1) -> int:
+    """``ceil(B * G / E)``: rounding up keeps the total from draining when E does not divide."""
+    return max(1, math.ceil(batch_size * grad_steps / num_envs))
+
+
+def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_steps: int = 1,
+         num_envs: int = 1, stratified: bool = False, arity: int = 2,
+         hist_bins: int = 4096) -> Sampler:
+    """CUER over an int32 sum-tree. ``initial_quota`` None means ``default_quota(B, G, E)``."""
+    validate_sizes(capacity, batch_size)
+    if grad_steps < 1 or num_envs < 1:
+        raise ReplayConfigError(f"grad_steps and num_envs must be >= 1, got {grad_steps}, "
+                                f"{num_envs}")
+    quota = default_quota(batch_size, grad_steps, num_envs) if initial_quota is None \
+        else initial_quota
+    if not isinstance(quota, int) or quota < 1:
+        raise ReplayConfigError(f"initial_quota must be an integer >= 1, got {quota!r}")
+    if capacity * quota > INT32_MAX:
+        raise ReplayConfigError(
+            f"capacity x initial_quota = {capacity} x {quota} = {capacity * quota} can overflow "
+            f"the int32 quota total (max {INT32_MAX}): lower initial_quota (or batch_size) or "
+            f"capacity to at most {INT32_MAX // quota}")
+
+    def init() -> CUERState:
+        zero = jnp.zeros((), jnp.int32)
+        return CUERState(sumtree.init(capacity, jnp.int32, arity), zero, zero, zero, zero,
+                         slot_stats.init(capacity, hist_bins))
+
+    def on_add(state: CUERState, slots: Array) -> CUERState:
+        evicted = sumtree.get(state.tree, slots).sum()
+        tree = sumtree.set_leaves(state.tree, slots, jnp.full(slots.shape, quota, jnp.int32))
+        return state._replace(
+            tree=tree,
+            quota_added=state.quota_added + quota * slots.shape[0],
+            quota_evicted=state.quota_evicted + evicted,
+            stats=slot_stats.on_add(state.stats, slots))
+
+    def sample(state: CUERState, key: Array) -> SampleBatch:
+        tree_key, uniform_key = jax.random.split(key)
+        drawn = sumtree.sample(state.tree, tree_key, batch_size, stratified)
+        size = jnp.maximum(slot_stats.size(state.stats), 1)
+        fallback = jax.random.randint(uniform_key, (batch_size,), 0, size, jnp.int32)
+        indices = jnp.where(sumtree.total(state.tree) > 0, drawn, fallback)
+        return SampleBatch(indices, jnp.ones((batch_size,), jnp.float32))
+
+    def on_sampled(state: CUERState, indices: Array, td_error: Array) -> CUERState:
+        del td_error  # CUER's quotas do not depend on the data
+        before = sumtree.total(state.tree)
+        tree = sumtree.add_to_leaves(state.tree, indices, -jnp.ones_like(indices), floor=0)
+        return state._replace(
+            tree=tree,
+            quota_consumed=state.quota_consumed + (before - sumtree.total(tree)),
+            fallback_batches=state.fallback_batches + (before == 0).astype(jnp.int32),
+            stats=slot_stats.on_sampled(state.stats, indices))
+
+    def diagnostics(state: CUERState) -> dict[str, Array]:
+        tot = sumtree.total(state.tree)
+        leaf_sum = sumtree.leaves(state.tree).sum()
+        return {
+            **slot_stats.diagnostics(state.stats),
+            "tree_total": tot,
+            "root_error": jnp.abs(tot - leaf_sum).astype(jnp.float32),
+            "expected_sample_age": tot.astype(jnp.float32) * num_envs / (batch_size * grad_steps),
+            "fallback_batches": state.fallback_batches,
+        }
+
+    return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "cuer")

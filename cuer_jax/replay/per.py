@@ -1,0 +1,108 @@
+"""Prioritised experience replay (Schaul et al. 2016), as used with TD3 in the LAP/PAL code.
+
+Priority of a transition: ``(|delta| + eps) ** alpha`` with ``delta`` the larger absolute TD
+error of the twin critics. New transitions get the running maximum priority. Importance
+weights ``(N * P(i)) ** -beta`` are normalised by the batch maximum (so they are <= 1), with
+``beta`` annealed linearly from ``beta_start`` to 1 over ``beta_steps`` sampled batches.
+NaN/inf TD errors never enter the tree: eager calls raise at once; under jit the leaf keeps
+its old priority and ``nonfinite_priorities`` counts them (see ``raise_if_unhealthy``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from cuer_jax.replay import stats as slot_stats
+from cuer_jax.replay import sumtree
+from cuer_jax.replay.base import (
+    Array,
+    NonFinitePriorityError,
+    ReplayConfigError,
+    SampleBatch,
+    Sampler,
+    is_concrete,
+    validate_sizes,
+)
+
+
+class PERState(NamedTuple):
+    tree: sumtree.SumTree  # float32 priorities
+    max_priority: Array  # float32 [] running max, given to new transitions
+    num_batches: Array  # int32 [] sampled batches so far (drives the beta schedule)
+    nonfinite: Array  # int32 [] NaN/inf TD errors received (never written to the tree)
+    stats: slot_stats.SlotStats
+
+
+def beta_at(num_batches: Array, beta_start: float, beta_steps: int) -> Array:
+    """Linear beta schedule: ``beta_start`` at 0 batches, 1.0 from ``beta_steps`` on."""
+    frac = jnp.minimum(num_batches.astype(jnp.float32) / float(beta_steps), 1.0)
+    return beta_start + (1.0 - beta_start) * frac
+
+
+def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
+        beta_start: float = 0.4, beta_steps: int = 1_000_000, stratified: bool = True,
+        arity: int = 2, hist_bins: int = 4096) -> Sampler:
+    """PER over a float32 sum-tree. ``beta_steps``: batches over which beta reaches 1."""
+    validate_sizes(capacity, batch_size)
+    if not alpha >= 0:
+        raise ReplayConfigError(f"alpha must be >= 0, got {alpha}")
+    if not eps > 0:
+        raise ReplayConfigError(f"eps must be > 0 (it keeps every priority positive), got {eps}")
+    if not 0.0 <= beta_start <= 1.0:
+        raise ReplayConfigError(f"beta_start must be in [0, 1], got {beta_start}")
+    if beta_steps < 1:
+        raise ReplayConfigError(f"beta_steps must be >= 1, got {beta_steps}")
+
+    def init() -> PERState:
+        return PERState(sumtree.init(capacity, jnp.float32, arity), jnp.ones((), jnp.float32),
+                        jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
+                        slot_stats.init(capacity, hist_bins))
+
+    def on_add(state: PERState, slots: Array) -> PERState:
+        value = jnp.broadcast_to(state.max_priority, slots.shape)
+        return state._replace(tree=sumtree.set_leaves(state.tree, slots, value),
+                              stats=slot_stats.on_add(state.stats, slots))
+
+    def sample(state: PERState, key: Array) -> SampleBatch:
+        indices = sumtree.sample(state.tree, key, batch_size, stratified)
+        prob = sumtree.get(state.tree, indices) / sumtree.total(state.tree)
+        n = slot_stats.size(state.stats).astype(jnp.float32)
+        beta = beta_at(state.num_batches, beta_start, beta_steps)
+        # log-space keeps (N P)^-beta finite for tiny P; normalising by the max gives <= 1.
+        log_w = -beta * jnp.log(jnp.maximum(n * prob, 1e-30))
+        weights = jnp.exp(log_w - log_w.max())
+        return SampleBatch(indices, weights)
+
+    def on_sampled(state: PERState, indices: Array, td_error: Array) -> PERState:
+        if is_concrete(td_error) and not np.all(np.isfinite(np.asarray(td_error))):
+            raise NonFinitePriorityError(
+                "PER received NaN/inf TD errors: the critic diverged; lower the learning rate "
+                "or check rewards/observations")
+        finite = jnp.isfinite(td_error)
+        priority = (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha
+        # Non-finite entries rewrite the leaf's current value: the tree never sees NaN.
+        priority = jnp.where(finite, priority, sumtree.get(state.tree, indices))
+        return state._replace(
+            tree=sumtree.set_leaves(state.tree, indices, priority),
+            max_priority=jnp.maximum(state.max_priority, priority.max()),
+            num_batches=state.num_batches + 1,
+            nonfinite=state.nonfinite + jnp.sum(~finite).astype(jnp.int32),
+            stats=slot_stats.on_sampled(state.stats, indices),
+        )
+
+    def diagnostics(state: PERState) -> dict[str, Array]:
+        leaf_sum = sumtree.leaves(state.tree).sum()
+        tot = sumtree.total(state.tree)
+        return {
+            **slot_stats.diagnostics(state.stats),
+            "tree_total": tot,
+            "root_error": jnp.abs(tot - leaf_sum) / jnp.maximum(leaf_sum, 1e-30),
+            "max_priority": state.max_priority,
+            "beta": beta_at(state.num_batches, beta_start, beta_steps),
+            "nonfinite_priorities": state.nonfinite,
+        }
+
+    return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "per")

@@ -1,0 +1,103 @@
+"""Per-slot counters every sampler keeps: use counts, insertion steps, lifetime fairness, age.
+
+The clock is the number of transitions ever added, so a slot's age is in env transitions.
+Completed lifetime use counts (the count of a transition when it is overwritten) go into a
+fixed histogram; the last bin collects counts >= ``hist_bins - 1`` (reported as overflow).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+class SlotStats(NamedTuple):
+    use_count: Array  # int32 [M] draws of the transition now in each slot
+    insert_step: Array  # int32 [M] clock value when the slot was written, -1 if never
+    num_added: Array  # int32 [] transitions ever added (the clock)
+    lifetime_hist: Array  # int32 [H] histogram of completed lifetime use counts
+    age_sum: Array  # float32 [] sum over sampled batches of the batch-mean age (window)
+    age_batches: Array  # int32 [] batches in the window
+
+
+def init(capacity: int, hist_bins: int = 4096) -> SlotStats:
+    return SlotStats(
+        use_count=jnp.zeros((capacity,), jnp.int32),
+        insert_step=jnp.full((capacity,), -1, jnp.int32),
+        num_added=jnp.zeros((), jnp.int32),
+        lifetime_hist=jnp.zeros((hist_bins,), jnp.int32),
+        age_sum=jnp.zeros((), jnp.float32),
+        age_batches=jnp.zeros((), jnp.int32),
+    )
+
+
+def size(stats: SlotStats) -> Array:
+    """Filled slots, int32 [] (ring semantics: slots fill in order before wrapping)."""
+    return jnp.minimum(stats.num_added, stats.use_count.shape[0])
+
+
+def on_add(stats: SlotStats, slots: Array) -> SlotStats:
+    """Record the overwrite of ``slots`` [E] (distinct): close their lifetimes, restart counts."""
+    hist_bins = stats.lifetime_hist.shape[0]
+    was_filled = stats.insert_step[slots] >= 0
+    closed = jnp.minimum(stats.use_count[slots], hist_bins - 1)
+    hist = stats.lifetime_hist.at[closed].add(was_filled.astype(jnp.int32))
+    step = stats.num_added + jnp.arange(slots.shape[0], dtype=jnp.int32)
+    return stats._replace(
+        use_count=stats.use_count.at[slots].set(0),
+        insert_step=stats.insert_step.at[slots].set(step),
+        num_added=stats.num_added + slots.shape[0],
+        lifetime_hist=hist,
+    )
+
+
+def on_sampled(stats: SlotStats, indices: Array) -> SlotStats:
+    """Count one use per occurrence of each index in ``indices`` [B]; accumulate mean age."""
+    age = (stats.num_added - 1 - stats.insert_step[indices]).astype(jnp.float32)
+    return stats._replace(
+        use_count=stats.use_count.at[indices].add(1),
+        age_sum=stats.age_sum + age.mean(),
+        age_batches=stats.age_batches + 1,
+    )
+
+
+def reset_window(state):
+    """Start a new mean-age window; takes any sampler state (or a bare ``SlotStats``)."""
+    if not isinstance(state, SlotStats):
+        return state._replace(stats=reset_window(state.stats))
+    return state._replace(age_sum=jnp.zeros_like(state.age_sum),
+                          age_batches=jnp.zeros_like(state.age_batches))
+
+
+def lifetime_moments(hist: Array) -> tuple[Array, Array, Array]:
+    """(count, coefficient of variation, Gini) of the counts summarised by ``hist`` [H]."""
+    h = hist.astype(jnp.float32)
+    values = jnp.arange(hist.shape[0], dtype=jnp.float32)
+    n = h.sum()
+    s = (h * values).sum()
+    mean = s / jnp.maximum(n, 1.0)
+    var = (h * (values - mean) ** 2).sum() / jnp.maximum(n, 1.0)
+    cv = jnp.sqrt(var) / jnp.maximum(mean, 1e-12)
+    # Gini = sum_ij |x_i - x_j| / (2 n^2 mean); pairs below c add h_c * (c * N_<c - S_<c).
+    n_below = jnp.cumsum(h) - h
+    s_below = jnp.cumsum(h * values) - h * values
+    pair_sum = (h * (values * n_below - s_below)).sum()
+    gini = pair_sum / jnp.maximum(n * s, 1e-12)
+    return n, cv, gini
+
+
+def diagnostics(stats: SlotStats) -> dict[str, Array]:
+    """Scalar replay diagnostics (float32/int32 ``[]`` each)."""
+    n, cv, gini = lifetime_moments(stats.lifetime_hist)
+    return {
+        "mean_sample_age": stats.age_sum / jnp.maximum(stats.age_batches, 1).astype(jnp.float32),
+        "lifetime_count": n,
+        "lifetime_cv": cv,
+        "lifetime_gini": gini,
+        "lifetime_overflow": stats.lifetime_hist[-1],
+        "size": size(stats),
+    }

@@ -1,0 +1,59 @@
+"""Ring buffer of transitions: a pytree of ``[capacity, ...]`` arrays plus a write cursor."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+PyTree = Any
+
+
+class Storage(NamedTuple):
+    """``data`` leaves are ``[capacity, ...]``; ``cursor`` is the next slot to write."""
+
+    data: PyTree
+    cursor: Array  # int32 []
+    size: Array  # int32 [], number of filled slots (<= capacity)
+
+
+def capacity_of(storage: Storage) -> int:
+    """Static capacity, read from the leading axis of the data."""
+    return jax.tree_util.tree_leaves(storage.data)[0].shape[0]
+
+
+def init(example: PyTree, capacity: int) -> Storage:
+    """Zeroed storage holding ``capacity`` items shaped like ``example`` (one unbatched item)."""
+    if capacity < 1:
+        raise ValueError(f"storage capacity must be >= 1, got {capacity}: raise the capacity")
+    data = jax.tree_util.tree_map(
+        lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example)
+    return Storage(data, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+
+def add(storage: Storage, batch: PyTree) -> tuple[Storage, Array]:
+    """Write a batch of E items (leading axis E <= capacity) at the cursor, wrapping around.
+
+    Returns the new storage and the slots written, int32 ``[E]`` in insertion order.
+    """
+    capacity = capacity_of(storage)
+    num = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    if num > capacity:
+        raise ValueError(
+            f"cannot add {num} transitions at once to a storage of capacity {capacity}: "
+            "raise the capacity or add fewer at a time")
+    chex.assert_tree_shape_prefix(batch, (num,))
+    slots = (storage.cursor + jnp.arange(num, dtype=jnp.int32)) % capacity
+    data = jax.tree_util.tree_map(lambda buf, x: buf.at[slots].set(x.astype(buf.dtype)),
+                                  storage.data, batch)
+    cursor = (storage.cursor + num) % capacity
+    size = jnp.minimum(storage.size + num, capacity)
+    return Storage(data, cursor, size), slots
+
+
+def gather(storage: Storage, indices: Array) -> PyTree:
+    """Items at ``indices`` [B]: a pytree with leaves ``[B, ...]``."""
+    return jax.tree_util.tree_map(lambda buf: buf[indices], storage.data)

@@ -1,0 +1,195 @@
+"""A functional k-ary sum-tree stored as a tuple of fixed-size jnp arrays.
+
+Layout: ``levels[0]`` is the root (shape ``[1]``), ``levels[-1]`` the leaves. Every level except
+the root is padded to a multiple of the arity ``k``, so the children of node ``i`` on level ``d``
+are ``levels[d + 1][i * k : (i + 1) * k]``. Padding leaves hold zero and are never drawn. Any
+capacity works; memory is ``capacity * k / (k - 1)`` nodes plus at most ``k - 1`` pad per level.
+
+Updates write leaves, then *recompute* every touched parent as the sum of its children, level by
+level. Deltas are never propagated, so float32 trees do not drift: the root is always a fresh
+float32 sum of the current leaves. Parent writes with duplicate indices all carry the same value,
+so they need no atomics and their order does not matter.
+
+Sampling is a batched descent: one number ``u`` in ``[0, total)`` per draw; at each level the
+child is the first whose inclusive prefix sum exceeds ``u`` (half-open intervals), so a
+zero-weight child can never be chosen. When float rounding puts ``u`` past the last prefix sum,
+the draw falls back to the last child with positive weight, which keeps that guarantee.
+
+All functions are pure and shape-static: they jit, vmap (over a leading seed axis) and scan.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+class SumTree(NamedTuple):
+    """Node values of every level, root first. All static facts follow from the shapes."""
+
+    levels: tuple[Array, ...]
+
+
+def level_sizes(capacity: int, arity: int) -> tuple[int, ...]:
+    """Sizes of each level, root first, for ``capacity`` leaves and branching factor ``arity``."""
+    if capacity < 1:
+        raise ValueError(f"sum-tree capacity must be >= 1, got {capacity}")
+    if arity < 2:
+        raise ValueError(f"sum-tree arity must be >= 2, got {arity}")
+    sizes = []
+    n = capacity
+    while True:
+        parents = -(-n // arity)
+        sizes.append(parents * arity)
+        n = parents
+        if parents == 1:
+            break
+    return (1, *reversed(sizes))
+
+
+def init(capacity: int, dtype=jnp.float32, arity: int = 2) -> SumTree:
+    """An all-zero tree with ``capacity`` usable leaves (int32 for exact counts, float32 else)."""
+    dtype = jnp.dtype(dtype)
+    if dtype not in (jnp.dtype(jnp.int32), jnp.dtype(jnp.float32)):
+        raise ValueError(f"sum-tree dtype must be int32 or float32, got {dtype}")
+    return SumTree(tuple(jnp.zeros((n,), dtype) for n in level_sizes(capacity, arity)))
+
+
+def arity(tree: SumTree) -> int:
+    """Branching factor (static)."""
+    return tree.levels[1].shape[-1] // tree.levels[0].shape[-1]
+
+
+def depth(tree: SumTree) -> int:
+    """Number of edges from the root to a leaf (static)."""
+    return len(tree.levels) - 1
+
+
+def total(tree: SumTree) -> Array:
+    """The root value, shape ``[]``."""
+    return tree.levels[0][0]
+
+
+def leaves(tree: SumTree, capacity: int | None = None) -> Array:
+    """Leaf values ``[num_leaves]`` (padding included unless ``capacity`` is given)."""
+    leaf = tree.levels[-1]
+    return leaf if capacity is None else leaf[:capacity]
+
+
+def get(tree: SumTree, index: Array) -> Array:
+    """Leaf values at ``index`` (any shape)."""
+    return tree.levels[-1][index]
+
+
+def _recompute_parents(levels: list[Array], index: Array) -> list[Array]:
+    """Rewrite each ancestor of the leaves at ``index`` [B] as the sum of its children."""
+    k = levels[1].shape[0] // levels[0].shape[0]
+    for d in range(len(levels) - 2, -1, -1):
+        index = index // k
+        children = levels[d + 1].reshape(-1, k)[index]  # [B, k]
+        levels[d] = levels[d].at[index].set(children.sum(axis=-1))
+    return levels
+
+
+def set_leaves(tree: SumTree, index: Array, value: Array) -> SumTree:
+    """Set leaves ``index`` [B] to ``value`` [B] and recompute their ancestors.
+
+    Duplicate indices are well defined: the largest of their values is written.
+    """
+    index = jnp.asarray(index, jnp.int32)
+    levels = list(tree.levels)
+    leaf = levels[-1]
+    value = jnp.asarray(value, leaf.dtype)
+    # Clear, then scatter-max: deterministic whatever the scatter order (max commutes).
+    lowest = jnp.iinfo(leaf.dtype).min if leaf.dtype == jnp.int32 else -jnp.inf
+    leaf = leaf.at[index].set(lowest).at[index].max(value)
+    levels[-1] = leaf
+    return SumTree(tuple(_recompute_parents(levels, index)))
+
+
+def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int | None = 0
+                  ) -> SumTree:
+    """Add ``delta`` [B] to leaves ``index`` [B], then clamp at ``floor`` and recompute ancestors.
+
+    Duplicate indices accumulate (a leaf named twice receives both deltas) before the clamp.
+    """
+    index = jnp.asarray(index, jnp.int32)
+    levels = list(tree.levels)
+    leaf = levels[-1]
+    leaf = leaf.at[index].add(jnp.asarray(delta, leaf.dtype))
+    if floor is not None:
+        # Every duplicate writes the same clamped value, so plain `set` is deterministic.
+        leaf = leaf.at[index].set(jnp.maximum(leaf[index], jnp.asarray(floor, leaf.dtype)))
+    levels[-1] = leaf
+    return SumTree(tuple(_recompute_parents(levels, index)))
+
+
+def from_leaves(values: Array, arity: int = 2) -> SumTree:
+    """Build a tree whose leaves are ``values`` [capacity] (a full bottom-up recompute)."""
+    values = jnp.asarray(values)
+    sizes = level_sizes(values.shape[0], arity)
+    leaf = jnp.zeros((sizes[-1],), values.dtype).at[: values.shape[0]].set(values)
+    levels = [leaf]
+    for n in reversed(sizes[:-1]):
+        sums = levels[-1].reshape(-1, arity).sum(axis=-1)
+        levels.append(jnp.zeros((n,), values.dtype).at[: sums.shape[0]].set(sums))
+    return SumTree(tuple(reversed(levels)))
+
+
+def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -> Array:
+    """``batch_size`` points in ``[0, total)``: float32 (float trees) or exact int32 (int trees)."""
+    tot = total(tree)
+    if jnp.issubdtype(tot.dtype, jnp.integer):
+        if not stratified:
+            return jax.random.randint(key, (batch_size,), 0, jnp.maximum(tot, 1), jnp.int32)
+        # Exact integer strata: total = q*B + r; stratum i is [q*i + min(i, r), +q + (i < r)).
+        q, r = tot // batch_size, tot % batch_size
+        i = jnp.arange(batch_size, dtype=jnp.int32)
+        lo = q * i + jnp.minimum(i, r)
+        width = q + (i < r).astype(jnp.int32)
+        strat = lo + jax.random.randint(key, (batch_size,), 0, jnp.maximum(width, 1), jnp.int32)
+        # With fewer units than draws some strata are empty; plain draws keep the law exact.
+        plain = jax.random.randint(jax.random.fold_in(key, 1), (batch_size,), 0,
+                                   jnp.maximum(tot, 1), jnp.int32)
+        return jnp.where(tot >= batch_size, strat, plain)
+    u = jax.random.uniform(key, (batch_size,), jnp.float32)
+    if stratified:
+        u = (jnp.arange(batch_size, dtype=jnp.float32) + u) / batch_size
+    return u * tot
+
+
+def descend(tree: SumTree, u: Array) -> Array:
+    """Leaf index [B] holding each point ``u`` [B] of ``[0, total)`` (half-open intervals)."""
+    k = arity(tree)
+    node = jnp.zeros(u.shape, jnp.int32)
+    # Unrolled over the (static, small) depth so XLA can fuse consecutive levels.
+    for level in tree.levels[1:]:
+        children = level.reshape(-1, k)[node]  # [B, k]
+        prefix = jnp.cumsum(children, axis=-1)  # inclusive prefix sums
+        j = jnp.sum(prefix <= u[:, None], axis=-1).astype(jnp.int32)  # first child with prefix > u
+        # Rounding can leave u >= the children's sum: take the last positive child instead.
+        last_positive = (k - 1 - jnp.argmax((children > 0)[:, ::-1], axis=-1)).astype(jnp.int32)
+        j = jnp.where(j >= k, last_positive, j)
+        below = jnp.take_along_axis(prefix, jnp.maximum(j - 1, 0)[:, None], axis=-1)[:, 0]
+        u = jnp.maximum(jnp.where(j > 0, u - below, u), 0)
+        node = node * k + j
+    return node
+
+
+def sample(tree: SumTree, key: Array, batch_size: int, stratified: bool = False) -> Array:
+    """Draw ``batch_size`` leaf indices [B] with probability leaf / total by batched descent.
+
+    ``stratified`` splits ``[0, total)`` into B equal strata, one draw each (lower variance,
+    fewer duplicates). A draw never lands on a zero-weight leaf while ``total > 0``; with
+    ``total == 0`` the result is meaningless (callers handle that case, e.g. CUER's fallback).
+    """
+    return descend(tree, _draw_points(tree, key, batch_size, stratified))
+
+
+def num_nodes(capacity: int, arity: int) -> int:
+    """Total stored nodes for a tree of this shape (for memory estimates)."""
+    return int(sum(level_sizes(capacity, arity)))

@@ -1,0 +1,40 @@
+"""Uniform replay: every stored transition equally likely; no tree needed."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from cuer_jax.replay import stats as slot_stats
+from cuer_jax.replay.base import Array, SampleBatch, Sampler, validate_sizes
+
+
+class UniformState(NamedTuple):
+    stats: slot_stats.SlotStats
+
+
+def uniform(capacity: int, batch_size: int, hist_bins: int = 4096) -> Sampler:
+    """Draw B slots uniformly (with replacement) from the filled part of the buffer."""
+    validate_sizes(capacity, batch_size)
+
+    def init() -> UniformState:
+        return UniformState(slot_stats.init(capacity, hist_bins))
+
+    def on_add(state: UniformState, slots: Array) -> UniformState:
+        return UniformState(slot_stats.on_add(state.stats, slots))
+
+    def sample(state: UniformState, key: Array) -> SampleBatch:
+        size = jnp.maximum(slot_stats.size(state.stats), 1)
+        indices = jax.random.randint(key, (batch_size,), 0, size, jnp.int32)
+        return SampleBatch(indices, jnp.ones((batch_size,), jnp.float32))
+
+    def on_sampled(state: UniformState, indices: Array, td_error: Array) -> UniformState:
+        del td_error
+        return UniformState(slot_stats.on_sampled(state.stats, indices))
+
+    def diagnostics(state: UniformState) -> dict[str, Array]:
+        return slot_stats.diagnostics(state.stats)
+
+    return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "uniform")

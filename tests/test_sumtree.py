@@ -1,0 +1,199 @@
+"""Unit and statistical tests of the functional sum-tree."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from cuer_jax.replay import sumtree
+
+
+@pytest.mark.parametrize("capacity,arity", [(1, 2), (5, 2), (17, 4), (1000, 16), (2**10, 2)])
+def test_level_sizes_cover_capacity(capacity: int, arity: int) -> None:
+    sizes = sumtree.level_sizes(capacity, arity)
+    assert sizes[0] == 1 and sizes[-1] >= capacity and sizes[-1] % arity == 0
+    for parent, child in zip(sizes[:-1], sizes[1:], strict=True):
+        assert child % arity == 0 and child // arity <= parent
+
+
+def test_bad_shapes_are_refused() -> None:
+    with pytest.raises(ValueError, match="capacity must be >= 1"):
+        sumtree.init(0)
+    with pytest.raises(ValueError, match="arity must be >= 2"):
+        sumtree.init(4, arity=1)
+    with pytest.raises(ValueError, match="int32 or float32"):
+        sumtree.init(4, jnp.float16)
+
+
+class SetAndAddTest(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_set_leaves_recomputes_and_max_wins_on_duplicates(self) -> None:
+        tree = sumtree.init(13, jnp.float32, arity=3)
+        set_fn = self.variant(sumtree.set_leaves)
+        tree = set_fn(tree, jnp.array([0, 5, 5, 12]), jnp.array([1.0, 2.0, 7.0, 0.5]))
+        leaves = np.asarray(sumtree.leaves(tree, 13))
+        np.testing.assert_array_equal(leaves[[0, 5, 12]], [1.0, 7.0, 0.5])
+        assert float(sumtree.total(tree)) == pytest.approx(8.5)
+        # Overwriting with a smaller value is a set, not a max with the old leaf.
+        tree = set_fn(tree, jnp.array([5]), jnp.array([0.25]))
+        assert float(sumtree.get(tree, jnp.array(5))) == 0.25
+        assert float(sumtree.total(tree)) == pytest.approx(1.75)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_add_to_leaves_accumulates_duplicates_then_clamps(self) -> None:
+        tree = sumtree.from_leaves(jnp.array([3, 1, 4, 1, 5], jnp.int32))
+        add_fn = self.variant(sumtree.add_to_leaves)
+        tree = add_fn(tree, jnp.array([0, 0, 1, 1, 4]), -jnp.ones(5, jnp.int32))
+        np.testing.assert_array_equal(sumtree.leaves(tree, 5), [1, 0, 4, 1, 4])
+        assert int(sumtree.total(tree)) == 10
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_boundary_point_never_hits_zero_or_padding(self) -> None:
+        # Last real leaf is zero and padding follows: u == total must fall back to leaf 2.
+        tree = sumtree.from_leaves(jnp.array([1.0, 2.0, 3.0, 0.0, 0.0]), arity=4)
+        descend = self.variant(sumtree.descend)
+        tot = sumtree.total(tree)
+        idx = descend(tree, jnp.array([0.0, 0.999, 1.0, 2.999, 3.0, tot, tot * 1.0001]))
+        np.testing.assert_array_equal(idx, [0, 0, 1, 1, 2, 2, 2])
+
+
+def test_zero_weight_leaves_never_drawn_under_extreme_range() -> None:
+    rng = np.random.default_rng(0)
+    values = np.zeros(3000, np.float32)
+    live = rng.choice(3000, 40, replace=False)
+    values[live] = 10.0 ** rng.uniform(-6, 30, 40)
+    tree = sumtree.from_leaves(jnp.asarray(values), arity=4)
+    keys = jax.random.split(jax.random.PRNGKey(0), 50)
+    for stratified in (False, True):
+        idx = jax.jit(jax.vmap(lambda k, s=stratified: sumtree.sample(tree, k, 4096, s)))(keys)
+        assert (values[np.asarray(idx)] > 0).all()
+
+
+def _chi_square(counts: np.ndarray, expected: np.ndarray) -> float:
+    """p-value with cells of expected count < 5 pooled (the usual validity rule)."""
+    small = expected < 5
+    obs = np.append(counts[~small], counts[small].sum())
+    exp = np.append(expected[~small], expected[small].sum())
+    keep = exp > 0
+    return float(sps.chisquare(obs[keep], exp[keep] * obs[keep].sum() / exp[keep].sum()).pvalue)
+
+
+@pytest.mark.parametrize("stratified", [False, True])
+@pytest.mark.parametrize("arity", [2, 16])
+def test_sampling_law_float32_wide_range(stratified: bool, arity: int) -> None:
+    """>= 10^6 draws from weights spanning 1e-6..1e3 match weight / total (chi-square)."""
+    rng = np.random.default_rng(1)
+    n = 1000
+    weights = (10.0 ** rng.uniform(-6, 3, n)).astype(np.float32)
+    weights[rng.choice(n, 50, replace=False)] = 0.0
+    tree = sumtree.from_leaves(jnp.asarray(weights), arity=arity)
+    batch, rounds = 8192, 128  # 1,048,576 draws
+    keys = jax.random.split(jax.random.PRNGKey(2), rounds)
+    idx = jax.jit(jax.vmap(lambda k: sumtree.sample(tree, k, batch, stratified)))(keys)
+    counts = np.bincount(np.asarray(idx).ravel(), minlength=n)[:n]
+    assert counts[weights == 0].sum() == 0
+    expected = weights.astype(np.float64) / weights.astype(np.float64).sum() * batch * rounds
+    assert _chi_square(counts, expected) > 1e-3
+
+
+@pytest.mark.parametrize("stratified", [False, True])
+def test_sampling_law_int32_exact(stratified: bool) -> None:
+    rng = np.random.default_rng(3)
+    n = 777
+    weights = rng.integers(0, 300, n).astype(np.int32)
+    tree = sumtree.from_leaves(jnp.asarray(weights), arity=3)
+    keys = jax.random.split(jax.random.PRNGKey(4), 128)
+    idx = jax.jit(jax.vmap(lambda k: sumtree.sample(tree, k, 8192, stratified)))(keys)
+    counts = np.bincount(np.asarray(idx).ravel(), minlength=n)[:n]
+    assert counts[weights == 0].sum() == 0
+    expected = weights / weights.sum() * idx.size
+    assert _chi_square(counts, expected) > 1e-3
+
+
+def test_stratified_int_with_fewer_units_than_draws() -> None:
+    tree = sumtree.from_leaves(jnp.array([0, 2, 0, 1], jnp.int32))
+    idx = np.asarray(sumtree.sample(tree, jax.random.PRNGKey(0), 64, stratified=True))
+    assert set(idx.tolist()) <= {1, 3}
+
+
+def test_chi_square_helper_can_reject() -> None:
+    """The law test must be able to fail: a skewed sampler is rejected."""
+    expected = np.full(100, 1e4)
+    skewed = expected.copy()
+    skewed[0] *= 1.1
+    skewed[1] *= 0.9
+    assert _chi_square(skewed, expected) < 1e-6
+
+
+def test_float32_recompute_does_not_drift() -> None:
+    """200k PER-style batch updates on 2^20 leaves: |root - sum(leaves)| / sum <= 1e-6."""
+    n, batch, steps = 2**20, 64, 200_000
+    rng_key = jax.random.PRNGKey(5)
+    init_vals = jax.random.uniform(rng_key, (n,), jnp.float32, 1e-3, 1.0)
+    tree = sumtree.from_leaves(init_vals)
+
+    @jax.jit
+    def run(tree, key):
+        def body(tree, key):
+            k1, k2 = jax.random.split(key)
+            idx = jax.random.randint(k1, (batch,), 0, n)
+            # Priorities over four decades, as (|td| + eps)^alpha produces.
+            value = 10.0 ** jax.random.uniform(k2, (batch,), jnp.float32, -3.0, 1.0)
+            return sumtree.set_leaves(tree, idx, value), None
+
+        tree, _ = jax.lax.scan(body, tree, jax.random.split(key, steps))
+        return tree
+
+    tree = run(tree, jax.random.PRNGKey(6))
+    leaf_sum = np.asarray(sumtree.leaves(tree, n), np.float64).sum()
+    root = float(sumtree.total(tree))
+    assert abs(root - leaf_sum) / leaf_sum <= 1e-6
+
+
+def test_delta_propagation_would_drift() -> None:
+    """Why we recompute: accumulating deltas in float32 loses small decrements entirely."""
+    steps = 300
+
+    @jax.jit
+    def both(tree):
+        def body(_, carry):
+            root_by_delta, tree = carry
+            tree = sumtree.add_to_leaves(tree, jnp.array([1]), jnp.array([-1.0]), floor=0.0)
+            return root_by_delta - 1.0, tree  # -1 is below half an ulp of 2^25: vanishes
+
+        return jax.lax.fori_loop(0, steps, body, (sumtree.total(tree), tree))
+
+    tree = sumtree.from_leaves(jnp.array([2.0**25, 1000.0], jnp.float32))
+    root_by_delta, tree = both(tree)
+    assert float(root_by_delta) == 2.0**25 + 1000.0  # the delta path never moved
+    assert float(sumtree.total(tree)) == 2.0**25 + 1000.0 - steps  # recompute is exact here
+    assert float(sumtree.get(tree, jnp.array(1))) == 1000.0 - steps
+
+
+def test_vmap_over_seeds_and_no_retrace() -> None:
+    tree = sumtree.from_leaves(jnp.arange(1, 65, dtype=jnp.float32), arity=4)
+    trees = jax.tree.map(lambda x: jnp.stack([x] * 4), tree)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(trees, keys):
+        idx = jax.vmap(lambda t, k: sumtree.sample(t, k, 32))(trees, keys)
+        trees = jax.vmap(sumtree.set_leaves)(trees, idx, jnp.ones(idx.shape, jnp.float32))
+        return trees, idx
+
+    chex.clear_trace_counter()
+    key = jax.random.PRNGKey(0)
+    draws = []
+    for _ in range(5):
+        key, sub = jax.random.split(key)
+        trees, idx = step(trees, jax.random.split(sub, 4))
+        draws.append(np.asarray(idx))
+    # Seeds differ from each other, and every seed's tree stays consistent.
+    assert not all((d[0] == d[1]).all() for d in draws)
+    for s in range(4):
+        leaves = np.asarray(trees.levels[-1][s], np.float64)
+        assert float(trees.levels[0][s, 0]) == pytest.approx(leaves.sum(), rel=1e-6)
