@@ -1,0 +1,23 @@
+"""Pure-function TD3 and SAC agents (flax linen + optax)."""
+
+from cuer_jax.agents.networks import tanh_gaussian_log_prob, tanh_gaussian_sample
+from cuer_jax.agents.sac import SACConfig, make_sac, sac_target
+from cuer_jax.agents.td3 import TD3Config, make_td3, polyak, td3_target
+from cuer_jax.agents.types import Agent, AgentState, SACState, TD3State, Transition
+
+__all__ = [
+    "Agent",
+    "AgentState",
+    "SACConfig",
+    "SACState",
+    "TD3Config",
+    "TD3State",
+    "Transition",
+    "make_sac",
+    "make_td3",
+    "polyak",
+    "sac_target",
+    "tanh_gaussian_log_prob",
+    "tanh_gaussian_sample",
+    "td3_target",
+]

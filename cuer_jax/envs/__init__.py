@@ -1,0 +1,77 @@
+"""Vectorised JAX-native environments behind one functional interface (see ``base.py``).
+
+``make_env(name, num_envs, episode_length=None, backend=None) -> VecEnv``:
+
+* ``'pendulum'``: gymnasium Pendulum-v1 in JAX (never terminates, time limit 200).
+* ``'pointmass'``: 2-D goal reaching with termination (time limit 50).
+* brax tasks ``'ant'``, ``'halfcheetah'``, ``'hopper'``, ``'humanoid'``, ``'walker2d'`` and the
+  trivial test env ``'fast'`` (time limit 1000), ``backend`` one of ``'generalized'``,
+  ``'mjx'``, ``'positional'``, ``'spring'`` (None: brax's default, 'generalized'). brax is
+  imported only when a brax env is made.
+"""
+
+from __future__ import annotations
+
+from cuer_jax.envs.base import EnvState, EnvStep, VecEnv, build_vec_env
+from cuer_jax.envs.pendulum import make_pendulum
+from cuer_jax.envs.pointmass import make_pointmass
+
+NATIVE_ENVS: tuple[str, ...] = ("pendulum", "pointmass")
+NATIVE_BACKENDS: tuple[str, ...] = ("jax",)
+# Kept in sync with brax_env.BRAX_TASKS / BRAX_BACKENDS (duplicated so that importing this
+# package does not import brax).
+BRAX_TASKS: tuple[str, ...] = ("ant", "halfcheetah", "hopper", "humanoid", "walker2d", "fast")
+BRAX_BACKENDS: tuple[str, ...] = ("generalized", "mjx", "positional", "spring")
+ENV_NAMES: tuple[str, ...] = NATIVE_ENVS + BRAX_TASKS
+
+__all__ = [
+    "BRAX_BACKENDS",
+    "ENV_NAMES",
+    "EnvState",
+    "EnvStep",
+    "VecEnv",
+    "build_vec_env",
+    "make_env",
+    "make_pendulum",
+    "make_pointmass",
+]
+
+
+def make_env(
+    name: str,
+    num_envs: int,
+    episode_length: int | None = None,
+    backend: str | None = None,
+) -> VecEnv:
+    """Build E vectorised envs of task ``name``.
+
+    Args:
+        name: one of :data:`ENV_NAMES`.
+        num_envs: E (static).
+        episode_length: time limit; None for the env's default (pendulum 200, pointmass 50,
+            brax tasks 1000).
+        backend: brax physics pipeline (one of :data:`BRAX_BACKENDS`, None for brax's default);
+            for the native envs only None or 'jax'.
+
+    Raises:
+        ValueError: unknown ``name`` or ``backend`` (the message lists the valid ones).
+    """
+    if name in NATIVE_ENVS:
+        if backend is not None and backend not in NATIVE_BACKENDS:
+            raise ValueError(
+                f"unknown backend {backend!r} for env {name!r}; valid: None, "
+                f"{', '.join(NATIVE_BACKENDS)}"
+            )
+        maker = make_pendulum if name == "pendulum" else make_pointmass
+        return maker(num_envs) if episode_length is None else maker(num_envs, episode_length)
+    if name in BRAX_TASKS:
+        if backend is not None and backend not in BRAX_BACKENDS:
+            raise ValueError(
+                f"unknown backend {backend!r} for brax env {name!r}; valid: None, "
+                f"{', '.join(BRAX_BACKENDS)}"
+            )
+        from cuer_jax.envs.brax_env import DEFAULT_EPISODE_LENGTH, make_brax_env
+
+        length = DEFAULT_EPISODE_LENGTH if episode_length is None else episode_length
+        return make_brax_env(name, num_envs, length, backend)
+    raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")

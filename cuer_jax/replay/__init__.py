@@ -8,11 +8,11 @@ from cuer_jax.replay.base import (
     Sampler,
     raise_if_unhealthy,
 )
-from cuer_jax.replay.cer import cer
-from cuer_jax.replay.cuer import cuer, default_quota
-from cuer_jax.replay.per import per
+from cuer_jax.replay.samplers.cer import cer
+from cuer_jax.replay.samplers.cuer import cuer, default_quota
+from cuer_jax.replay.samplers.per import per
+from cuer_jax.replay.samplers.uniform import uniform
 from cuer_jax.replay.stats import SlotStats, reset_window
-from cuer_jax.replay.uniform import uniform
 
 __all__ = [
     "NonFinitePriorityError",

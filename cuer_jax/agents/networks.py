@@ -1,0 +1,120 @@
+"""Flax (linen) networks and the tanh-Gaussian distribution used by TD3 and SAC."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+LOG_STD_MIN = -20.0
+LOG_STD_MAX = 2.0
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+# U(-1/sqrt(fan_in), 1/sqrt(fan_in)): the PyTorch ``nn.Linear`` kernel default used by the TD3
+# reference implementation (biases are zero here). Uniform sampling also compiles much faster
+# on CPU than flax's truncated-normal default.
+default_kernel_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+class MLP(nn.Module):
+    """ReLU MLP: ``[..., in] -> [..., out_dim]``; layers are named ``hidden_i`` and ``out``."""
+
+    hidden_sizes: Sequence[int]
+    out_dim: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, size in enumerate(self.hidden_sizes):
+            x = nn.relu(nn.Dense(size, kernel_init=default_kernel_init, name=f"hidden_{i}")(x))
+        return nn.Dense(self.out_dim, kernel_init=default_kernel_init, name="out")(x)
+
+
+class DeterministicActor(nn.Module):
+    """TD3 policy: ``obs [..., obs_dim] -> tanh(MLP(obs)) [..., action_dim]``."""
+
+    action_dim: int
+    hidden_sizes: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return jnp.tanh(MLP(self.hidden_sizes, self.action_dim, name="mlp")(obs))
+
+
+class GaussianActor(nn.Module):
+    """SAC policy head: ``obs [..., obs_dim] -> (mean, log_std)``, each ``[..., action_dim]``.
+
+    These parametrise the *pre-tanh* Gaussian; ``log_std`` is clipped to
+    ``[LOG_STD_MIN, LOG_STD_MAX]``.
+    """
+
+    action_dim: int
+    hidden_sizes: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        out = MLP(self.hidden_sizes, 2 * self.action_dim, name="mlp")(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+class Critic(nn.Module):
+    """Q network: ``(obs [..., obs_dim], action [..., act_dim]) -> q [...]``."""
+
+    hidden_sizes: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        return MLP(self.hidden_sizes, 1, name="mlp")(x)[..., 0]
+
+
+class DoubleCritic(nn.Module):
+    """An ensemble of ``num_qs`` independent critics evaluated in one batched call.
+
+    ``(obs [..., obs_dim], action [..., act_dim]) -> q [num_qs, ...]``. Parameters carry a
+    leading ensemble axis of size ``num_qs`` (under the submodule name ``critics``).
+    """
+
+    hidden_sizes: Sequence[int] = (256, 256)
+    num_qs: int = 2
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        ensemble = nn.vmap(
+            Critic,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_qs,
+        )
+        return ensemble(self.hidden_sizes, name="critics")(obs, action)
+
+
+def tanh_gaussian_log_prob(pre_tanh: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Log-density of ``a = tanh(u)``, ``u ~ N(mean, exp(log_std)^2)``, at ``u = pre_tanh``.
+
+    Change of variables: ``log p(a) = sum_i [log N(u_i) - log(1 - tanh(u_i)^2)]``, with the
+    stable identity ``log(1 - tanh(u)^2) = 2 * (log 2 - u - softplus(-2u))``.
+    Inputs ``[..., d]``; returns ``[...]``.
+    """
+    z = (pre_tanh - mean) * jnp.exp(-log_std)
+    gauss = -0.5 * jnp.square(z) - log_std - _HALF_LOG_2PI
+    log_det = 2.0 * (math.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
+    return jnp.sum(gauss - log_det, axis=-1)
+
+
+def tanh_gaussian_sample(
+    mean: jax.Array, log_std: jax.Array, key: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised sample of the tanh-Gaussian and its log-prob.
+
+    ``mean``, ``log_std``: ``[..., d]``. Returns ``(action [..., d] in (-1, 1), log_prob [...])``.
+    Gradients flow to ``mean`` and ``log_std`` through the sample.
+    """
+    eps = jax.random.normal(key, mean.shape, mean.dtype)
+    pre_tanh = mean + jnp.exp(log_std) * eps
+    return jnp.tanh(pre_tanh), tanh_gaussian_log_prob(pre_tanh, mean, log_std)

@@ -1,0 +1,190 @@
+"""SAC (Haarnoja et al., 2018, "applications" version) as pure functions.
+
+Twin critics with clipped double-Q soft targets, a tanh-Gaussian actor with the exact
+change-of-variables log-prob, automatic entropy tuning (``log_alpha`` learned towards a target
+entropy, default ``-action_dim``) and no separate value network. Every ``update`` call does, in
+order: one critic step, one actor step (against the just-updated critics, with the pre-update
+alpha), one ``log_alpha`` step, and a Polyak update of the target critics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from cuer_jax.agents.networks import DoubleCritic, GaussianActor, tanh_gaussian_sample
+from cuer_jax.agents.td3 import polyak
+from cuer_jax.agents.types import Agent, SACState, Transition
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters (defaults from the paper). ``target_entropy=None`` -> ``-action_dim``."""
+
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    init_alpha: float = 1.0
+    target_entropy: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.init_alpha <= 0:
+            raise ValueError(f"init_alpha must be > 0, got {self.init_alpha}")
+
+
+def sac_target(
+    reward: jax.Array,
+    terminal: jax.Array,
+    next_q1: jax.Array,
+    next_q2: jax.Array,
+    next_log_prob: jax.Array,
+    alpha: jax.Array | float,
+    gamma: float,
+) -> jax.Array:
+    """Soft target ``r + gamma * (1 - terminal) * (min(Q1', Q2') - alpha * log pi(a'|s'))``.
+
+    All array inputs ``[B]``; ``alpha`` scalar.
+    """
+    soft_v = jnp.minimum(next_q1, next_q2) - alpha * next_log_prob
+    return reward + gamma * (1.0 - terminal) * soft_v
+
+
+def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> Agent:
+    """Build a SAC :class:`Agent` for ``obs [.., obs_dim]`` and actions ``[.., action_dim]``.
+
+    The returned functions are pure and un-jitted; wrap them in ``jax.jit`` (``act`` with
+    ``static_argnums=3``), ``jax.vmap`` or ``lax.scan`` as needed. State: :class:`SACState`.
+    """
+    cfg = SACConfig() if config is None else config
+    target_entropy = -float(action_dim) if cfg.target_entropy is None else float(cfg.target_entropy)
+    actor = GaussianActor(action_dim, cfg.hidden_sizes)
+    critic = DoubleCritic(cfg.hidden_sizes)
+    actor_opt = optax.adam(cfg.actor_lr)
+    critic_opt = optax.adam(cfg.critic_lr)
+    alpha_opt = optax.adam(cfg.alpha_lr)
+
+    def init(key: jax.Array) -> SACState:
+        """``key -> SACState`` (target critics start as copies; ``log_alpha = log(init_alpha)``)."""
+        k_actor, k_critic = jax.random.split(key)
+        obs = jnp.zeros((1, obs_dim), jnp.float32)
+        act = jnp.zeros((1, action_dim), jnp.float32)
+        actor_params = actor.init(k_actor, obs)
+        critic_params = critic.init(k_critic, obs, act)
+        log_alpha = jnp.asarray(math.log(cfg.init_alpha), jnp.float32)
+        return SACState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=jax.tree.map(jnp.copy, critic_params),
+            actor_opt_state=actor_opt.init(actor_params),
+            critic_opt_state=critic_opt.init(critic_params),
+            log_alpha=log_alpha,
+            alpha_opt_state=alpha_opt.init(log_alpha),
+            step=jnp.zeros((), jnp.int32),
+        )
+
+    def act(
+        state: SACState, obs: jax.Array, key: jax.Array, deterministic: bool = False
+    ) -> jax.Array:
+        """``obs [..., obs_dim] -> action [..., action_dim]`` in ``[-1, 1]``.
+
+        Stochastic: a tanh-Gaussian sample; deterministic: ``tanh(mean)``.
+        """
+        mean, log_std = actor.apply(state.actor_params, obs)
+        if deterministic:
+            return jnp.tanh(mean)
+        action, _ = tanh_gaussian_sample(mean, log_std, key)
+        return action
+
+    def update(
+        state: SACState, batch: Transition, weights: jax.Array, key: jax.Array
+    ) -> tuple[SACState, dict[str, jax.Array]]:
+        """One SAC step on a batch of ``B`` transitions with importance ``weights [B]``.
+
+        Critic loss: ``mean_b(w_b * sum_i (y_b - Q_i(s_b, a_b))^2)``. Actor loss (unweighted):
+        ``mean_b(alpha * log pi(a~|s) - min_i Q_i(s, a~))``. Alpha loss:
+        ``-log_alpha * mean_b(log pi(a~|s) + target_entropy)``.
+        """
+        weights = jax.lax.stop_gradient(weights.astype(jnp.float32))
+        k_next, k_actor = jax.random.split(key)
+        alpha = jnp.exp(state.log_alpha)
+
+        # --- critic -------------------------------------------------------------------------
+        next_mean, next_log_std = actor.apply(state.actor_params, batch.next_obs)
+        next_action, next_log_prob = tanh_gaussian_sample(next_mean, next_log_std, k_next)
+        next_q = critic.apply(state.target_critic_params, batch.next_obs, next_action)
+        target = sac_target(
+            batch.reward, batch.terminal, next_q[0], next_q[1], next_log_prob, alpha, cfg.gamma
+        )
+        target = jax.lax.stop_gradient(target)
+
+        def critic_loss_fn(params: Any) -> tuple[jax.Array, jax.Array]:
+            q = critic.apply(params, batch.obs, batch.action)  # [2, B]
+            per_sample = jnp.sum(jnp.square(q - target), axis=0)  # [B]
+            return jnp.mean(weights * per_sample), q
+
+        (critic_loss, q), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
+            state.critic_params
+        )
+        c_updates, critic_opt_state = critic_opt.update(
+            critic_grads, state.critic_opt_state, state.critic_params
+        )
+        critic_params = optax.apply_updates(state.critic_params, c_updates)
+        td_error = jnp.max(jnp.abs(target - q), axis=0)
+
+        # --- actor --------------------------------------------------------------------------
+        def actor_loss_fn(params: Any) -> tuple[jax.Array, jax.Array]:
+            mean, log_std = actor.apply(params, batch.obs)
+            action, log_prob = tanh_gaussian_sample(mean, log_std, k_actor)
+            q_pi = critic.apply(critic_params, batch.obs, action)
+            return jnp.mean(alpha * log_prob - jnp.min(q_pi, axis=0)), log_prob
+
+        (actor_loss, log_prob), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
+            state.actor_params
+        )
+        a_updates, actor_opt_state = actor_opt.update(
+            actor_grads, state.actor_opt_state, state.actor_params
+        )
+        actor_params = optax.apply_updates(state.actor_params, a_updates)
+
+        # --- temperature --------------------------------------------------------------------
+        log_prob = jax.lax.stop_gradient(log_prob)
+
+        def alpha_loss_fn(log_alpha: jax.Array) -> jax.Array:
+            return -log_alpha * jnp.mean(log_prob + target_entropy)
+
+        alpha_loss, alpha_grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
+        al_updates, alpha_opt_state = alpha_opt.update(
+            alpha_grad, state.alpha_opt_state, state.log_alpha
+        )
+        log_alpha = optax.apply_updates(state.log_alpha, al_updates)
+
+        new_state = SACState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=polyak(critic_params, state.target_critic_params, cfg.tau),
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+            log_alpha=log_alpha,
+            alpha_opt_state=alpha_opt_state,
+            step=state.step + 1,
+        )
+        info = {
+            "td_error": td_error.astype(jnp.float32),
+            "critic_loss": critic_loss.astype(jnp.float32),
+            "actor_loss": actor_loss.astype(jnp.float32),
+            "q_mean": jnp.mean(q[0]).astype(jnp.float32),
+            "alpha": alpha.astype(jnp.float32),
+            "alpha_loss": alpha_loss.astype(jnp.float32),
+            "entropy": -jnp.mean(log_prob).astype(jnp.float32),
+        }
+        return new_state, info
+
+    return Agent(init=init, act=act, update=update)

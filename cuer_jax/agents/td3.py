@@ -1,0 +1,189 @@
+"""TD3 (Fujimoto et al., 2018) as pure functions.
+
+Twin critics with clipped double-Q targets, target policy smoothing, and delayed actor and
+target-network updates. The update called with ``state.step == t`` always trains the critics
+and, when ``t % policy_delay == 0``, also takes one actor step and soft-updates *both* target
+networks (so the very first call, ``t = 0``, updates the actor). Otherwise actor, actor
+optimiser state and targets are left untouched bit for bit. The branch is a ``lax.cond``:
+under ``jax.vmap`` it becomes a select (both branches computed), which is still correct.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from cuer_jax.agents.networks import DeterministicActor, DoubleCritic
+from cuer_jax.agents.types import Agent, TD3State, Transition
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3Config:
+    """TD3 hyperparameters (defaults from the paper)."""
+
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+    exploration_noise: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.policy_delay < 1:
+            raise ValueError(f"policy_delay must be >= 1, got {self.policy_delay}")
+
+
+def td3_target(
+    reward: jax.Array,
+    terminal: jax.Array,
+    next_q1: jax.Array,
+    next_q2: jax.Array,
+    gamma: float,
+) -> jax.Array:
+    """Clipped double-Q target ``r + gamma * (1 - terminal) * min(Q1', Q2')``; all ``[B]``."""
+    return reward + gamma * (1.0 - terminal) * jnp.minimum(next_q1, next_q2)
+
+
+def polyak(online: Any, target: Any, tau: float) -> Any:
+    """Soft update ``target <- tau * online + (1 - tau) * target`` leaf-wise."""
+    return jax.tree.map(lambda o, t: tau * o + (1.0 - tau) * t, online, target)
+
+
+def _copy_tree(tree: Any) -> Any:
+    return jax.tree.map(jnp.copy, tree)
+
+
+def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> Agent:
+    """Build a TD3 :class:`Agent` for ``obs [.., obs_dim]`` and actions ``[.., action_dim]``.
+
+    The returned functions are pure and un-jitted; wrap them in ``jax.jit`` (``act`` with
+    ``static_argnums=3``), ``jax.vmap`` or ``lax.scan`` as needed. State: :class:`TD3State`.
+    """
+    cfg = TD3Config() if config is None else config
+    actor = DeterministicActor(action_dim, cfg.hidden_sizes)
+    critic = DoubleCritic(cfg.hidden_sizes)
+    actor_opt = optax.adam(cfg.actor_lr)
+    critic_opt = optax.adam(cfg.critic_lr)
+
+    def init(key: jax.Array) -> TD3State:
+        """``key -> TD3State`` (targets start as copies of the online networks)."""
+        k_actor, k_critic = jax.random.split(key)
+        obs = jnp.zeros((1, obs_dim), jnp.float32)
+        act = jnp.zeros((1, action_dim), jnp.float32)
+        actor_params = actor.init(k_actor, obs)
+        critic_params = critic.init(k_critic, obs, act)
+        return TD3State(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_actor_params=_copy_tree(actor_params),
+            target_critic_params=_copy_tree(critic_params),
+            actor_opt_state=actor_opt.init(actor_params),
+            critic_opt_state=critic_opt.init(critic_params),
+            step=jnp.zeros((), jnp.int32),
+        )
+
+    def act(
+        state: TD3State, obs: jax.Array, key: jax.Array, deterministic: bool = False
+    ) -> jax.Array:
+        """``obs [..., obs_dim] -> action [..., action_dim]`` in ``[-1, 1]``.
+
+        Stochastic: ``clip(pi(obs) + N(0, exploration_noise^2), -1, 1)``.
+        """
+        action = actor.apply(state.actor_params, obs)
+        if deterministic:
+            return action
+        noise = cfg.exploration_noise * jax.random.normal(key, action.shape, action.dtype)
+        return jnp.clip(action + noise, -1.0, 1.0)
+
+    def update(
+        state: TD3State, batch: Transition, weights: jax.Array, key: jax.Array
+    ) -> tuple[TD3State, dict[str, jax.Array]]:
+        """One TD3 step on a batch of ``B`` transitions with importance ``weights [B]``.
+
+        Critic loss: ``mean_b(w_b * sum_i (y_b - Q_i(s_b, a_b))^2)``. Actor loss (unweighted):
+        ``-mean_b Q1(s_b, pi(s_b))`` using the just-updated critic.
+        """
+        weights = jax.lax.stop_gradient(weights.astype(jnp.float32))
+
+        # --- critic -------------------------------------------------------------------------
+        noise = cfg.policy_noise * jax.random.normal(key, batch.action.shape, jnp.float32)
+        noise = jnp.clip(noise, -cfg.noise_clip, cfg.noise_clip)
+        next_action = actor.apply(state.target_actor_params, batch.next_obs)
+        next_action = jnp.clip(next_action + noise, -1.0, 1.0)
+        next_q = critic.apply(state.target_critic_params, batch.next_obs, next_action)
+        target = td3_target(batch.reward, batch.terminal, next_q[0], next_q[1], cfg.gamma)
+        target = jax.lax.stop_gradient(target)
+
+        def critic_loss_fn(params: Any) -> tuple[jax.Array, jax.Array]:
+            q = critic.apply(params, batch.obs, batch.action)  # [2, B]
+            per_sample = jnp.sum(jnp.square(q - target), axis=0)  # [B]
+            return jnp.mean(weights * per_sample), q
+
+        (critic_loss, q), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
+            state.critic_params
+        )
+        c_updates, critic_opt_state = critic_opt.update(
+            critic_grads, state.critic_opt_state, state.critic_params
+        )
+        critic_params = optax.apply_updates(state.critic_params, c_updates)
+        td_error = jnp.max(jnp.abs(target - q), axis=0)
+
+        # --- delayed actor + targets --------------------------------------------------------
+        def actor_loss_fn(params: Any) -> jax.Array:
+            q1 = critic.apply(critic_params, batch.obs, actor.apply(params, batch.obs))[0]
+            return -jnp.mean(q1)
+
+        def do_actor(_: None) -> tuple[Any, Any, Any, Any, jax.Array]:
+            loss, grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
+            a_updates, a_opt_state = actor_opt.update(
+                grads, state.actor_opt_state, state.actor_params
+            )
+            a_params = optax.apply_updates(state.actor_params, a_updates)
+            return (
+                a_params,
+                a_opt_state,
+                polyak(a_params, state.target_actor_params, cfg.tau),
+                polyak(critic_params, state.target_critic_params, cfg.tau),
+                loss,
+            )
+
+        def skip_actor(_: None) -> tuple[Any, Any, Any, Any, jax.Array]:
+            return (
+                state.actor_params,
+                state.actor_opt_state,
+                state.target_actor_params,
+                state.target_critic_params,
+                actor_loss_fn(state.actor_params),
+            )
+
+        is_actor_step = state.step % cfg.policy_delay == 0
+        actor_params, actor_opt_state, target_actor, target_critic, actor_loss = jax.lax.cond(
+            is_actor_step, do_actor, skip_actor, None
+        )
+
+        new_state = TD3State(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_actor_params=target_actor,
+            target_critic_params=target_critic,
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+            step=state.step + 1,
+        )
+        info = {
+            "td_error": td_error.astype(jnp.float32),
+            "critic_loss": critic_loss.astype(jnp.float32),
+            "actor_loss": actor_loss.astype(jnp.float32),
+            "q_mean": jnp.mean(q[0]).astype(jnp.float32),
+            "actor_updated": is_actor_step.astype(jnp.float32),
+        }
+        return new_state, info
+
+    return Agent(init=init, act=act, update=update)

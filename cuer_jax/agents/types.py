@@ -1,0 +1,91 @@
+"""Shared types for the TD3 / SAC agents.
+
+All states are ``NamedTuple`` pytrees of arrays, so they can be passed through ``jax.jit``,
+stacked along a leading seed axis with ``jax.vmap`` and carried through ``jax.lax.scan``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple, Union
+
+import jax
+import optax
+
+Params = Any  # a flax variable dict, e.g. ``{"params": {...}}``
+
+
+class Transition(NamedTuple):
+    """A batch of transitions; every field has leading dim ``B``.
+
+    Fields:
+        obs: ``[B, obs_dim]`` float32.
+        action: ``[B, act_dim]`` float32, in policy space ``[-1, 1]``.
+        reward: ``[B]`` float32.
+        next_obs: ``[B, obs_dim]`` float32, the *true* next observation (the final observation
+            at an episode end, not the reset observation).
+        terminal: ``[B]`` float32; 1.0 = true termination (do not bootstrap), 0.0 otherwise
+            (including time-limit truncation).
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    terminal: jax.Array
+
+
+class TD3State(NamedTuple):
+    """TD3 learner state (all leaves are arrays).
+
+    ``critic_params`` holds *both* critics stacked on a leading ensemble axis of size 2
+    (see :class:`cuer_jax.agents.networks.DoubleCritic`). ``step`` is the number of completed
+    ``update`` calls (int32 scalar).
+    """
+
+    actor_params: Params
+    critic_params: Params
+    target_actor_params: Params
+    target_critic_params: Params
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    step: jax.Array
+
+
+class SACState(NamedTuple):
+    """SAC learner state (all leaves are arrays).
+
+    ``critic_params`` holds both critics on a leading ensemble axis of size 2; there is no
+    target actor. ``log_alpha`` is a float32 scalar (``alpha = exp(log_alpha)``). ``step`` is
+    the number of completed ``update`` calls (int32 scalar).
+    """
+
+    actor_params: Params
+    critic_params: Params
+    target_critic_params: Params
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    log_alpha: jax.Array
+    alpha_opt_state: optax.OptState
+    step: jax.Array
+
+
+AgentState = Union[TD3State, SACState]  # noqa: UP007 (kept readable for py3.10 runtime use)
+
+
+class Agent(NamedTuple):
+    """optax-style bundle of pure functions; all hyperparameters are closed over (static).
+
+    Fields:
+        init: ``key -> state``.
+        act: ``(state, obs [..., obs_dim], key, deterministic) -> action [..., act_dim]`` in
+            ``[-1, 1]``. ``deterministic`` is a static Python bool (use ``static_argnums=3`` or
+            ``functools.partial`` when jitting).
+        update: ``(state, batch, weights [B], key) -> (new_state, info)``; ``weights`` are
+            importance weights multiplying the per-sample critic loss. ``info`` is a dict of
+            float32 arrays, including ``td_error`` ``[B]`` for prioritised replay.
+    """
+
+    init: Callable[[jax.Array], Any]
+    act: Callable[[Any, jax.Array, jax.Array, bool], jax.Array]
+    update: Callable[[Any, Transition, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]

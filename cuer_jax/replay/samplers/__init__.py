@@ -1,0 +1,1 @@
+"""One file per sampler; adding a sampler means adding a file here and nothing else."""

@@ -1,0 +1,373 @@
+"""Behaviour of the storage and of the uniform / PER / CUER / CER samplers."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cuer_jax import replay
+from cuer_jax.replay import stats as slot_stats
+from cuer_jax.replay import storage, sumtree
+from cuer_jax.replay.samplers import per as per_module
+
+# --- storage ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("capacity,num", [(10, 3), (7, 7), (5, 1), (6, 4)])
+def test_storage_wraps_and_returns_slots(capacity: int, num: int) -> None:
+    example = {"obs": jnp.zeros(2), "reward": jnp.zeros(())}
+    buf = storage.init(example, capacity)
+    add = jax.jit(storage.add)
+    written = {}
+    next_id = 0
+    for _ in range(9):
+        ids = np.arange(next_id, next_id + num, dtype=np.float32)
+        batch = {"obs": jnp.stack([ids, -ids], 1), "reward": jnp.asarray(ids)}
+        expected = (next_id + np.arange(num)) % capacity
+        buf, slots = add(buf, batch)
+        np.testing.assert_array_equal(slots, expected)
+        for slot, i in zip(expected, ids, strict=True):
+            written[int(slot)] = i
+        next_id += num
+    assert int(buf.size) == min(next_id, capacity)
+    assert int(buf.cursor) == next_id % capacity
+    got = storage.gather(buf, jnp.asarray(sorted(written)))
+    np.testing.assert_array_equal(got["reward"], [written[s] for s in sorted(written)])
+    np.testing.assert_array_equal(got["obs"][:, 1], -got["obs"][:, 0])
+
+
+def test_storage_refuses_impossible_sizes() -> None:
+    with pytest.raises(ValueError, match="capacity must be >= 1"):
+        storage.init({"x": jnp.zeros(())}, 0)
+    buf = storage.init({"x": jnp.zeros(())}, 4)
+    with pytest.raises(ValueError, match="cannot add 5 transitions at once"):
+        storage.add(buf, {"x": jnp.zeros(5)})
+
+
+# --- construction errors -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("make", [replay.uniform, replay.per, replay.cuer])
+def test_impossible_sizes_are_refused(make) -> None:
+    with pytest.raises(replay.ReplayConfigError, match="capacity must be an integer >= 1"):
+        make(0, 1)
+    with pytest.raises(replay.ReplayConfigError, match="lower batch_size or raise capacity"):
+        make(100, 256)
+
+
+def test_cuer_int32_overflow_is_refused_with_the_fix() -> None:
+    with pytest.raises(replay.ReplayConfigError, match=r"overflow.*lower initial_quota"):
+        replay.cuer(2**23, 256)  # 2^23 * 256 = 2^31
+    replay.cuer(2**23 - 1, 256)  # just fits
+    with pytest.raises(replay.ReplayConfigError, match="initial_quota must be an integer >= 1"):
+        replay.cuer(10, 2, initial_quota=0)
+
+
+def test_per_and_cer_settings_are_checked() -> None:
+    with pytest.raises(replay.ReplayConfigError, match="eps must be > 0"):
+        replay.per(10, 2, eps=0.0)
+    with pytest.raises(replay.ReplayConfigError, match="beta_start"):
+        replay.per(10, 2, beta_start=1.5)
+    with pytest.raises(replay.ReplayConfigError, match="num_recent"):
+        replay.cer(replay.uniform(10, 2), num_recent=3)
+
+
+def test_cuer_default_quota_is_bg_over_e() -> None:
+    assert replay.default_quota(256) == 256  # the paper: one env, one update per step
+    assert replay.default_quota(256, grad_steps=8, num_envs=16) == 128
+    assert replay.default_quota(256, grad_steps=1, num_envs=3) == 86  # rounded up
+
+
+# --- a synthetic stream (sampling does not depend on the data) ------------------------------
+
+
+def run_stream(sampler: replay.Sampler, warmup_iters: int, iters: int, num_envs: int,
+               grad_steps: int, key: jax.Array, td_fn=None):
+    """Warm-up adds, then iterations of (add E, G x (sample, on_sampled)). Returns final state."""
+    capacity = sampler.capacity
+
+    def add(state, t):
+        slots = (t * num_envs + jnp.arange(num_envs, dtype=jnp.int32)) % capacity
+        return sampler.on_add(state, slots)
+
+    def iteration(carry, t):
+        state, key = carry
+        state = add(state, t)
+        for _ in range(grad_steps):
+            key, sub = jax.random.split(key)
+            batch = sampler.sample(state, sub)
+            td = jnp.ones(sampler.batch_size) if td_fn is None else td_fn(batch.indices)
+            state = sampler.on_sampled(state, batch.indices, td)
+        return (state, key), None
+
+    @jax.jit
+    def go(key):
+        state = jax.lax.fori_loop(0, warmup_iters, lambda t, s: add(s, t), sampler.init())
+        (state, _), _ = jax.lax.scan(iteration, (state, key),
+                                     jnp.arange(warmup_iters, warmup_iters + iters))
+        return state
+
+    return go(key)
+
+
+@pytest.mark.parametrize("num_envs,grad_steps,batch,warmup", [(1, 1, 64, 600), (4, 2, 32, 200)])
+def test_cuer_fairness_and_sample_age(num_envs: int, grad_steps: int, batch: int,
+                                      warmup: int) -> None:
+    # The capacity must be well above the quota's lifetime (~ age * ln K) for counts to be fair.
+    capacity, iters = 8192, 12_000 // num_envs
+    key = jax.random.PRNGKey(0)
+    cuer = replay.cuer(capacity, batch, grad_steps=grad_steps, num_envs=num_envs)
+    uni = replay.uniform(capacity, batch)
+    # Mean age over the second half of the run (steady state).
+    cuer_mid = run_stream(cuer, warmup, iters // 2, num_envs, grad_steps, key)
+    cuer_state = replay.reset_window(cuer_mid)
+    cuer_state = _continue(cuer, cuer_state, warmup + iters // 2, iters // 2, num_envs,
+                           grad_steps, key)
+    uni_state = run_stream(uni, warmup, iters, num_envs, grad_steps, key)
+    d_cuer = jax.tree.map(float, cuer.diagnostics(cuer_state))
+    d_uni = jax.tree.map(float, uni.diagnostics(uni_state))
+    assert d_cuer["lifetime_count"] > 1000 and d_uni["lifetime_count"] > 1000
+    assert d_cuer["lifetime_cv"] < 0.05
+    assert d_cuer["lifetime_cv"] < 0.25 * d_uni["lifetime_cv"]
+    assert d_cuer["lifetime_gini"] < 0.25 * d_uni["lifetime_gini"]
+    # Little's law: the mean age in iterations is total / (B * G); we log it in transitions.
+    total = d_cuer["tree_total"]
+    expected_age = total / (batch * grad_steps) * num_envs
+    assert d_cuer["expected_sample_age"] == pytest.approx(expected_age)
+    assert abs(d_cuer["mean_sample_age"] - expected_age) <= 0.10 * expected_age
+    # And it sits near the warm-up size, whatever the capacity: a recency kernel.
+    assert abs(expected_age - warmup * num_envs) <= 0.10 * warmup * num_envs
+
+
+def _continue(sampler, state, start, iters, num_envs, grad_steps, key):
+    capacity = sampler.capacity
+
+    def iteration(carry, t):
+        state, key = carry
+        slots = (t * num_envs + jnp.arange(num_envs, dtype=jnp.int32)) % capacity
+        state = sampler.on_add(state, slots)
+        for _ in range(grad_steps):
+            key, sub = jax.random.split(key)
+            batch = sampler.sample(state, sub)
+            state = sampler.on_sampled(state, batch.indices, jnp.ones(sampler.batch_size))
+        return (state, key), None
+
+    (state, _), _ = jax.jit(lambda s, k: jax.lax.scan(iteration, (s, k),
+                                                       jnp.arange(start, start + iters)))(
+        state, jax.random.fold_in(key, 1))
+    return state
+
+
+def test_cuer_quota_conservation_with_evictions() -> None:
+    capacity, batch = 50, 8  # small: transitions are overwritten with quota left
+    cuer = replay.cuer(capacity, batch, initial_quota=5)
+    state = run_stream(cuer, 10, 300, 3, 1, jax.random.PRNGKey(1))
+    added = 5 * (10 + 300) * 3
+    assert int(state.quota_added) == added
+    assert int(state.quota_evicted) > 0
+    total = int(sumtree.total(state.tree))
+    assert total == added - int(state.quota_consumed) - int(state.quota_evicted)
+    leaves = np.asarray(sumtree.leaves(state.tree, capacity))
+    assert total == leaves.sum() and (leaves >= 0).all() and (leaves <= 5).all()
+
+
+def test_cuer_duplicates_lose_their_multiplicity_and_clamp() -> None:
+    cuer = replay.cuer(8, 4, initial_quota=2)
+    state = cuer.on_add(cuer.init(), jnp.arange(4, dtype=jnp.int32))
+    state = cuer.on_sampled(state, jnp.array([1, 1, 2, 2], jnp.int32), jnp.zeros(4))
+    np.testing.assert_array_equal(sumtree.leaves(state.tree, 8)[:4], [2, 0, 0, 2])
+    state = cuer.on_sampled(state, jnp.array([1, 3, 3, 3], jnp.int32), jnp.zeros(4))
+    np.testing.assert_array_equal(sumtree.leaves(state.tree, 8)[:4], [2, 0, 0, 0])
+    assert int(state.quota_consumed) == 2 + 2 + 2  # the clamp removed what was there, no more
+    np.testing.assert_array_equal(state.stats.use_count[:4], [0, 3, 2, 3])
+
+
+def test_cuer_uniform_fallback_when_total_is_zero() -> None:
+    cuer = replay.cuer(16, 4, initial_quota=1)
+    state = cuer.on_add(cuer.init(), jnp.arange(6, dtype=jnp.int32))
+    state = cuer.on_sampled(state, jnp.arange(6, dtype=jnp.int32)[:4], jnp.zeros(4))
+    state = cuer.on_sampled(state, jnp.array([4, 5, 4, 5], jnp.int32), jnp.zeros(4))
+    assert int(sumtree.total(state.tree)) == 0
+    sample = jax.jit(cuer.sample)
+    seen = set()
+    for i in range(50):
+        seen |= set(np.asarray(sample(state, jax.random.PRNGKey(i)).indices).tolist())
+    assert seen == set(range(6))  # uniform over the filled slots, never an empty one
+    state = cuer.on_sampled(state, jnp.array([0, 1, 2, 3], jnp.int32), jnp.zeros(4))
+    assert int(state.fallback_batches) == 1
+    assert int(sumtree.total(state.tree)) == 0  # clamped, not negative
+
+
+def test_cuer_draws_only_slots_with_quota() -> None:
+    cuer = replay.cuer(32, 16, initial_quota=3)
+    state = cuer.on_add(cuer.init(), jnp.arange(20, dtype=jnp.int32))
+    state = cuer.on_sampled(state, jnp.repeat(jnp.arange(5, dtype=jnp.int32), 3)[:16],
+                            jnp.zeros(16))
+    quota = np.asarray(sumtree.leaves(state.tree, 32))
+    for i in range(20):
+        idx = np.asarray(cuer.sample(state, jax.random.PRNGKey(i)).indices)
+        assert (quota[idx] > 0).all()
+
+
+# --- PER -------------------------------------------------------------------------------------
+
+
+def test_per_priorities_weights_and_running_max() -> None:
+    per = replay.per(64, 8, alpha=0.6, eps=0.01, beta_start=0.4, beta_steps=10)
+    state = per.on_add(per.init(), jnp.arange(10, dtype=jnp.int32))
+    np.testing.assert_allclose(sumtree.leaves(state.tree, 64)[:10], 1.0)  # initial max is 1
+    td = jnp.array([0.0, 5.0, 0.5, 0.0, 0.0, 0.0, 0.0, 100.0])
+    idx = jnp.arange(8, dtype=jnp.int32)
+    state = per.on_sampled(state, idx, td)
+    expected = (np.abs(np.asarray(td)) + 0.01) ** 0.6
+    np.testing.assert_allclose(sumtree.leaves(state.tree, 64)[:8], expected, rtol=1e-6)
+    assert float(state.max_priority) == pytest.approx(expected.max(), rel=1e-6)
+    # New transitions get the running max.
+    state = per.on_add(state, jnp.array([20, 21], jnp.int32))
+    np.testing.assert_allclose(sumtree.get(state.tree, jnp.array([20, 21])), expected.max(),
+                               rtol=1e-6)
+    # Importance weights: finite, <= 1, max exactly 1, and ordered opposite to probability.
+    for i in range(20):
+        batch = per.sample(state, jax.random.PRNGKey(i))
+        w = np.asarray(batch.weights)
+        assert np.isfinite(w).all() and (w <= 1.0).all() and w.max() == 1.0
+        p = np.asarray(sumtree.get(state.tree, batch.indices))
+        order = np.argsort(p)
+        assert (np.diff(w[order]) <= 1e-6).all()
+
+
+def test_per_beta_schedule_endpoints() -> None:
+    assert float(per_module.beta_at(jnp.array(0), 0.4, 100)) == pytest.approx(0.4)
+    assert float(per_module.beta_at(jnp.array(50), 0.4, 100)) == pytest.approx(0.7)
+    assert float(per_module.beta_at(jnp.array(100), 0.4, 100)) == pytest.approx(1.0)
+    assert float(per_module.beta_at(jnp.array(10_000), 0.4, 100)) == pytest.approx(1.0)
+    per = replay.per(16, 4, beta_steps=3)
+    state = per.on_add(per.init(), jnp.arange(8, dtype=jnp.int32))
+    for _ in range(5):
+        state = per.on_sampled(state, jnp.arange(4, dtype=jnp.int32), jnp.ones(4))
+    assert float(per.diagnostics(state)["beta"]) == 1.0
+
+
+def test_per_weights_correct_the_bias() -> None:
+    """sum_i w_i f(i) over PER draws estimates the uniform mean of f (beta = 1)."""
+    rng = np.random.default_rng(0)
+    n = 200
+    per = replay.per(n, 100, alpha=1.0, eps=1e-6, beta_start=1.0)
+    state = per.on_add(per.init(), jnp.arange(n, dtype=jnp.int32))
+    td = jnp.asarray(rng.uniform(0.1, 10.0, n).astype(np.float32))
+    for start in (0, 100):
+        idx = jnp.arange(100) + start
+        state = per.on_sampled(state, idx.astype(jnp.int32), td[idx])
+    f = jnp.asarray(rng.normal(size=n).astype(np.float32))
+    keys = jax.random.split(jax.random.PRNGKey(0), 400)
+    batches = jax.vmap(lambda k: per.sample(state, k))(keys)
+    w = batches.weights
+    # Unnormalised weights 1 / (N P(i)) recover the uniform mean; normalisation is a constant.
+    p = sumtree.get(state.tree, batches.indices) / sumtree.total(state.tree)
+    estimate = float(jnp.mean(f[batches.indices] / (n * p)))
+    assert estimate == pytest.approx(float(f.mean()), abs=0.05)
+    assert float(w.max()) == 1.0
+
+
+def test_per_rejects_nan_eagerly_and_records_it_under_jit() -> None:
+    per = replay.per(16, 4)
+    state = per.on_add(per.init(), jnp.arange(8, dtype=jnp.int32))
+    bad = jnp.array([1.0, jnp.nan, 2.0, jnp.inf])
+    with pytest.raises(replay.NonFinitePriorityError, match="NaN/inf"):
+        per.on_sampled(state, jnp.arange(4, dtype=jnp.int32), bad)
+    before = np.asarray(sumtree.leaves(state.tree))
+    state = jax.jit(per.on_sampled)(state, jnp.arange(4, dtype=jnp.int32), bad)
+    after = np.asarray(sumtree.leaves(state.tree))
+    assert np.isfinite(after).all() and np.isfinite(float(sumtree.total(state.tree)))
+    np.testing.assert_array_equal(after[[1, 3]], before[[1, 3]])  # kept their old priority
+    diag = per.diagnostics(state)
+    assert int(diag["nonfinite_priorities"]) == 2
+    with pytest.raises(replay.NonFinitePriorityError, match="2 NaN/inf TD errors at step 7"):
+        replay.raise_if_unhealthy(diag, where=" at step 7")
+    replay.raise_if_unhealthy(per.diagnostics(per.init()))  # healthy: no error
+
+
+# --- CER -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("make", [replay.uniform, replay.per, replay.cuer])
+def test_cer_puts_the_newest_transitions_in_every_batch(make) -> None:
+    sampler = replay.cer(make(20, 8), num_recent=2)
+    assert sampler.name.endswith("+cer")
+    state = sampler.init()
+    for t in range(7):  # 21 adds of 3: wraps around
+        slots = (t * 3 + jnp.arange(3, dtype=jnp.int32)) % 20
+        state = sampler.on_add(state, slots)
+        batch = sampler.sample(state, jax.random.PRNGKey(t))
+        newest = [int(slots[2]), int(slots[1])]
+        assert np.asarray(batch.indices[-2:]).tolist() == newest
+        assert np.asarray(batch.weights[-2:]).tolist() == [1.0, 1.0]
+        state = sampler.on_sampled(state, batch.indices, jnp.ones(8))
+    assert int(state.stats.use_count[int(slots[2])]) == 1
+
+
+# --- diagnostics and tracing --------------------------------------------------------------
+
+
+def test_lifetime_moments_match_numpy() -> None:
+    rng = np.random.default_rng(0)
+    counts = rng.poisson(7.0, 5000)
+    hist = np.bincount(counts, minlength=64)
+    n, cv, gini = slot_stats.lifetime_moments(jnp.asarray(hist))
+    ref_gini = np.abs(counts[:, None] - counts[None, :]).sum() / (2 * len(counts) ** 2
+                                                                 * counts.mean())
+    assert int(n) == 5000
+    assert float(cv) == pytest.approx(counts.std() / counts.mean(), rel=1e-4)
+    assert float(gini) == pytest.approx(ref_gini, rel=1e-4)
+
+
+def test_use_counts_and_insert_steps() -> None:
+    sampler = replay.uniform(4, 3)
+    state = sampler.on_add(sampler.init(), jnp.array([0, 1, 2], jnp.int32))
+    state = sampler.on_sampled(state, jnp.array([0, 0, 2], jnp.int32), jnp.zeros(3))
+    np.testing.assert_array_equal(state.stats.use_count, [2, 0, 1, 0])
+    np.testing.assert_array_equal(state.stats.insert_step, [0, 1, 2, -1])
+    state = sampler.on_add(state, jnp.array([3, 0], jnp.int32))  # slot 0 overwritten: closes 2
+    np.testing.assert_array_equal(state.stats.insert_step, [4, 1, 2, 3])
+    assert int(state.stats.lifetime_hist[2]) == 1 and int(state.stats.lifetime_hist.sum()) == 1
+    assert float(sampler.diagnostics(state)["mean_sample_age"]) == pytest.approx(
+        np.mean([2, 2, 0]))  # ages at sampling time: clock 3, inserted at 0, 0, 2
+
+
+@pytest.mark.parametrize("name", ["uniform", "per", "cuer", "cuer+cer"])
+def test_no_retracing_and_vmapped_seeds_differ(name: str) -> None:
+    makers = {"uniform": replay.uniform, "per": replay.per, "cuer": replay.cuer,
+              "cuer+cer": lambda c, b: replay.cer(replay.cuer(c, b))}
+    sampler = makers[name](256, 16)
+    seeds = 3
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(state, keys, t):
+        slots = (t * 4 + jnp.arange(4, dtype=jnp.int32)) % 256
+        state = jax.vmap(sampler.on_add, in_axes=(0, None))(state, slots)
+        batch = jax.vmap(sampler.sample)(state, keys)
+        state = jax.vmap(sampler.on_sampled)(state, batch.indices,
+                                             batch.indices.astype(jnp.float32))
+        return state, batch.indices
+
+    chex.clear_trace_counter()
+    state = jax.vmap(lambda _: sampler.init())(jnp.arange(seeds))
+    key = jax.random.PRNGKey(0)
+    all_idx = []
+    for t in range(30):
+        key, sub = jax.random.split(key)
+        state, idx = step(state, jax.random.split(sub, seeds), jnp.int32(t))
+        all_idx.append(np.asarray(idx))
+    all_idx = np.stack(all_idx)  # [T, seeds, B]
+    assert not np.array_equal(all_idx[:, 0], all_idx[:, 1])
+    # Same keys, same draws: reproducible.
+    state2 = jax.vmap(lambda _: sampler.init())(jnp.arange(seeds))
+    key = jax.random.PRNGKey(0)
+    for t in range(30):
+        key, sub = jax.random.split(key)
+        state2, idx = step(state2, jax.random.split(sub, seeds), jnp.int32(t))
+        np.testing.assert_array_equal(idx, all_idx[t])
