@@ -417,10 +417,11 @@ def test_learns_contextual_bandit(algo: str) -> None:
     """Offline contextual bandit: obs ~ U[-1,1]^4, reward = -||a - 0.8 obs[:2]||^2, terminal=1.
 
     Reference values of the mean reward: uniform random actions -1.09 (2/3 + 2*0.64/3); the best
-    observation-independent action (a = 0) -0.43. The threshold -0.1 is 4x better than any policy
-    that ignores the observation, so it requires the critic to fit Q(s, a) and the actor to
-    climb it (e.g. a wrong-sign actor gradient or a frozen actor fails). A working agent reaches
-    about -0.01 to -0.03 after 2000 updates.
+    observation-independent action (a = 0) -0.43. The threshold -0.06 is 7x better than any
+    policy that ignores the observation, so it requires the critic to fit Q(s, a) and the actor
+    to climb it (a wrong-sign actor loss, a frozen actor or a critic fed the wrong observation
+    all fail). Working agents reach about -0.01 (TD3) and -0.025 (SAC; its actor is trained for
+    a stochastic policy) after 2000 updates, across 6 training seeds and 2 data seeds.
     """
     if algo == "td3":
         agent = make_td3(BANDIT_OBS, BANDIT_ACT, TD3Config(hidden_sizes=(64, 64)))
@@ -459,4 +460,4 @@ def test_learns_contextual_bandit(algo: str) -> None:
     mean_reward = float(jnp.mean(_bandit_reward(eval_obs, greedy)))
     assert bool(jnp.all(jnp.isfinite(losses)))
     assert float(jnp.mean(losses[-100:])) < float(jnp.mean(losses[:100]))
-    assert mean_reward > -0.1, mean_reward
+    assert mean_reward > -0.06, mean_reward

@@ -10,7 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cuer_jax.envs import ENV_NAMES, EnvState, VecEnv, make_env
+from cuer_jax.envs import (
+    ENV_NAMES,
+    EnvState,
+    VecEnv,
+    make_env,
+    make_pendulum,
+    make_pointmass,
+)
 from cuer_jax.envs.brax_env import BRAX_BACKENDS, action_bounds
 from cuer_jax.envs.pendulum import pendulum_dynamics, pendulum_obs
 
@@ -362,6 +369,16 @@ def test_vmap_over_outer_seed_axis(name: str):
     single = jax.jit(run)(k2)
     for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(out_diff), strict=True):
         np.testing.assert_allclose(a, b[1], rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("make", [make_pendulum, make_pointmass])
+def test_lazy_and_eager_reset_agree(make: Callable[..., VecEnv]):
+    outs = []
+    for lazy in (True, False):
+        env = make(3, episode_length=4, lazy_reset=lazy)
+        outs.append(jax.jit(rollout_fn(env, random_policy(env), 13))(jax.random.PRNGKey(9)))
+    for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
 
 
 def test_vmap_with_new_style_keys():

@@ -73,7 +73,7 @@ def _built(capacity: int, arity: int, mode: str):
 class ReplayMachine(RuleBasedStateMachine):
     mode = "jit"  # "eager" | "jit" | "vmap": set by the subclasses below
 
-    @initialize(capacity=st.sampled_from(CAPACITIES), arity=st.sampled_from([2, 3, 4]))
+    @initialize(capacity=st.sampled_from(CAPACITIES), arity=st.sampled_from([2, 3, 8]))
     def setup(self, capacity: int, arity: int) -> None:
         self.capacity = capacity
         self.batch = min(BATCH, capacity)

@@ -134,7 +134,7 @@ def test_float32_recompute_does_not_drift() -> None:
     n, batch, steps = 2**20, 64, 200_000
     rng_key = jax.random.PRNGKey(5)
     init_vals = jax.random.uniform(rng_key, (n,), jnp.float32, 1e-3, 1.0)
-    tree = sumtree.from_leaves(init_vals)
+    tree = sumtree.from_leaves(init_vals, arity=2)  # the deepest tree: most rounding steps
 
     @jax.jit
     def run(tree, key):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -118,3 +119,8 @@ def tanh_gaussian_sample(
     eps = jax.random.normal(key, mean.shape, mean.dtype)
     pre_tanh = mean + jnp.exp(log_std) * eps
     return jnp.tanh(pre_tanh), tanh_gaussian_log_prob(pre_tanh, mean, log_std)
+
+
+def polyak(online: Any, target: Any, tau: float) -> Any:
+    """Soft update ``target <- tau * online + (1 - tau) * target``, leaf-wise over pytrees."""
+    return jax.tree.map(lambda o, t: tau * o + (1.0 - tau) * t, online, target)

@@ -17,8 +17,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cuer_jax.agents.networks import DoubleCritic, GaussianActor, tanh_gaussian_sample
-from cuer_jax.agents.td3 import polyak
+from cuer_jax.agents.networks import DoubleCritic, GaussianActor, polyak, tanh_gaussian_sample
 from cuer_jax.agents.types import Agent, SACState, Transition
 
 

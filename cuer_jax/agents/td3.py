@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cuer_jax.agents.networks import DeterministicActor, DoubleCritic
+from cuer_jax.agents.networks import DeterministicActor, DoubleCritic, polyak
 from cuer_jax.agents.types import Agent, TD3State, Transition
 
 
@@ -49,11 +49,6 @@ def td3_target(
 ) -> jax.Array:
     """Clipped double-Q target ``r + gamma * (1 - terminal) * min(Q1', Q2')``; all ``[B]``."""
     return reward + gamma * (1.0 - terminal) * jnp.minimum(next_q1, next_q2)
-
-
-def polyak(online: Any, target: Any, tau: float) -> Any:
-    """Soft update ``target <- tau * online + (1 - tau) * target`` leaf-wise."""
-    return jax.tree.map(lambda o, t: tau * o + (1.0 - tau) * t, online, target)
 
 
 def _copy_tree(tree: Any) -> Any:

@@ -7,7 +7,7 @@ stacked along a leading seed axis with ``jax.vmap`` and carried through ``jax.la
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple, Union
+from typing import Any, NamedTuple
 
 import jax
 import optax
@@ -70,7 +70,7 @@ class SACState(NamedTuple):
     step: jax.Array
 
 
-AgentState = Union[TD3State, SACState]  # noqa: UP007 (kept readable for py3.10 runtime use)
+AgentState = TD3State | SACState
 
 
 class Agent(NamedTuple):

@@ -10,9 +10,11 @@ bootstrapping at the time limit) and resets every env to ONE cached first state 
 unhealthy check of hopper/walker2d/ant/humanoid), ``truncated`` is "hit the time limit and not
 terminated", and finished envs restart from a fresh vmapped reset over new keys every time.
 
-Cost: the fresh reset is computed for all E envs on every step (one vmapped reset, selected per
-env with ``jnp.where``). For the generalized/positional/spring pipelines that is a forward
-kinematics pass: small next to the ``n_frames`` physics substeps of a step, but not free.
+Cost: on a step where any env finishes, one vmapped reset is computed for all E envs and
+selected per env with ``jnp.where`` (under an outer vmap over seeds: on every step). For the
+generalized/positional/spring pipelines that is a forward-kinematics pass; with random actions
+on hopper/spring E=64 on a 2-core CPU the adapter runs at ~32.5k env-steps/s vs ~37.5k for the
+raw vmapped brax step without any resets (29.7k when resetting on every step).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ def make_brax_env(
     num_envs: int,
     episode_length: int = DEFAULT_EPISODE_LENGTH,
     backend: str | None = None,
+    lazy_reset: bool = True,
 ) -> VecEnv:
     """E vectorised copies of brax task ``name`` on physics ``backend`` (None: brax's default
     for that env, 'generalized' in brax 0.14). The core state is the raw brax ``State``
@@ -95,4 +98,5 @@ def make_brax_env(
         episode_length=episode_length,
         single_reset=single_reset,
         single_step=single_step,
+        lazy_reset=lazy_reset,
     )

@@ -67,7 +67,9 @@ def _step(state: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array, ja
     return new_state, pendulum_obs(new_state), reward, jnp.zeros((), jnp.float32)
 
 
-def make_pendulum(num_envs: int, episode_length: int = DEFAULT_EPISODE_LENGTH) -> VecEnv:
+def make_pendulum(
+    num_envs: int, episode_length: int = DEFAULT_EPISODE_LENGTH, lazy_reset: bool = True
+) -> VecEnv:
     """E vectorised Pendulum-v1 envs: obs_dim 3, action_dim 1, core state ``[E, 2]``."""
     return build_vec_env(
         name="pendulum",
@@ -77,4 +79,5 @@ def make_pendulum(num_envs: int, episode_length: int = DEFAULT_EPISODE_LENGTH) -
         episode_length=episode_length,
         single_reset=_reset,
         single_step=_step,
+        lazy_reset=lazy_reset,
     )

@@ -28,6 +28,11 @@ import jax.numpy as jnp
 Array = jax.Array
 
 
+# Measured on a 2-core CPU (BENCHMARKS.md): 8 children per node beat binary trees ~3x there,
+# since XLA:CPU pays per op and a wider tree has fewer levels.
+DEFAULT_ARITY = 8
+
+
 class SumTree(NamedTuple):
     """Node values of every level, root first. All static facts follow from the shapes."""
 
@@ -51,7 +56,7 @@ def level_sizes(capacity: int, arity: int) -> tuple[int, ...]:
     return (1, *reversed(sizes))
 
 
-def init(capacity: int, dtype=jnp.float32, arity: int = 2) -> SumTree:
+def init(capacity: int, dtype=jnp.float32, arity: int = DEFAULT_ARITY) -> SumTree:
     """An all-zero tree with ``capacity`` usable leaves (int32 for exact counts, float32 else)."""
     dtype = jnp.dtype(dtype)
     if dtype not in (jnp.dtype(jnp.int32), jnp.dtype(jnp.float32)):
@@ -128,7 +133,7 @@ def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int 
     return SumTree(tuple(_recompute_parents(levels, index)))
 
 
-def from_leaves(values: Array, arity: int = 2) -> SumTree:
+def from_leaves(values: Array, arity: int = DEFAULT_ARITY) -> SumTree:
     """Build a tree whose leaves are ``values`` [capacity] (a full bottom-up recompute)."""
     values = jnp.asarray(values)
     sizes = level_sizes(values.shape[0], arity)
@@ -163,19 +168,31 @@ def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -
 
 
 def descend(tree: SumTree, u: Array) -> Array:
-    """Leaf index [B] holding each point ``u`` [B] of ``[0, total)`` (half-open intervals)."""
+    """Leaf index [B] holding each point ``u`` [B] of ``[0, total)`` (half-open intervals).
+
+    At each level the chosen child is the first one with positive weight whose inclusive
+    prefix sum exceeds ``u``; the explicit positivity mask (not rounding luck) is what makes
+    zero-weight leaves unreachable. If rounding leaves no such child, the last positive one
+    is taken.
+    """
     k = arity(tree)
+    dtype = tree.levels[0].dtype
+    # Prefix sums as a matmul with an upper-triangular ones matrix: on CPU this is ~10x
+    # faster than jnp.cumsum (a reduce-window); HIGHEST keeps float32 exact (no TF32 on GPU).
+    upper = jnp.triu(jnp.ones((k, k), dtype))
+    child_ids = jnp.arange(k, dtype=jnp.int32)
     node = jnp.zeros(u.shape, jnp.int32)
-    # Unrolled over the (static, small) depth so XLA can fuse consecutive levels.
-    for level in tree.levels[1:]:
+    for level in tree.levels[1:]:  # unrolled: the depth is static and small
         children = level.reshape(-1, k)[node]  # [B, k]
-        prefix = jnp.cumsum(children, axis=-1)  # inclusive prefix sums
-        j = jnp.sum(prefix <= u[:, None], axis=-1).astype(jnp.int32)  # first child with prefix > u
-        # Rounding can leave u >= the children's sum: take the last positive child instead.
-        last_positive = (k - 1 - jnp.argmax((children > 0)[:, ::-1], axis=-1)).astype(jnp.int32)
-        j = jnp.where(j >= k, last_positive, j)
-        below = jnp.take_along_axis(prefix, jnp.maximum(j - 1, 0)[:, None], axis=-1)[:, 0]
-        u = jnp.maximum(jnp.where(j > 0, u - below, u), 0)
+        prefix = jnp.matmul(children, upper, precision=jax.lax.Precision.HIGHEST)
+        positive = children > 0
+        first = jnp.min(jnp.where(positive & (prefix > u[:, None]), child_ids, k), axis=-1)
+        last_positive = jnp.max(jnp.where(positive, child_ids, 0), axis=-1)
+        j = jnp.where(first < k, first, last_positive)
+        chosen = jnp.take_along_axis(children, j[:, None], axis=-1)[:, 0]
+        left_mass = jnp.take_along_axis(prefix, j[:, None], axis=-1)[:, 0] - chosen
+        # Past the right edge stays past the right edge (u = the child's mass) all the way down.
+        u = jnp.where(first < k, jnp.maximum(u - left_mass, 0), chosen)
         node = node * k + j
     return node
 

@@ -40,7 +40,7 @@ def default_quota(batch_size: int, grad_steps: int = 1, num_envs: int = 1) -> in
 
 
 def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_steps: int = 1,
-         num_envs: int = 1, stratified: bool = False, arity: int = 2,
+         num_envs: int = 1, stratified: bool = False, arity: int = sumtree.DEFAULT_ARITY,
          hist_bins: int = 4096) -> Sampler:
     """CUER over an int32 sum-tree. ``initial_quota`` None means ``default_quota(B, G, E)``."""
     validate_sizes(capacity, batch_size)

@@ -44,7 +44,7 @@ def beta_at(num_batches: Array, beta_start: float, beta_steps: int) -> Array:
 
 def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         beta_start: float = 0.4, beta_steps: int = 1_000_000, stratified: bool = True,
-        arity: int = 2, hist_bins: int = 4096) -> Sampler:
+        arity: int = sumtree.DEFAULT_ARITY, hist_bins: int = 4096) -> Sampler:
     """PER over a float32 sum-tree. ``beta_steps``: batches over which beta reaches 1."""
     validate_sizes(capacity, batch_size)
     if not alpha >= 0:

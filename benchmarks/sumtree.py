@@ -1,0 +1,134 @@
+"""Sum-tree sample+update cost: cuer_jax (several arities) against flashbax 0.1.3, same run.
+
+One step = draw B indices (stratified) from a float32 tree of N leaves, then write B new
+priorities there (PER's workload). S steps run jitted inside one ``lax.scan``; the time per
+step is the median of R repeats divided by S. ``--seeds 16`` vmaps 16 independent trees.
+
+    python benchmarks/sumtree.py                       # the full table (B x N x seeds)
+    python benchmarks/sumtree.py --batch 256 --capacity 1048576 --seeds 1 --steps 200
+
+Prints a markdown table; ``--json PATH`` also writes the rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from cuer_jax.replay import sumtree
+
+try:  # optional peer, in the `bench` extra
+    from flashbax.buffers import sum_tree as fbx_tree
+
+    FLASHBAX = True
+except ImportError:  # pragma: no cover - depends on the environment
+    FLASHBAX = False
+
+
+def ours(capacity: int, batch: int, arity: int):
+    def init(key):
+        values = jax.random.uniform(key, (capacity,), jnp.float32, 0.1, 1.0)
+        return sumtree.from_leaves(values, arity)
+
+    def step(tree, key):
+        k1, k2 = jax.random.split(key)
+        idx = sumtree.sample(tree, k1, batch, stratified=True)
+        value = jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
+        return sumtree.set_leaves(tree, idx, value)
+
+    return init, step
+
+
+def flashbax(capacity: int, batch: int):
+    # flashbax's own choice per platform (prioritised_trajectory_buffer.py): scan on CPU.
+    set_batch = (fbx_tree.set_batch_scan if jax.default_backend() == "cpu"
+                 else fbx_tree.set_batch_bincount)
+
+    def init(key):
+        state = fbx_tree.init(capacity)
+        values = jax.random.uniform(key, (capacity,), jnp.float32, 0.1, 1.0)
+        return set_batch(state, jnp.arange(capacity), values)
+
+    def step(state, key):
+        k1, k2 = jax.random.split(key)
+        idx = fbx_tree.stratified_sample(state, batch, k1)
+        value = jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
+        return set_batch(state, idx, value)
+
+    return init, step
+
+
+def time_it(init, step, seeds: int, steps: int, repeats: int) -> float:
+    """Microseconds per step (per call of ``step`` on all seeds at once)."""
+    vstep = step if seeds == 1 else jax.vmap(step)
+
+    def run(state, key):
+        keys = jax.random.split(key, steps * seeds).reshape(steps, seeds, -1)
+        if seeds == 1:
+            keys = keys[:, 0]
+        state, _ = jax.lax.scan(lambda s, k: (vstep(s, k), None), state, keys)
+        return state
+
+    run = jax.jit(run, donate_argnums=0)
+    key = jax.random.PRNGKey(0)
+    state = init(key) if seeds == 1 else jax.vmap(init)(jax.random.split(key, seeds))
+    state = jax.block_until_ready(run(state, key))  # compile + warm
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(run(state, jax.random.PRNGKey(r + 1)))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) / steps * 1e6
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--batch", type=int, nargs="+", default=[256, 4096])
+    parser.add_argument("--capacity", type=int, nargs="+", default=[2**17, 2**20])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 16])
+    parser.add_argument("--arity", type=int, nargs="+", default=[2, 4, 16])
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-flashbax", action="store_true")
+    parser.add_argument("--json", type=str, default=None)
+    args = parser.parse_args()
+
+    device = jax.devices()[0]
+    print(f"# sum-tree sample+update, {device.platform} ({device.device_kind}), jax "
+          f"{jax.__version__}, {platform.node()}, {time.strftime('%Y-%m-%d')}")
+    print(f"# {args.steps} steps per scan, median of {args.repeats}; us per step (all seeds)\n")
+    impls = [(f"cuer_jax k={k}", lambda n, b, k=k: ours(n, b, k)) for k in args.arity]
+    if FLASHBAX and not args.no_flashbax:
+        impls.append(("flashbax 0.1.3", flashbax))
+    header = "| B | N | seeds | " + " | ".join(name for name, _ in impls) + " | best vs flashbax |"
+    print(header)
+    print("|" + "---|" * (header.count("|") - 1))
+    rows = []
+    for batch in args.batch:
+        for capacity in args.capacity:
+            for seeds in args.seeds:
+                # Heavier cells take fewer steps so the whole table stays a few minutes.
+                steps = max(10, args.steps * 256 // batch // max(1, seeds // 4))
+                us = {name: time_it(*make(capacity, batch), seeds, steps, args.repeats)
+                      for name, make in impls}
+                ours_best = min(v for k, v in us.items() if k.startswith("cuer_jax"))
+                ratio = (f"{us['flashbax 0.1.3'] / ours_best:.1f}x" if "flashbax 0.1.3" in us
+                         else "-")
+                print(f"| {batch} | 2^{capacity.bit_length() - 1} | {seeds} | "
+                      + " | ".join(f"{v:.1f}" for v in us.values()) + f" | {ratio} |",
+                      flush=True)
+                rows.append({"batch": batch, "capacity": capacity, "seeds": seeds,
+                             "us_per_step": us, "device": device.device_kind})
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
