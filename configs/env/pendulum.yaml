@@ -1,0 +1,3 @@
+defaults: [env_schema]
+name: pendulum
+num_envs: 1

@@ -1,0 +1,3 @@
+defaults: [env_schema]
+name: pointmass
+num_envs: 1

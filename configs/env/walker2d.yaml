@@ -1,0 +1,4 @@
+defaults: [env_schema]
+name: walker2d
+num_envs: 1
+backend: null   # brax's default pipeline for this task; e.g. env.backend=mjx or positional

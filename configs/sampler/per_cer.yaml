@@ -1,0 +1,3 @@
+defaults: [sampler_schema]
+name: per
+cer: true

@@ -1,0 +1,2 @@
+defaults: [sampler_schema]
+name: uniform

@@ -1,0 +1,3 @@
+defaults: [sampler_schema]
+name: uniform
+cer: true

@@ -1,0 +1,208 @@
+"""The typed configuration schema (OmegaConf structured configs, composed by Hydra).
+
+``configs/config.yaml`` picks one file from each group (``env``, ``algo``, ``sampler``) and
+these dataclasses type-check the result: an unknown key or a wrong type is an error that names
+the key. :func:`validate` then refuses sizes that cannot work, naming the key to change.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+from hydra.core.config_store import ConfigStore
+from hydra.errors import HydraException
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run; the message names the key and the fix."""
+
+
+@dataclass
+class EnvConfig:
+    name: str = "pendulum"  # see cuer_jax.envs.make_env for the valid names
+    num_envs: int = 1  # E: environments stepped per iteration
+    episode_length: int | None = None  # time limit; None = the env's default
+    backend: str | None = None  # brax physics pipeline (mjx, generalized, positional, spring)
+
+
+@dataclass
+class AlgoConfig:
+    name: str = "td3"  # td3 | sac
+    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    # TD3
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+    exploration_noise: float = 0.1
+    # SAC
+    alpha_lr: float = 3e-4
+    init_alpha: float = 1.0
+    target_entropy: float | None = None  # None = -action_dim
+
+
+@dataclass
+class SamplerConfig:
+    name: str = "cuer"  # uniform | per | cuer
+    cer: bool = False  # add the newest transition(s) to every batch (CER)
+    cer_num_recent: int | None = None  # None = num_envs (the whole newest add)
+    # PER
+    alpha: float = 0.6
+    eps: float = 1e-6
+    beta_start: float = 0.4
+    # CUER
+    initial_quota: int | None = None  # None = batch_size * grad_steps / num_envs
+    # tree sampling (PER, CUER)
+    stratified: bool | None = None  # None = PER stratified, CUER plain (as the paper's code)
+    arity: int = 8
+
+
+@dataclass
+class TrainConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    paper: dict | None = None  # set by configs/paper/*.yaml (a record of the protocol)
+    seed: int = 0
+    seeds: int = 1  # independent seeds run at once with jax.vmap
+    total_steps: int = 20_000  # env steps per seed, warm-up included
+    warmup_steps: int = 2_000  # random-action steps before learning starts
+    batch_size: int = 256  # B
+    grad_steps: int = 1  # G: gradient steps per iteration (of E env steps)
+    buffer_capacity: int = 1_000_000
+    eval_every: int = 2_000  # env steps between evaluations
+    eval_episodes: int = 10  # deterministic episodes per evaluation, on separate envs
+    log_every: int = 1_000  # env steps between metric rows (one jitted chunk)
+    run_root: str = "runs"  # runs/{env}__{algo}__{sampler}__{time}/
+    run_name: str | None = None  # override the generated directory name
+    progress: bool = True  # progress bar on the terminal
+    tensorboard: bool = True
+
+
+_STORE_READY = False
+
+
+def _register() -> None:
+    global _STORE_READY
+    if not _STORE_READY:
+        store = ConfigStore.instance()
+        store.store(name="train_schema", node=TrainConfig)
+        store.store(group="env", name="env_schema", node=EnvConfig)
+        store.store(group="algo", name="algo_schema", node=AlgoConfig)
+        store.store(group="sampler", name="sampler_schema", node=SamplerConfig)
+        _STORE_READY = True
+
+
+def _valid_keys(full_key: str) -> list[str]:
+    """Field names at the level of ``full_key`` in the schema (for suggestions)."""
+    node: object = TrainConfig
+    for part in full_key.split(".")[:-1]:
+        hint = {f.name: f for f in fields(node)}.get(part) if is_dataclass(node) else None
+        if hint is None:
+            return []
+        node = {"env": EnvConfig, "algo": AlgoConfig, "sampler": SamplerConfig}.get(part)
+    return [f.name for f in fields(node)] if is_dataclass(node) else []
+
+
+def _clean_message(err: Exception) -> str:
+    """One line naming the key: Hydra wraps OmegaConf's precise error in a vaguer one."""
+    cause = err.__cause__ if isinstance(err.__cause__, OmegaConfBaseException) else err
+    text = str(cause).strip()
+    full_key = getattr(cause, "full_key", None)
+    if isinstance(cause, (ConfigAttributeError, ConfigKeyError)) and full_key:
+        valid = _valid_keys(full_key)
+        near = difflib.get_close_matches(full_key.split(".")[-1], valid, n=1)
+        hint = f" Did you mean '{near[0]}'?" if near else ""
+        return (f"unknown config key '{full_key}'.{hint} Valid keys here: "
+                f"{', '.join(valid)}")
+    first = text.splitlines()[0] if text else type(cause).__name__
+    if full_key:
+        return f"bad value for config key '{full_key}': {first}"
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()
+             and "HYDRA_FULL_ERROR" not in ln and "_schema" not in ln]
+    message = " ".join(lines).split("Config search path")[0].strip()
+    return message.replace("Available options", "valid choices")
+
+
+def load(overrides: list[str] | None = None, config_dir: Path | None = None) -> TrainConfig:
+    """Compose ``configs/config.yaml`` with ``key=value`` overrides into a typed config."""
+    _register()
+    config_dir = Path(config_dir or CONFIG_DIR)
+    if not (config_dir / "config.yaml").exists():
+        raise ConfigError(f"no config.yaml in {config_dir}: run from a checkout of cuer_jax "
+                          "(pip install -e .) so that configs/ sits next to the package")
+    try:
+        with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
+            cfg = compose(config_name="config", overrides=list(overrides or []))
+        # Re-merge as a plain dict: a '+key=value' override must not slip past the schema.
+        plain = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+        typed = OmegaConf.merge(OmegaConf.structured(TrainConfig), plain)
+        result = OmegaConf.to_object(typed)
+    except (HydraException, OmegaConfBaseException) as err:
+        raise ConfigError(_clean_message(err)) from None
+    validate(result)
+    return result
+
+
+def to_yaml(config: TrainConfig) -> str:
+    return OmegaConf.to_yaml(OmegaConf.structured(config))
+
+
+def as_dict(config: TrainConfig) -> dict:
+    return OmegaConf.to_container(OmegaConf.structured(config), resolve=True)
+
+
+def from_dict(data: dict | DictConfig) -> TrainConfig:
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TrainConfig), data))
+
+
+def validate(c: TrainConfig) -> None:
+    """Refuse settings that cannot work. Each message names the key to change."""
+    def need(ok: bool, message: str) -> None:
+        if not ok:
+            raise ConfigError(message)
+
+    need(c.algo.name in ("td3", "sac"), f"algo.name must be td3 or sac, got {c.algo.name!r}")
+    need(c.sampler.name in ("uniform", "per", "cuer"),
+         f"sampler.name must be uniform, per or cuer, got {c.sampler.name!r}")
+    for key in ("seeds", "total_steps", "batch_size", "grad_steps", "buffer_capacity",
+                "eval_every", "eval_episodes", "log_every"):
+        need(getattr(c, key) >= 1, f"{key} must be >= 1, got {getattr(c, key)}")
+    need(c.env.num_envs >= 1, f"env.num_envs must be >= 1, got {c.env.num_envs}")
+    need(c.warmup_steps >= 0, f"warmup_steps must be >= 0, got {c.warmup_steps}")
+    e = c.env.num_envs
+    need(c.buffer_capacity >= e,
+         f"buffer_capacity ({c.buffer_capacity}) is smaller than env.num_envs ({e}): one "
+         "iteration adds num_envs transitions; raise buffer_capacity")
+    need(c.batch_size <= c.buffer_capacity,
+         f"batch_size ({c.batch_size}) is larger than buffer_capacity ({c.buffer_capacity}): "
+         "lower batch_size or raise buffer_capacity")
+    need(c.batch_size <= max(c.warmup_steps, e),
+         f"batch_size ({c.batch_size}) is larger than warmup_steps ({c.warmup_steps}): the "
+         "first batch would be drawn from fewer transitions than it holds; raise warmup_steps "
+         "or lower batch_size")
+    need(c.total_steps > c.warmup_steps,
+         f"total_steps ({c.total_steps}) must exceed warmup_steps ({c.warmup_steps})")
+    need(c.log_every % e == 0,
+         f"log_every ({c.log_every}) must be a multiple of env.num_envs ({e})")
+    for key in ("warmup_steps", "total_steps", "eval_every"):
+        # Every jitted chunk is log_every env steps: one compiled shape, no re-tracing.
+        need(getattr(c, key) % c.log_every == 0,
+             f"{key} ({getattr(c, key)}) must be a multiple of log_every ({c.log_every})")
+    need(c.sampler.arity >= 2, f"sampler.arity must be >= 2, got {c.sampler.arity}")
+    if c.sampler.cer_num_recent is not None:
+        need(1 <= c.sampler.cer_num_recent <= c.batch_size,
+             f"sampler.cer_num_recent must be in [1, batch_size={c.batch_size}]")
+    if c.sampler.initial_quota is not None:
+        need(c.sampler.initial_quota >= 1,
+             f"sampler.initial_quota must be >= 1, got {c.sampler.initial_quota}")

@@ -1,0 +1,262 @@
+"""The jitted training loop: ``make_train(config)`` builds pure functions over one seed's state.
+
+One iteration: E env steps -> storage.add -> sampler.on_add -> G x (sampler.sample ->
+storage.gather -> agent.update -> sampler.on_sampled). A chunk is a ``lax.scan`` over
+``log_every / E`` iterations; the host vmaps chunks over seeds, jits them with the state
+donated, and only logs, evaluates and shows progress between chunks. Warm-up chunks act
+uniformly at random and take no gradient steps (a separate compiled function, so the
+schedule is static and no ``cond`` runs both branches under vmap).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from cuer_jax import replay
+from cuer_jax.agents import Agent, SACConfig, TD3Config, Transition, make_sac, make_td3
+from cuer_jax.config import ConfigError, TrainConfig
+from cuer_jax.envs import VecEnv, make_env
+from cuer_jax.replay import storage as replay_storage
+
+Array = jax.Array
+
+
+class TrainState(NamedTuple):
+    """One seed's whole training state (every leaf gets a leading seed axis under vmap)."""
+
+    agent: Any
+    sampler: Any
+    storage: replay_storage.Storage
+    env: Any
+    key: Array
+    env_steps: Array  # int32 []
+    grad_steps: Array  # int32 []
+
+
+class Trainer(NamedTuple):
+    """Pure single-seed functions plus the static pieces they close over."""
+
+    init: Callable[[Array], TrainState]
+    warmup_chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
+    train_chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
+    evaluate: Callable[[Any, Array], Array]  # (agent_state, key) -> returns [eval_episodes]
+    agent: Agent
+    sampler: replay.Sampler
+    env: VecEnv
+    eval_env: VecEnv
+    iters_per_chunk: int
+
+
+def build_agent(config: TrainConfig, obs_dim: int, action_dim: int) -> Agent:
+    a = config.algo
+    if a.name == "td3":
+        return make_td3(obs_dim, action_dim, TD3Config(
+            hidden_sizes=tuple(a.hidden_sizes), actor_lr=a.actor_lr, critic_lr=a.critic_lr,
+            gamma=a.gamma, tau=a.tau, policy_noise=a.policy_noise, noise_clip=a.noise_clip,
+            policy_delay=a.policy_delay, exploration_noise=a.exploration_noise))
+    return make_sac(obs_dim, action_dim, SACConfig(
+        hidden_sizes=tuple(a.hidden_sizes), actor_lr=a.actor_lr, critic_lr=a.critic_lr,
+        alpha_lr=a.alpha_lr, gamma=a.gamma, tau=a.tau, init_alpha=a.init_alpha,
+        target_entropy=a.target_entropy))
+
+
+def total_grad_steps(config: TrainConfig) -> int:
+    return (config.total_steps - config.warmup_steps) // config.env.num_envs * config.grad_steps
+
+
+def build_sampler(config: TrainConfig) -> replay.Sampler:
+    s, e = config.sampler, config.env.num_envs
+    capacity, batch = config.buffer_capacity, config.batch_size
+    if s.name == "uniform":
+        sampler = replay.uniform(capacity, batch)
+    elif s.name == "per":
+        sampler = replay.per(capacity, batch, alpha=s.alpha, eps=s.eps, beta_start=s.beta_start,
+                             beta_steps=max(1, total_grad_steps(config)),
+                             stratified=True if s.stratified is None else s.stratified,
+                             arity=s.arity)
+    else:
+        sampler = replay.cuer(capacity, batch, initial_quota=s.initial_quota,
+                              grad_steps=config.grad_steps, num_envs=e,
+                              stratified=bool(s.stratified), arity=s.arity)
+    if s.cer:
+        sampler = replay.cer(sampler, num_recent=s.cer_num_recent or min(e, batch))
+    return sampler
+
+
+def make_train(config: TrainConfig) -> Trainer:
+    """Build the single-seed functions for ``config`` (static); state is all traced."""
+    e = config.env.num_envs
+    try:
+        env = make_env(config.env.name, e, config.env.episode_length, config.env.backend)
+        eval_env = make_env(config.env.name, config.eval_episodes, config.env.episode_length,
+                            config.env.backend)
+    except ValueError as err:
+        raise ConfigError(f"env: {err} (config keys env.name, env.backend, "
+                          "env.episode_length)") from None
+    agent = build_agent(config, env.obs_dim, env.action_dim)
+    try:
+        sampler = build_sampler(config)
+    except replay.ReplayConfigError as err:
+        raise ConfigError(f"sampler: {err} (config keys: capacity is buffer_capacity; "
+                          "initial_quota is sampler.initial_quota)") from None
+    iters = config.log_every // e
+
+    def init(key: Array) -> TrainState:
+        k_agent, k_env, key = jax.random.split(key, 3)
+        env_state, obs = env.reset(k_env)
+        example = Transition(obs=obs[0], action=jnp.zeros((env.action_dim,), jnp.float32),
+                             reward=jnp.zeros((), jnp.float32), next_obs=obs[0],
+                             terminal=jnp.zeros((), jnp.float32))
+        return TrainState(agent.init(k_agent), sampler.init(),
+                          replay_storage.init(example, config.buffer_capacity), env_state, key,
+                          jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+    def collect(state: TrainState, action: Array, key: Array):
+        obs = state.env.obs
+        env_state, ts = env.step(state.env, action, key)
+        transition = Transition(obs=obs, action=action, reward=ts.reward, next_obs=ts.next_obs,
+                                terminal=ts.terminated)
+        storage, slots = replay_storage.add(state.storage, transition)
+        sampler_state = sampler.on_add(state.sampler, slots)
+        done = jnp.maximum(ts.terminated, ts.truncated)
+        episodes = {"episode_return_sum": jnp.sum(ts.episode_return * done),
+                    "episodes": jnp.sum(done), "reward_mean": ts.reward.mean()}
+        return state._replace(env=env_state, storage=storage, sampler=sampler_state,
+                              env_steps=state.env_steps + e), episodes
+
+    def grad_step(carry, key):
+        agent_state, sampler_state, storage = carry
+        k_sample, k_update = jax.random.split(key)
+        batch = sampler.sample(sampler_state, k_sample)
+        data = replay_storage.gather(storage, batch.indices)
+        agent_state, info = agent.update(agent_state, data, batch.weights, k_update)
+        sampler_state = sampler.on_sampled(sampler_state, batch.indices, info["td_error"])
+        scalars = {k: v for k, v in info.items() if jnp.ndim(v) == 0}
+        return (agent_state, sampler_state, storage), scalars
+
+    def warmup_iteration(state: TrainState, _):
+        key, k_act, k_env = jax.random.split(state.key, 3)
+        action = jax.random.uniform(k_act, (e, env.action_dim), jnp.float32, -1.0, 1.0)
+        state, episodes = collect(state._replace(key=key), action, k_env)
+        return state, episodes
+
+    def train_iteration(state: TrainState, _):
+        key, k_act, k_env, k_update = jax.random.split(state.key, 4)
+        action = agent.act(state.agent, state.env.obs, k_act, False)
+        state, episodes = collect(state._replace(key=key), action, k_env)
+        (agent_state, sampler_state, _), infos = jax.lax.scan(
+            grad_step, (state.agent, state.sampler, state.storage),
+            jax.random.split(k_update, config.grad_steps))
+        state = state._replace(agent=agent_state, sampler=sampler_state,
+                               grad_steps=state.grad_steps + config.grad_steps)
+        return state, {**episodes, **jax.tree.map(jnp.mean, infos)}
+
+    def summarise(state: TrainState, per_iter: dict[str, Array]):
+        metrics = {k: v.mean() for k, v in per_iter.items()
+                   if k not in ("episode_return_sum", "episodes")}
+        metrics["episodes"] = per_iter["episodes"].sum()
+        metrics["train_episode_return"] = (per_iter["episode_return_sum"].sum()
+                                           / jnp.maximum(metrics["episodes"], 1.0))
+        metrics.update({f"replay/{k}": v for k, v in sampler.diagnostics(state.sampler).items()})
+        metrics["env_steps"] = state.env_steps
+        metrics["grad_steps"] = state.grad_steps
+        return replay.reset_window(state.sampler), metrics
+
+    def warmup_chunk(state: TrainState):
+        state, per_iter = jax.lax.scan(warmup_iteration, state, None, length=iters)
+        sampler_state, metrics = summarise(state, per_iter)
+        return state._replace(sampler=sampler_state), metrics
+
+    def train_chunk(state: TrainState):
+        state, per_iter = jax.lax.scan(train_iteration, state, None, length=iters)
+        sampler_state, metrics = summarise(state, per_iter)
+        return state._replace(sampler=sampler_state), metrics
+
+    def evaluate(agent_state: Any, key: Array) -> Array:
+        k_reset, key = jax.random.split(key)
+        env_state, _ = eval_env.reset(k_reset)
+        k = config.eval_episodes
+
+        def body(carry, step_key):
+            env_state, finished, returns = carry
+            action = agent.act(agent_state, env_state.obs, step_key, True)
+            env_state, ts = eval_env.step(env_state, action, step_key)
+            done = jnp.maximum(ts.terminated, ts.truncated) > 0
+            returns = jnp.where(done & ~finished, ts.episode_return, returns)
+            return (env_state, finished | done, returns), None
+
+        init_carry = (env_state, jnp.zeros((k,), bool), jnp.zeros((k,), jnp.float32))
+        (_, finished, returns), _ = jax.lax.scan(
+            body, init_carry, jax.random.split(key, eval_env.episode_length))
+        chex.assert_shape(returns, (k,))
+        return jnp.where(finished, returns, jnp.nan)
+
+    return Trainer(init, warmup_chunk, train_chunk, evaluate, agent, sampler, env, eval_env,
+                   iters)
+
+
+class Compiled(NamedTuple):
+    """The vmapped (over seeds), jitted, donated host-facing functions."""
+
+    init: Callable
+    warmup_chunk: Callable
+    train_chunk: Callable
+    evaluate: Callable
+
+
+def compile_trainer(trainer: Trainer) -> Compiled:
+    """vmap over the leading seed axis; donate the state; each is traced at most once."""
+    # chex counts traces per code object, so each chunk gets its own wrapper.
+    def warmup_chunks(state):
+        return jax.vmap(trainer.warmup_chunk)(state)
+
+    def train_chunks(state):
+        return jax.vmap(trainer.train_chunk)(state)
+
+    def traced_once(fn):
+        return jax.jit(chex.assert_max_traces(fn, n=1), donate_argnums=0)
+
+    return Compiled(
+        init=jax.jit(jax.vmap(trainer.init)),
+        warmup_chunk=traced_once(warmup_chunks),
+        train_chunk=traced_once(train_chunks),
+        evaluate=jax.jit(jax.vmap(trainer.evaluate)),
+    )
+
+
+def seed_keys(seed: int, seeds: int) -> Array:
+    """Independent per-seed keys: split of one root key (never the same key twice)."""
+    return jax.random.split(jax.random.PRNGKey(seed), seeds)
+
+
+def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None):
+    """Train all seeds to ``total_steps`` without any file or terminal output.
+
+    ``on_chunk(state, metrics, eval_returns_or_None)`` is called after every chunk (host side).
+    Returns the final state and the list of per-chunk host metrics.
+    """
+    trainer = make_train(config)
+    fns = compile_trainer(trainer)
+    state = fns.init(seed_keys(config.seed, config.seeds))
+    eval_root = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
+    history = []
+    steps = 0
+    while steps < config.total_steps:
+        chunk = fns.warmup_chunk if steps < config.warmup_steps else fns.train_chunk
+        state, metrics = chunk(state)
+        steps += config.log_every
+        metrics = jax.device_get(metrics)
+        returns = None
+        if steps % config.eval_every == 0 or steps >= config.total_steps:
+            keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(eval_root, i),
+                                                         steps))(jnp.arange(config.seeds))
+            returns = jax.device_get(fns.evaluate(state.agent, keys))
+        history.append((metrics, returns))
+        if on_chunk is not None:
+            on_chunk(state, metrics, returns)
+    return state, history

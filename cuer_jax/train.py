@@ -1,0 +1,237 @@
+"""``python -m cuer_jax.train [key=value ...]``: the entry point, the only module that touches
+files and the terminal.
+
+    python -m cuer_jax.train                                  # TD3 + CUER on Pendulum
+    python -m cuer_jax.train algo=sac sampler=per seeds=4
+    python -m cuer_jax.train paper=td3_hopper sampler=cuer seeds=6
+
+Writes ``runs/{env}__{algo}__{sampler}__{time}/``: ``config.yaml`` (resolved),
+``metrics_seed{i}.jsonl`` (one row per chunk, fields documented in README.md),
+``tb/seed{i}/`` TensorBoard events, ``learning_curve.png`` and ``summary.txt``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cuer_jax.config import ConfigError, TrainConfig, load, to_yaml
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite losses or priorities); the message says where."""
+
+
+def sampler_label(config: TrainConfig) -> str:
+    return config.sampler.name + ("+cer" if config.sampler.cer else "")
+
+
+def make_run_dir(config: TrainConfig) -> Path:
+    name = config.run_name or (f"{config.env.name}__{config.algo.name}__"
+                               f"{sampler_label(config)}__{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir = Path(config.run_root) / name
+    try:
+        run_dir.mkdir(parents=True, exist_ok=False)
+        probe = run_dir / ".write_test"
+        probe.write_text("ok")
+        probe.unlink()
+    except FileExistsError:
+        raise ConfigError(f"run directory {run_dir} already exists: choose another run_name "
+                          "or remove it") from None
+    except OSError as err:
+        raise ConfigError(f"cannot write the run directory {run_dir} ({err.strerror}): set "
+                          "run_root to a writable directory") from None
+    return run_dir
+
+
+def confidence_interval(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and half-width of the 95% Student-t interval over ``axis`` (0 for one seed)."""
+    from scipy import stats as sps
+
+    n = values.shape[axis]
+    mean = np.nanmean(values, axis=axis)
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    sem = np.nanstd(values, axis=axis, ddof=1) / math.sqrt(n)
+    return mean, sem * sps.t.ppf(0.975, n - 1)
+
+
+FLOAT_FORMAT = "{:.6g}"
+
+
+def _row(metrics: dict, seed: int, extra: dict) -> dict:
+    row = {}
+    for key, value in metrics.items():
+        v = np.asarray(value)[seed]
+        row[key] = int(v) if np.issubdtype(v.dtype, np.integer) else float(v)
+    row.update(extra)
+    return row
+
+
+def check_finite(metrics: dict, seeds: int) -> None:
+    """Stop at the first NaN/inf loss, Q value or priority, naming seed, step and quantity."""
+    watched = [k for k in metrics if k.endswith("_loss") or k in ("q_mean", "alpha")]
+    steps = np.asarray(metrics["env_steps"])
+    for key in watched:
+        values = np.asarray(metrics[key])
+        bad = np.nonzero(~np.isfinite(values))[0]
+        if bad.size:
+            s = int(bad[0])
+            raise TrainingError(f"{key} became {values[s]} for seed {s} by env step "
+                                f"{int(steps[s])}: lower the learning rates or check the env's "
+                                "rewards/observations")
+    bad_priorities = np.asarray(metrics.get("replay/nonfinite_priorities", np.zeros(seeds)))
+    if (bad_priorities > 0).any():
+        s = int(np.nonzero(bad_priorities > 0)[0][0])
+        raise TrainingError(f"PER received NaN/inf TD errors for seed {s} by env step "
+                            f"{int(steps[s])}: the critic diverged; lower the learning rates")
+
+
+def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str) -> None:
+    """``returns`` [evals, seeds]: mean and 95% CI band over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mean, half = confidence_interval(returns, axis=1)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    ax.plot(steps, mean, lw=2, label=f"mean over {returns.shape[1]} seed(s)")
+    if returns.shape[1] > 1:
+        ax.fill_between(steps, mean - half, mean + half, alpha=0.25, label="95% CI")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("evaluation return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def train(config: TrainConfig) -> Path:
+    """Run ``config`` with logging, progress and outputs. Returns the run directory."""
+    import jax
+    from tqdm import tqdm
+
+    from cuer_jax import loop
+
+    run_dir = make_run_dir(config)
+    (run_dir / "config.yaml").write_text(to_yaml(config))
+    seeds = config.seeds
+    files = [open(run_dir / f"metrics_seed{i}.jsonl", "w") for i in range(seeds)]  # noqa: SIM115
+    writers = []
+    if config.tensorboard:
+        from tensorboardX import SummaryWriter
+
+        writers = [SummaryWriter(str(run_dir / "tb" / f"seed{i}")) for i in range(seeds)]
+    title = f"{config.env.name} / {config.algo.name} / {sampler_label(config)}"
+    bar = tqdm(total=config.total_steps, unit="step", disable=not config.progress,
+               dynamic_ncols=True, desc=title)
+    eval_steps: list[int] = []
+    eval_returns: list[np.ndarray] = []
+    start = last = time.perf_counter()
+    first_train_time = None
+
+    def on_chunk(state, metrics, returns):
+        nonlocal last, first_train_time
+        now = time.perf_counter()
+        check_finite(metrics, seeds)
+        steps = int(np.asarray(metrics["env_steps"])[0])
+        chunk_seconds = now - last
+        last = now
+        extra = {"wall_seconds": now - start,
+                 "env_steps_per_s": config.log_every * seeds / chunk_seconds,
+                 "grad_steps_per_s": (config.log_every // config.env.num_envs
+                                      * config.grad_steps * seeds / chunk_seconds
+                                      if steps > config.warmup_steps else 0.0)}
+        if returns is not None:
+            returns = np.asarray(returns)
+            eval_steps.append(steps)
+            eval_returns.append(np.nanmean(returns, axis=1))
+        for i in range(seeds):
+            row = _row(metrics, i, extra)
+            if returns is not None:
+                row["eval_return_mean"] = float(np.nanmean(returns[i]))
+                row["eval_return_std"] = float(np.nanstd(returns[i]))
+            files[i].write(json.dumps(row) + "\n")
+            files[i].flush()
+            for w in writers[i:i + 1]:
+                for key, value in row.items():
+                    if isinstance(value, float) and math.isfinite(value):
+                        w.add_scalar(key, value, steps)
+        postfix = {"sps": f"{extra['env_steps_per_s']:.0f}"}
+        if eval_returns:
+            postfix["eval"] = f"{float(np.mean(eval_returns[-1])):.1f}"
+        bar.set_postfix(postfix)
+        bar.update(config.log_every)
+
+    try:
+        loop.run(config, on_chunk)
+    finally:
+        bar.close()
+        for f in files:
+            f.close()
+        for w in writers:
+            w.close()
+    wall = time.perf_counter() - start
+    returns = np.stack(eval_returns)  # [evals, seeds]
+    plot_curve(run_dir / "learning_curve.png", eval_steps, returns, title)
+    summary = summarise(config, eval_steps, returns, wall, run_dir)
+    (run_dir / "summary.txt").write_text(summary + "\n")
+    print(summary)
+    del jax, first_train_time
+    return run_dir
+
+
+def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: float,
+              run_dir: Path) -> str:
+    mean, half = confidence_interval(returns[-1:], axis=1)
+    first_mean = float(np.mean(returns[0]))
+    best = int(np.argmax(returns.mean(axis=1)))
+    per_seed = ", ".join(f"{r:.1f}" for r in returns[-1])
+    lines = [
+        f"run      {run_dir}",
+        f"task     {config.env.name} | {config.algo.name} | {sampler_label(config)} | "
+        f"{config.seeds} seed(s) | {config.total_steps} env steps each",
+        f"eval     first ({steps[0]} steps): {first_mean:.1f}   "
+        f"final ({steps[-1]} steps): {float(mean[0]):.1f} +- {float(half[0]):.1f} (95% CI)",
+        f"best     {float(returns[best].mean()):.1f} at {steps[best]} steps",
+        f"seeds    final returns: {per_seed}",
+        f"time     {wall:.0f} s, {config.total_steps * config.seeds / wall:.0f} env-steps/s "
+        "(compilation included)",
+        f"files    metrics_seed*.jsonl, tb/, learning_curve.png, config.yaml in {run_dir}",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    try:
+        config = load(argv)
+        train(config)
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+    except TrainingError as err:
+        print(f"training stopped: {err}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print("interrupted: the metrics written so far are kept in the run directory",
+              file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    sys.exit(main())
