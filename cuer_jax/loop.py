@@ -26,6 +26,11 @@ from cuer_jax.replay import storage as replay_storage
 Array = jax.Array
 
 
+# Up to this many gradient steps per iteration are unrolled (see grad_steps below); beyond,
+# a scan keeps compile time bounded and amortises its buffer copy over the steps.
+UNROLL_GRAD_STEPS = 8
+
+
 class TrainState(NamedTuple):
     """One seed's whole training state (every leaf gets a leading seed axis under vmap)."""
 
@@ -122,6 +127,9 @@ def make_train(config: TrainConfig) -> Trainer:
         transition = Transition(obs=obs, action=action, reward=ts.reward, next_obs=ts.next_obs,
                                 terminal=ts.terminated)
         storage, slots = replay_storage.add(state.storage, transition)
+        # Materialise the write in place before anything reads the buffer: otherwise XLA fuses
+        # the update into the batch gather and copies the whole buffer every iteration.
+        storage = jax.lax.optimization_barrier(storage)
         sampler_state = sampler.on_add(state.sampler, slots)
         done = jnp.maximum(ts.terminated, ts.truncated)
         episodes = {"episode_return_sum": jnp.sum(ts.episode_return * done),
@@ -129,15 +137,29 @@ def make_train(config: TrainConfig) -> Trainer:
         return state._replace(env=env_state, storage=storage, sampler=sampler_state,
                               env_steps=state.env_steps + e), episodes
 
-    def grad_step(carry, key):
-        agent_state, sampler_state, storage = carry
-        k_sample, k_update = jax.random.split(key)
-        batch = sampler.sample(sampler_state, k_sample)
-        data = replay_storage.gather(storage, batch.indices)
-        agent_state, info = agent.update(agent_state, data, batch.weights, k_update)
-        sampler_state = sampler.on_sampled(sampler_state, batch.indices, info["td_error"])
-        scalars = {k: v for k, v in info.items() if jnp.ndim(v) == 0}
-        return (agent_state, sampler_state, storage), scalars
+    def grad_steps(agent_state, sampler_state, storage, key):
+        """G gradient steps; the storage is read-only here (closed over, not carried, so the
+        inner loop never copies the buffer)."""
+        def grad_step(carry, step_key):
+            agent_state, sampler_state = carry
+            k_sample, k_update = jax.random.split(step_key)
+            batch = sampler.sample(sampler_state, k_sample)
+            data = replay_storage.gather(storage, batch.indices)
+            agent_state, info = agent.update(agent_state, data, batch.weights, k_update)
+            sampler_state = sampler.on_sampled(sampler_state, batch.indices, info["td_error"])
+            scalars = {k: v for k, v in info.items() if jnp.ndim(v) == 0}
+            return (agent_state, sampler_state), scalars
+
+        keys = jax.random.split(key, config.grad_steps)
+        if config.grad_steps > UNROLL_GRAD_STEPS:
+            return jax.lax.scan(grad_step, (agent_state, sampler_state), keys)
+        # Unrolled: a nested while loop that reads the storage makes XLA copy the whole buffer
+        # into it every iteration (measured: 6.6 vs 1.4 ms per step at 1M capacity on CPU).
+        carry, infos = (agent_state, sampler_state), []
+        for g in range(config.grad_steps):
+            carry, info = grad_step(carry, keys[g])
+            infos.append(info)
+        return carry, jax.tree.map(lambda *xs: jnp.stack(xs), *infos)
 
     def warmup_iteration(state: TrainState, _):
         key, k_act, k_env = jax.random.split(state.key, 3)
@@ -149,9 +171,8 @@ def make_train(config: TrainConfig) -> Trainer:
         key, k_act, k_env, k_update = jax.random.split(state.key, 4)
         action = agent.act(state.agent, state.env.obs, k_act, False)
         state, episodes = collect(state._replace(key=key), action, k_env)
-        (agent_state, sampler_state, _), infos = jax.lax.scan(
-            grad_step, (state.agent, state.sampler, state.storage),
-            jax.random.split(k_update, config.grad_steps))
+        (agent_state, sampler_state), infos = grad_steps(state.agent, state.sampler,
+                                                         state.storage, k_update)
         state = state._replace(agent=agent_state, sampler=sampler_state,
                                grad_steps=state.grad_steps + config.grad_steps)
         return state, {**episodes, **jax.tree.map(jnp.mean, infos)}
@@ -211,20 +232,25 @@ class Compiled(NamedTuple):
 
 def compile_trainer(trainer: Trainer) -> Compiled:
     """vmap over the leading seed axis; donate the state; each is traced at most once."""
-    # chex counts traces per code object, so each chunk gets its own wrapper.
-    def warmup_chunks(state):
-        return jax.vmap(trainer.warmup_chunk)(state)
+    def traced_once(chunk, name):
+        # chex.assert_max_traces counts per code object (process-wide), which would fire when
+        # a second trainer is built; this counts per compiled function instead.
+        traces = 0
 
-    def train_chunks(state):
-        return jax.vmap(trainer.train_chunk)(state)
+        def seeds_chunk(state):
+            nonlocal traces
+            traces += 1
+            if traces > 1:
+                raise AssertionError(f"{name} was traced {traces} times: a shape or dtype of "
+                                     "the train state changed between chunks")
+            return jax.vmap(chunk)(state)
 
-    def traced_once(fn):
-        return jax.jit(chex.assert_max_traces(fn, n=1), donate_argnums=0)
+        return jax.jit(seeds_chunk, donate_argnums=0)
 
     return Compiled(
         init=jax.jit(jax.vmap(trainer.init)),
-        warmup_chunk=traced_once(warmup_chunks),
-        train_chunk=traced_once(train_chunks),
+        warmup_chunk=traced_once(trainer.warmup_chunk, "warmup_chunk"),
+        train_chunk=traced_once(trainer.train_chunk, "train_chunk"),
         evaluate=jax.jit(jax.vmap(trainer.evaluate)),
     )
 
@@ -232,6 +258,12 @@ def compile_trainer(trainer: Trainer) -> Compiled:
 def seed_keys(seed: int, seeds: int) -> Array:
     """Independent per-seed keys: split of one root key (never the same key twice)."""
     return jax.random.split(jax.random.PRNGKey(seed), seeds)
+
+
+def eval_keys(root: Array, seeds: int, env_steps: int) -> Array:
+    """Per-seed evaluation keys for the evaluation at ``env_steps`` (a separate stream)."""
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(root, i), env_steps))(
+        jnp.arange(seeds))
 
 
 def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None):
@@ -253,8 +285,7 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
         metrics = jax.device_get(metrics)
         returns = None
         if steps % config.eval_every == 0 or steps >= config.total_steps:
-            keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(eval_root, i),
-                                                         steps))(jnp.arange(config.seeds))
+            keys = eval_keys(eval_root, config.seeds, steps)
             returns = jax.device_get(fns.evaluate(state.agent, keys))
         history.append((metrics, returns))
         if on_chunk is not None:

@@ -416,6 +416,17 @@ def test_unknown_backend():
     for backend in ("generalized", "mjx", "positional", "spring"):
         assert backend in str(err.value)
     assert set(BRAX_BACKENDS) == {"generalized", "mjx", "positional", "spring"}
+    # the lists duplicated in cuer_jax.envs (to keep brax out of its import) are in sync, and
+    # brax knows all the tasks
+    from brax import envs as brax_envs
+
+    import cuer_jax.envs as envs_pkg
+    from cuer_jax.envs import brax_env
+
+    assert envs_pkg.BRAX_BACKENDS == brax_env.BRAX_BACKENDS
+    assert envs_pkg.BRAX_TASKS == brax_env.BRAX_TASKS
+    for task in brax_env.BRAX_TASKS:
+        assert task in brax_envs._envs, task
     with pytest.raises(ValueError, match="unknown backend 'mjx' for env 'pendulum'"):
         make_env("pendulum", 2, backend="mjx")
     assert make_env("pendulum", 2, backend="jax").name == "pendulum"

@@ -26,6 +26,7 @@ ENV_NAMES: tuple[str, ...] = NATIVE_ENVS + BRAX_TASKS
 
 __all__ = [
     "BRAX_BACKENDS",
+    "BRAX_TASKS",
     "ENV_NAMES",
     "EnvState",
     "EnvStep",

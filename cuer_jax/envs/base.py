@@ -188,7 +188,7 @@ def build_vec_env(
             return core, _select(done, reset_obs.astype(jnp.float32), next_obs)
 
         if lazy_reset:
-            core, obs = jax.lax.cond(jnp.all(done), with_resets, lambda o: o, (core, next_obs))
+            core, obs = jax.lax.cond(jnp.any(done), with_resets, lambda o: o, (core, next_obs))
         else:
             core, obs = with_resets((core, next_obs))
         # keep the carried dtypes stable for lax.scan

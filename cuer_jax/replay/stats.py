@@ -45,11 +45,12 @@ def on_add(stats: SlotStats, slots: Array) -> SlotStats:
     hist_bins = stats.lifetime_hist.shape[0]
     was_filled = stats.insert_step[slots] >= 0
     closed = jnp.minimum(stats.use_count[slots], hist_bins - 1)
-    hist = stats.lifetime_hist.at[closed].add(was_filled.astype(jnp.int32))
+    hist = stats.lifetime_hist.at[closed].add(was_filled.astype(jnp.int32),
+                                              mode="promise_in_bounds")
     step = stats.num_added + jnp.arange(slots.shape[0], dtype=jnp.int32)
     return stats._replace(
-        use_count=stats.use_count.at[slots].set(0),
-        insert_step=stats.insert_step.at[slots].set(step),
+        use_count=stats.use_count.at[slots].set(0, mode="promise_in_bounds"),
+        insert_step=stats.insert_step.at[slots].set(step, mode="promise_in_bounds"),
         num_added=stats.num_added + slots.shape[0],
         lifetime_hist=hist,
     )
@@ -59,7 +60,7 @@ def on_sampled(stats: SlotStats, indices: Array) -> SlotStats:
     """Count one use per occurrence of each index in ``indices`` [B]; accumulate mean age."""
     age = (stats.num_added - 1 - stats.insert_step[indices]).astype(jnp.float32)
     return stats._replace(
-        use_count=stats.use_count.at[indices].add(1),
+        use_count=stats.use_count.at[indices].add(1, mode="promise_in_bounds"),
         age_sum=stats.age_sum + age.mean(),
         age_batches=stats.age_batches + 1,
     )

@@ -47,8 +47,10 @@ def add(storage: Storage, batch: PyTree) -> tuple[Storage, Array]:
             "raise the capacity or add fewer at a time")
     chex.assert_tree_shape_prefix(batch, (num,))
     slots = (storage.cursor + jnp.arange(num, dtype=jnp.int32)) % capacity
-    data = jax.tree_util.tree_map(lambda buf, x: buf.at[slots].set(x.astype(buf.dtype)),
-                                  storage.data, batch)
+    # In-bounds by construction; without the promise XLA guards the write with an O(N) select.
+    data = jax.tree_util.tree_map(
+        lambda buf, x: buf.at[slots].set(x.astype(buf.dtype), mode="promise_in_bounds"),
+        storage.data, batch)
     cursor = (storage.cursor + num) % capacity
     size = jnp.minimum(storage.size + num, capacity)
     return Storage(data, cursor, size), slots

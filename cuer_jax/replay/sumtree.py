@@ -16,6 +16,8 @@ zero-weight child can never be chosen. When float rounding puts ``u`` past the l
 the draw falls back to the last child with positive weight, which keeps that guarantee.
 
 All functions are pure and shape-static: they jit, vmap (over a leading seed axis) and scan.
+Leaf indices passed in must lie in ``[0, capacity)``: scatters are compiled as in-bounds
+(without that promise XLA guards them with a select over the whole array, an O(N) copy).
 """
 
 from __future__ import annotations
@@ -96,7 +98,7 @@ def _recompute_parents(levels: list[Array], index: Array) -> list[Array]:
     for d in range(len(levels) - 2, -1, -1):
         index = index // k
         children = levels[d + 1].reshape(-1, k)[index]  # [B, k]
-        levels[d] = levels[d].at[index].set(children.sum(axis=-1))
+        levels[d] = levels[d].at[index].set(children.sum(axis=-1), mode="promise_in_bounds")
     return levels
 
 
@@ -111,7 +113,8 @@ def set_leaves(tree: SumTree, index: Array, value: Array) -> SumTree:
     value = jnp.asarray(value, leaf.dtype)
     # Clear, then scatter-max: deterministic whatever the scatter order (max commutes).
     lowest = jnp.iinfo(leaf.dtype).min if leaf.dtype == jnp.int32 else -jnp.inf
-    leaf = leaf.at[index].set(lowest).at[index].max(value)
+    leaf = leaf.at[index].set(lowest, mode="promise_in_bounds")
+    leaf = leaf.at[index].max(value, mode="promise_in_bounds")
     levels[-1] = leaf
     return SumTree(tuple(_recompute_parents(levels, index)))
 
@@ -125,10 +128,11 @@ def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int 
     index = jnp.asarray(index, jnp.int32)
     levels = list(tree.levels)
     leaf = levels[-1]
-    leaf = leaf.at[index].add(jnp.asarray(delta, leaf.dtype))
+    leaf = leaf.at[index].add(jnp.asarray(delta, leaf.dtype), mode="promise_in_bounds")
     if floor is not None:
         # Every duplicate writes the same clamped value, so plain `set` is deterministic.
-        leaf = leaf.at[index].set(jnp.maximum(leaf[index], jnp.asarray(floor, leaf.dtype)))
+        floor_value = jnp.asarray(floor, leaf.dtype)
+        leaf = leaf.at[index].set(jnp.maximum(leaf[index], floor_value), mode="promise_in_bounds")
     levels[-1] = leaf
     return SumTree(tuple(_recompute_parents(levels, index)))
 

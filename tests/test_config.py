@@ -1,0 +1,88 @@
+"""Every config error gives one message naming the key; the CLI prints it without a traceback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cuer_jax import config as C
+from cuer_jax.loop import make_train
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_default_config_is_td3_cuer_pendulum() -> None:
+    c = C.load([])
+    assert (c.algo.name, c.sampler.name, c.env.name) == ("td3", "cuer", "pendulum")
+
+
+def test_groups_and_overrides_compose() -> None:
+    c = C.load(["algo=sac", "sampler=per_cer", "env=hopper", "seeds=6", "total_steps=100000",
+                "env.backend=positional"])
+    assert c.algo.name == "sac" and c.sampler.name == "per" and c.sampler.cer
+    assert c.env.name == "hopper" and c.env.backend == "positional" and c.seeds == 6
+    paper = C.load(["paper=td3_walker2d"])
+    assert paper.env.name == "walker2d" and paper.warmup_steps == 25_000
+    assert paper.eval_every == 5_000 and paper.batch_size == 256
+
+
+@pytest.mark.parametrize("paper", sorted(p.stem for p in (ROOT / "configs/paper").glob("*.yaml")))
+def test_every_paper_config_loads(paper: str) -> None:
+    c = C.load([f"paper={paper}"])
+    assert c.algo.name == paper.split("_")[0] and c.algo.hidden_sizes == [256, 256]
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["foo=1"], "unknown config key 'foo'"),
+    (["+foo=1"], "unknown config key 'foo'"),
+    (["sampler.alphax=1"], "unknown config key 'sampler.alphax'. Did you mean 'alpha'?"),
+    (["seeds=abc"], "bad value for config key 'seeds'"),
+    (["algo.policy_delay=1.5"], "bad value for config key 'algo.policy_delay'"),
+    (["algo=ppo"], "Could not find 'algo/ppo'"),
+    (["batch_size=5000"], "batch_size (5000) is larger than warmup_steps (2000)"),
+    (["buffer_capacity=0"], "buffer_capacity must be >= 1"),
+    (["env.num_envs=8", "buffer_capacity=4", "batch_size=2"],
+     "buffer_capacity (4) is smaller than env.num_envs (8)"),
+    (["buffer_capacity=100"], "batch_size (256) is larger than buffer_capacity (100)"),
+    (["total_steps=2000"], "total_steps (2000) must exceed warmup_steps (2000)"),
+    (["log_every=300"], "warmup_steps (2000) must be a multiple of log_every (300)"),
+    (["seeds=0"], "seeds must be >= 1"),
+])
+def test_config_errors_name_the_key(overrides: list[str], message: str) -> None:
+    with pytest.raises(C.ConfigError) as info:
+        C.load(overrides)
+    assert message in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_errors_found_when_building_name_the_key() -> None:
+    with pytest.raises(C.ConfigError, match="env: .*unknown env.*env.name"):
+        make_train(C.load(["env.name=pong"]))
+    with pytest.raises(C.ConfigError, match="overflow.*sampler.initial_quota"):
+        make_train(C.load(["buffer_capacity=20000000", "warmup_steps=2000"]))
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-m", "cuer_jax.train", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_prints_one_line_and_no_traceback(tmp_path: Path) -> None:
+    result = _cli("sampler.alphax=1", cwd=tmp_path)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("config error: unknown config key")
+
+
+def test_unwritable_output_dir_is_a_clear_error(tmp_path: Path) -> None:
+    blocker = tmp_path / "not_a_dir"
+    blocker.write_text("a file where the run root should be")
+    result = _cli(f"run_root={blocker}", "total_steps=3000", cwd=tmp_path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "cannot write the run directory" in result.stderr and "run_root" in result.stderr
