@@ -75,11 +75,11 @@ class TrainConfig:
     paper: dict | None = None  # set by configs/paper/*.yaml (a record of the protocol)
     seed: int = 0
     seeds: int = 1  # independent seeds run at once with jax.vmap
-    total_steps: int = 20_000  # env steps per seed, warm-up included
+    total_steps: int = 12_000  # env steps per seed, warm-up included
     warmup_steps: int = 2_000  # random-action steps before learning starts
     batch_size: int = 256  # B
     grad_steps: int = 1  # G: gradient steps per iteration (of E env steps)
-    buffer_capacity: int = 1_000_000
+    buffer_capacity: int = 100_000  # the paper configs use 1M
     eval_every: int = 2_000  # env steps between evaluations
     eval_episodes: int = 10  # deterministic episodes per evaluation, on separate envs
     log_every: int = 1_000  # env steps between metric rows (one jitted chunk)

@@ -1,0 +1,133 @@
+"""The trainer end to end: learning thresholds, truncation semantics, seeds, reproducibility."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cuer_jax import config as C
+from cuer_jax import loop
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# Small, fast settings for Pendulum: 64x64 nets, lr 1e-3, 12k env steps, 2 seeds vmapped.
+FAST = ["total_steps=12000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
+        "algo.hidden_sizes=[64,64]", "algo.actor_lr=1e-3", "algo.critic_lr=1e-3",
+        "algo.alpha_lr=1e-3", "eval_episodes=5", "buffer_capacity=20000", "batch_size=128",
+        "seeds=2", "progress=false", "tensorboard=false"]
+
+# Pendulum-v1: a uniformly random policy scores about -1200..-1500 per 200-step episode and a
+# policy that never swings up stays below about -900; a policy that swings up and balances
+# scores -150..-250. The threshold needs most evaluation episodes to swing up.
+PENDULUM_THRESHOLD = -600.0
+
+
+def final_returns(config: C.TrainConfig) -> np.ndarray:
+    _, history = loop.run(config)
+    evals = [np.nanmean(r, axis=1) for _, r in history if r is not None]  # [evals][seeds]
+    return np.stack(evals[-3:])  # the last three evaluations
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sampler", ["uniform", "per", "cuer"])
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_learns_pendulum(algo: str, sampler: str) -> None:
+    returns = final_returns(C.load([f"algo={algo}", f"sampler={sampler}", *FAST]))
+    assert np.isfinite(returns).all()
+    assert returns.mean() > PENDULUM_THRESHOLD, returns
+
+
+def test_truncation_bootstraps_and_termination_does_not() -> None:
+    """Stored transitions: terminal only on true termination; next_obs is the real final obs."""
+    cfg = C.load(["env=pointmass", "env.num_envs=4", "env.episode_length=20", "warmup_steps=400",
+                  "log_every=400", "total_steps=800", "eval_every=400", "batch_size=32",
+                  "buffer_capacity=400", "seeds=1"])
+    trainer = loop.make_train(cfg)
+    state = trainer.init(jax.random.PRNGKey(0))
+    state, _ = jax.jit(trainer.warmup_chunk)(state)
+    data = jax.device_get(state.storage.data)
+    # Replay the same actions through the env by hand (eagerly: equal up to float rounding).
+    env = trainer.env
+    env_state, _ = env.reset(jax.random.split(jax.random.PRNGKey(0), 3)[1])
+    key = jax.random.split(jax.random.PRNGKey(0), 3)[2]
+    terminated_seen = truncated_seen = 0
+    for t in range(cfg.log_every // cfg.env.num_envs):
+        key, k_act, k_env = jax.random.split(key, 3)
+        action = jax.random.uniform(k_act, (4, env.action_dim), jnp.float32, -1.0, 1.0)
+        slots = (t * 4 + np.arange(4)) % cfg.buffer_capacity
+        np.testing.assert_allclose(data.action[slots], action, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(data.obs[slots], env_state.obs, rtol=1e-5, atol=1e-6)
+        env_state, ts = env.step(env_state, action, k_env)
+        np.testing.assert_array_equal(data.terminal[slots], ts.terminated)
+        np.testing.assert_allclose(data.next_obs[slots], ts.next_obs, rtol=1e-5, atol=1e-6)
+        ended = np.asarray(ts.terminated + ts.truncated) > 0
+        if ended.any():
+            # The stored next_obs is the final observation, not the reset one we act on next.
+            assert not np.allclose(data.next_obs[slots][ended], np.asarray(ts.obs)[ended])
+        terminated_seen += int(ts.terminated.sum())
+        truncated_seen += int(ts.truncated.sum())
+    assert truncated_seen > 0  # time limits were hit and stored with terminal = 0
+    assert data.terminal.sum() == terminated_seen
+
+
+def test_seeds_differ_and_a_seed_reproduces() -> None:
+    over = ["total_steps=3000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
+            "algo.hidden_sizes=[32,32]", "buffer_capacity=5000", "batch_size=64",
+            "eval_episodes=2"]
+    state3, hist3 = loop.run(C.load([*over, "seeds=3"]))
+    returns = np.stack([r for _, r in hist3 if r is not None])  # [evals, seeds, episodes]
+    assert not np.allclose(returns[:, 0], returns[:, 1])
+    assert not np.allclose(returns[:, 1], returns[:, 2])
+    actor = jax.tree.leaves(state3.agent.actor_params)[0]
+    assert not np.allclose(actor[0], actor[1])
+    # Same config, same seed: bit-identical metrics and parameters on CPU.
+    state_a, hist_a = loop.run(C.load([*over, "seeds=1"]))
+    state_b, hist_b = loop.run(C.load([*over, "seeds=1"]))
+    for (ma, ra), (mb, rb) in zip(hist_a, hist_b, strict=True):
+        for key in ma:
+            np.testing.assert_array_equal(ma[key], mb[key], err_msg=key)
+        if ra is not None:
+            np.testing.assert_array_equal(ra, rb)
+    for a, b in zip(jax.tree.leaves(state_a), jax.tree.leaves(state_b), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_chunks_are_traced_once() -> None:
+    cfg = C.load(["total_steps=3000", "warmup_steps=1000", "log_every=500", "eval_every=1000",
+                  "algo.hidden_sizes=[16,16]", "buffer_capacity=4000", "batch_size=32",
+                  "eval_episodes=1", "sampler=per"])
+    fns = loop.compile_trainer(loop.make_train(cfg))
+    state = fns.init(loop.seed_keys(0, 1))
+    for _ in range(2):
+        state, _ = fns.warmup_chunk(state)
+    for _ in range(4):  # would raise AssertionError on a second trace
+        state, _ = fns.train_chunk(state)
+
+
+def test_cli_run_writes_the_outputs(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    args = ["total_steps=2000", "warmup_steps=1000", "log_every=500", "eval_every=1000",
+            "algo.hidden_sizes=[16,16]", "buffer_capacity=3000", "batch_size=32", "seeds=2",
+            "eval_episodes=2", f"run_root={tmp_path}", "run_name=smoke", "progress=false"]
+    result = subprocess.run([sys.executable, "-m", "cuer_jax.train", *args], env=env,
+                            capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    run = tmp_path / "smoke"
+    for name in ("config.yaml", "metrics_seed0.jsonl", "metrics_seed1.jsonl",
+                 "learning_curve.png", "summary.txt"):
+        assert (run / name).exists(), name
+    assert any((run / "tb" / "seed0").iterdir())
+    rows = [json.loads(line) for line in (run / "metrics_seed0.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in rows] == [500, 1000, 1500, 2000]
+    assert "eval_return_mean" in rows[1] and "eval_return_mean" in rows[3]
+    assert rows[-1]["grad_steps"] == 1000 and "critic_loss" in rows[-1]
+    assert "replay/mean_sample_age" in rows[-1] and "replay/tree_total" in rows[-1]
+    assert "final" in result.stdout and str(run) in result.stdout
