@@ -9,6 +9,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
 
 LOG_STD_MIN = -20.0
 LOG_STD_MAX = 2.0
@@ -124,3 +125,21 @@ def tanh_gaussian_sample(
 def polyak(online: Any, target: Any, tau: float) -> Any:
     """Soft update ``target <- tau * online + (1 - tau) * target``, leaf-wise over pytrees."""
     return jax.tree.map(lambda o, t: tau * o + (1.0 - tau) * t, online, target)
+
+
+def critic_step(critic: nn.Module, optimizer: Any, params: Any, opt_state: Any, batch: Any,
+                target: jax.Array, weights: jax.Array):
+    """One importance-weighted step on the twin critics (shared by TD3 and SAC).
+
+    Loss ``mean(w * sum_i (target - Q_i)^2)`` over ``[B]``; returns ``(params, opt_state,
+    loss, q [2, B], td_error [B])`` with ``td_error = max_i |target - Q_i|`` (pre-update Q).
+    """
+    def loss_fn(p: Any) -> tuple[jax.Array, jax.Array]:
+        q = critic.apply(p, batch.obs, batch.action)  # [2, B]
+        per_sample = jnp.sum(jnp.square(q - target), axis=0)  # [B]
+        return jnp.mean(weights * per_sample), q
+
+    (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    params = optax.apply_updates(params, updates)
+    return params, opt_state, loss, q, jnp.max(jnp.abs(target - q), axis=0)

@@ -17,7 +17,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cuer_jax.agents.networks import DoubleCritic, GaussianActor, polyak, tanh_gaussian_sample
+from cuer_jax.agents.networks import (
+    DoubleCritic,
+    GaussianActor,
+    critic_step,
+    polyak,
+    tanh_gaussian_sample,
+)
 from cuer_jax.agents.types import Agent, SACState, Transition
 
 
@@ -124,19 +130,9 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
         )
         target = jax.lax.stop_gradient(target)
 
-        def critic_loss_fn(params: Any) -> tuple[jax.Array, jax.Array]:
-            q = critic.apply(params, batch.obs, batch.action)  # [2, B]
-            per_sample = jnp.sum(jnp.square(q - target), axis=0)  # [B]
-            return jnp.mean(weights * per_sample), q
-
-        (critic_loss, q), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
-            state.critic_params
-        )
-        c_updates, critic_opt_state = critic_opt.update(
-            critic_grads, state.critic_opt_state, state.critic_params
-        )
-        critic_params = optax.apply_updates(state.critic_params, c_updates)
-        td_error = jnp.max(jnp.abs(target - q), axis=0)
+        critic_params, critic_opt_state, critic_loss, q, td_error = critic_step(
+            critic, critic_opt, state.critic_params, state.critic_opt_state, batch, target,
+            weights)
 
         # --- actor --------------------------------------------------------------------------
         def actor_loss_fn(params: Any) -> tuple[jax.Array, jax.Array]:
