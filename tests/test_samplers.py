@@ -39,6 +39,23 @@ def test_storage_wraps_and_returns_slots(capacity: int, num: int) -> None:
     np.testing.assert_array_equal(got["obs"][:, 1], -got["obs"][:, 0])
 
 
+def test_gather_pending_equals_gather_after_add() -> None:
+    example = {"obs": jnp.zeros(2), "done": jnp.zeros((), jnp.bool_)}
+    buf = storage.init(example, 7)
+    rng = np.random.default_rng(0)
+    for t in range(6):  # wraps: 3 per add into 7 slots
+        new = {"obs": jnp.asarray(rng.normal(size=(3, 2)), jnp.float32),
+               "done": jnp.asarray(rng.random(3) < 0.5)}
+        indices = jnp.asarray(rng.integers(0, 7, 16), jnp.int32)
+        slots = storage.next_slots(buf, 3)
+        before = jax.jit(storage.gather_pending)(buf, indices, new, slots)
+        buf, written = storage.add(buf, new)
+        np.testing.assert_array_equal(written, slots)
+        after = storage.gather(buf, indices)
+        for key in example:
+            np.testing.assert_array_equal(before[key], after[key], err_msg=f"{key} at {t}")
+
+
 def test_storage_refuses_impossible_sizes() -> None:
     with pytest.raises(ValueError, match="capacity must be >= 1"):
         storage.init({"x": jnp.zeros(())}, 0)

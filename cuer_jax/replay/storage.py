@@ -34,6 +34,11 @@ def init(example: PyTree, capacity: int) -> Storage:
     return Storage(data, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
 
+def next_slots(storage: Storage, num: int) -> Array:
+    """The slots the next ``add`` of ``num`` items will write, int32 ``[num]``."""
+    return (storage.cursor + jnp.arange(num, dtype=jnp.int32)) % capacity_of(storage)
+
+
 def add(storage: Storage, batch: PyTree) -> tuple[Storage, Array]:
     """Write a batch of E items (leading axis E <= capacity) at the cursor, wrapping around.
 
@@ -46,7 +51,7 @@ def add(storage: Storage, batch: PyTree) -> tuple[Storage, Array]:
             f"cannot add {num} transitions at once to a storage of capacity {capacity}: "
             "raise the capacity or add fewer at a time")
     chex.assert_tree_shape_prefix(batch, (num,))
-    slots = (storage.cursor + jnp.arange(num, dtype=jnp.int32)) % capacity
+    slots = next_slots(storage, num)
     # In-bounds by construction; without the promise XLA guards the write with an O(N) select.
     data = jax.tree_util.tree_map(
         lambda buf, x: buf.at[slots].set(x.astype(buf.dtype), mode="promise_in_bounds"),
@@ -59,3 +64,22 @@ def add(storage: Storage, batch: PyTree) -> tuple[Storage, Array]:
 def gather(storage: Storage, indices: Array) -> PyTree:
     """Items at ``indices`` [B]: a pytree with leaves ``[B, ...]``."""
     return jax.tree_util.tree_map(lambda buf: buf[indices], storage.data)
+
+
+def gather_pending(storage: Storage, indices: Array, pending: PyTree, pending_slots: Array
+                   ) -> PyTree:
+    """``gather`` as if ``pending`` (leading axis E) were already written at ``pending_slots``.
+
+    Lets a jitted step read the buffer before writing this step's transitions into it: XLA:CPU
+    otherwise fuses the write into the gather and copies the whole buffer every step.
+    """
+    gathered = gather(storage, indices)
+    match = indices[:, None] == pending_slots[None, :]  # [B, E]; slots are distinct
+    hit = match.any(axis=1)
+    which = jnp.argmax(match, axis=1)
+
+    def patch(old: Array, new: Array) -> Array:
+        mask = hit.reshape(hit.shape + (1,) * (old.ndim - 1))
+        return jnp.where(mask, new[which].astype(old.dtype), old)
+
+    return jax.tree_util.tree_map(patch, gathered, pending)
