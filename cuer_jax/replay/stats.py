@@ -44,13 +44,16 @@ def on_add(stats: SlotStats, slots: Array) -> SlotStats:
     """Record the overwrite of ``slots`` [E] (distinct): close their lifetimes, restart counts."""
     hist_bins = stats.lifetime_hist.shape[0]
     was_filled = stats.insert_step[slots] >= 0
-    closed = jnp.minimum(stats.use_count[slots], hist_bins - 1)
+    closed = jnp.minimum(stats.use_count[slots], hist_bins - 1)  # slots are distinct
     hist = stats.lifetime_hist.at[closed].add(was_filled.astype(jnp.int32),
                                               mode="promise_in_bounds")
     step = stats.num_added + jnp.arange(slots.shape[0], dtype=jnp.int32)
+    # Written as deltas from the values just read: the data dependency orders the write after
+    # the read, so XLA updates in place instead of copying the [M] arrays every call.
+    old_count, old_step = stats.use_count[slots], stats.insert_step[slots]
     return stats._replace(
-        use_count=stats.use_count.at[slots].set(0, mode="promise_in_bounds"),
-        insert_step=stats.insert_step.at[slots].set(step, mode="promise_in_bounds"),
+        use_count=stats.use_count.at[slots].add(-old_count, mode="promise_in_bounds"),
+        insert_step=stats.insert_step.at[slots].add(step - old_step, mode="promise_in_bounds"),
         num_added=stats.num_added + slots.shape[0],
         lifetime_hist=hist,
     )

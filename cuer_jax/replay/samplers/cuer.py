@@ -63,8 +63,11 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
                          slot_stats.init(capacity, hist_bins))
 
     def on_add(state: CUERState, slots: Array) -> CUERState:
-        evicted = sumtree.get(state.tree, slots).sum()
-        tree = sumtree.set_leaves(state.tree, slots, jnp.full(slots.shape, quota, jnp.int32))
+        left = sumtree.get(state.tree, slots)  # quota still held by the overwritten slots
+        # A delta from what was just read (slots are distinct): exact in int32, and the data
+        # dependency lets XLA update the leaves in place.
+        tree = sumtree.add_to_leaves(state.tree, slots, quota - left, floor=None)
+        evicted = left.sum()
         return state._replace(
             tree=tree,
             quota_added=state.quota_added + quota * slots.shape[0],
