@@ -1,7 +1,9 @@
 """The jitted training loop: ``make_train(config)`` builds pure functions over one seed's state.
 
-One iteration: E env steps -> storage.add -> sampler.on_add -> G x (sampler.sample ->
-storage.gather -> agent.update -> sampler.on_sampled). A chunk is a ``lax.scan`` over
+One iteration: E env steps -> sampler.on_add(slots) -> G x (sampler.sample -> gather ->
+agent.update -> sampler.on_sampled) -> storage write. The batch already sees this step's
+transitions (``storage.gather_pending``); writing them after the gradient steps is only an
+ordering that lets XLA update the buffer in place. A chunk is a ``lax.scan`` over
 ``log_every / E`` iterations; the host vmaps chunks over seeds, jits them with the state
 donated, and only logs, evaluates and shows progress between chunks. Warm-up chunks act
 uniformly at random and take no gradient steps (a separate compiled function, so the

@@ -117,7 +117,6 @@ def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str) ->
 
 def train(config: TrainConfig) -> Path:
     """Run ``config`` with logging, progress and outputs. Returns the run directory."""
-    import jax
     from tqdm import tqdm
 
     from cuer_jax import loop
@@ -137,10 +136,9 @@ def train(config: TrainConfig) -> Path:
     eval_steps: list[int] = []
     eval_returns: list[np.ndarray] = []
     start = last = time.perf_counter()
-    first_train_time = None
 
     def on_chunk(state, metrics, returns):
-        nonlocal last, first_train_time
+        nonlocal last
         now = time.perf_counter()
         check_finite(metrics, seeds)
         steps = int(np.asarray(metrics["env_steps"])[0])
@@ -186,7 +184,6 @@ def train(config: TrainConfig) -> Path:
     summary = summarise(config, eval_steps, returns, wall, run_dir)
     (run_dir / "summary.txt").write_text(summary + "\n")
     print(summary)
-    del jax, first_train_time
     return run_dir
 
 
