@@ -62,9 +62,6 @@ def confidence_interval(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, 
     return mean, sem * sps.t.ppf(0.975, n - 1)
 
 
-FLOAT_FORMAT = "{:.6g}"
-
-
 def _row(metrics: dict, seed: int, extra: dict) -> dict:
     row = {}
     for key, value in metrics.items():

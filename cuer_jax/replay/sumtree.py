@@ -209,8 +209,3 @@ def sample(tree: SumTree, key: Array, batch_size: int, stratified: bool = False)
     ``total == 0`` the result is meaningless (callers handle that case, e.g. CUER's fallback).
     """
     return descend(tree, _draw_points(tree, key, batch_size, stratified))
-
-
-def num_nodes(capacity: int, arity: int) -> int:
-    """Total stored nodes for a tree of this shape (for memory estimates)."""
-    return int(sum(level_sizes(capacity, arity)))

@@ -75,11 +75,19 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
             stats=slot_stats.on_add(state.stats, slots))
 
     def sample(state: CUERState, key: Array) -> SampleBatch:
-        tree_key, uniform_key = jax.random.split(key)
-        drawn = sumtree.sample(state.tree, tree_key, batch_size, stratified)
+        total = sumtree.total(state.tree)
         size = jnp.maximum(slot_stats.size(state.stats), 1)
-        fallback = jax.random.randint(uniform_key, (batch_size,), 0, size, jnp.int32)
-        indices = jnp.where(sumtree.total(state.tree) > 0, drawn, fallback)
+        if stratified:
+            tree_key, uniform_key = jax.random.split(key)
+            drawn = sumtree.sample(state.tree, tree_key, batch_size, stratified=True)
+            fallback = jax.random.randint(uniform_key, (batch_size,), 0, size, jnp.int32)
+        else:
+            # One exact draw serves both cases (under jit both sides of the `where` run):
+            # units of quota while the total is positive, filled slots once it is zero.
+            points = jax.random.randint(key, (batch_size,), 0, jnp.where(total > 0, total, size),
+                                        jnp.int32)
+            drawn, fallback = sumtree.descend(state.tree, points), points
+        indices = jnp.where(total > 0, drawn, fallback)
         return SampleBatch(indices, jnp.ones((batch_size,), jnp.float32))
 
     def on_sampled(state: CUERState, indices: Array, td_error: Array) -> CUERState:
