@@ -31,14 +31,14 @@ except ImportError:  # pragma: no cover - depends on the environment
     FLASHBAX = False
 
 
-def ours(capacity: int, batch: int, arity: int):
+def ours(capacity: int, batch: int, arity: int, prefix: str = "auto"):
     def init(key):
         values = jax.random.uniform(key, (capacity,), jnp.float32, 0.1, 1.0)
         return sumtree.from_leaves(values, arity)
 
     def step(tree, key):
         k1, k2 = jax.random.split(key)
-        idx = sumtree.sample(tree, k1, batch, stratified=True)
+        idx = sumtree.sample(tree, k1, batch, stratified=True, prefix=prefix)
         value = jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
         return sumtree.set_leaves(tree, idx, value)
 
@@ -93,6 +93,8 @@ def main() -> None:
     parser.add_argument("--capacity", type=int, nargs="+", default=[2**17, 2**20])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 16])
     parser.add_argument("--arity", type=int, nargs="+", default=[2, 4, 16])
+    parser.add_argument("--prefix", type=str, nargs="+", default=["auto"],
+                        help="prefix-sum methods to compare (sumtree.PREFIX_METHODS)")
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-flashbax", action="store_true")
@@ -103,7 +105,8 @@ def main() -> None:
     print(f"# sum-tree sample+update, {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}, {platform.node()}, {time.strftime('%Y-%m-%d')}")
     print(f"# {args.steps} steps per scan, median of {args.repeats}; us per step (all seeds)\n")
-    impls = [(f"cuer_jax k={k}", lambda n, b, k=k: ours(n, b, k)) for k in args.arity]
+    impls = [(f"cuer_jax k={k}" + ("" if p == "auto" else f" {p}"),
+              lambda n, b, k=k, p=p: ours(n, b, k, p)) for k in args.arity for p in args.prefix]
     if FLASHBAX and not args.no_flashbax:
         impls.append(("flashbax 0.1.3", flashbax))
     header = "| B | N | seeds | " + " | ".join(name for name, _ in impls) + " | best vs flashbax |"

@@ -2,16 +2,21 @@
 
 One iteration = E env steps + storage add + G gradient steps (sample, gather, TD3/SAC update,
 sampler update), inside the jitted, vmapped chunk the trainer uses. Reports env-steps/s,
-gradient-steps/s and each sampler's time relative to uniform (median of repeats).
+gradient-steps/s and each sampler's time relative to uniform (median of repeats). The
+``env+storage`` row times a warm-up chunk (random actions, same env steps and writes, no
+gradient steps): what is left of a row's time is learning and sampling.
 
     python benchmarks/train_step.py                                  # pendulum, TD3, 2x256, 1M
     python benchmarks/train_step.py algo=sac buffer_capacity=100000 env.num_envs=4 grad_steps=4
+    python benchmarks/train_step.py --preset rejax_hopper            # rejax's tuned TD3 config
+
+Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c``, ``--repeats R``.
 """
 
 from __future__ import annotations
 
+import argparse
 import statistics
-import sys
 import time
 
 import jax
@@ -22,39 +27,78 @@ from cuer_jax import loop
 BASE = ["total_steps=4000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
         "eval_episodes=1", "buffer_capacity=1000000", "progress=false"]
 
+# rejax 0.1.3's tuned TD3 on brax hopper (configs/brax/hopper.yaml there): 128 envs, 128
+# gradient steps per iteration, batch 256, 2^20 buffer, 64x64 nets, policy delay 3.
+# A chunk is 64 iterations (8192 env steps, 8192 gradient steps).
+PRESETS = {
+    "rejax_hopper": ["env=hopper", "env.backend=positional", "env.num_envs=128",
+                     "grad_steps=128", "batch_size=256", "buffer_capacity=1048576",
+                     "algo.hidden_sizes=[64,64]", "algo.policy_delay=3",
+                     "algo.actor_lr=1.8789e-4", "algo.critic_lr=1.8789e-4", "algo.gamma=0.995",
+                     "algo.exploration_noise=0.5", "algo.policy_noise=0.8",
+                     "log_every=8192", "warmup_steps=8192", "eval_every=8192",
+                     "total_steps=65536"],
+}
 
-def time_sampler(sampler: str, overrides: list[str], repeats: int):
-    cfg = C.load([*BASE, f"sampler={sampler}", *overrides])
-    trainer = loop.make_train(cfg)
-    fns = loop.compile_trainer(trainer)
-    state = fns.init(loop.seed_keys(0, cfg.seeds))
-    state, _ = fns.warmup_chunk(state)
-    state, metrics = fns.train_chunk(state)  # compile + warm
+
+def time_chunk(fns, state, chunk: str, repeats: int):
+    fn = getattr(fns, chunk)
+    state, metrics = fn(state)  # compile + warm
     jax.block_until_ready(metrics)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        state, metrics = fns.train_chunk(state)
+        state, metrics = fn(state)
         jax.block_until_ready(metrics)
         times.append(time.perf_counter() - t0)
-    return statistics.median(times) / trainer.iters_per_chunk, cfg
+    return state, statistics.median(times)
+
+
+def time_sampler(sampler: str, overrides: list[str], repeats: int, env_only: bool):
+    cfg = C.load([*BASE, f"sampler={sampler}", *overrides])
+    trainer = loop.make_train(cfg)
+    fns = loop.compile_trainer(trainer)
+    state = fns.init(loop.seed_keys(0, cfg.seeds))
+    t0 = time.perf_counter()
+    state, metrics = fns.warmup_chunk(state)
+    jax.block_until_ready(metrics)
+    warm_compile = time.perf_counter() - t0
+    env_seconds = None
+    if env_only:
+        state, env_seconds = time_chunk(fns, state, "warmup_chunk", repeats)
+    t0 = time.perf_counter()
+    state, metrics = fns.train_chunk(state)
+    jax.block_until_ready(metrics)
+    compile_s = time.perf_counter() - t0
+    state, seconds = time_chunk(fns, state, "train_chunk", repeats)
+    n = trainer.iters_per_chunk
+    return seconds / n, (env_seconds / n if env_seconds else None), cfg, compile_s + warm_compile
 
 
 def main() -> None:
-    overrides = sys.argv[1:]
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None)
+    parser.add_argument("--samplers", default="uniform,per,cuer")
+    parser.add_argument("--repeats", type=int, default=3)
+    args, overrides = parser.parse_known_args()
+    overrides = [*(PRESETS[args.preset] if args.preset else []), *overrides]
     device = jax.devices()[0]
     print(f"# train iteration, {device.platform} ({device.device_kind}), jax {jax.__version__}, "
           f"{time.strftime('%Y-%m-%d')}; overrides: {' '.join(BASE + overrides)}\n")
-    print("| sampler | ms / iteration | env-steps/s | grad-steps/s | vs uniform |")
-    print("|---|---|---|---|---|")
+    print("| sampler | ms / iteration | env-steps/s | grad-steps/s | vs uniform | compile s |")
+    print("|---|---|---|---|---|---|")
     base = None
-    for sampler in ("uniform", "per", "cuer"):
-        seconds, cfg = time_sampler(sampler, overrides, repeats=3)
+    for i, sampler in enumerate(args.samplers.split(",")):
+        seconds, env_seconds, cfg, compile_s = time_sampler(sampler, overrides, args.repeats,
+                                                            env_only=i == 0)
+        if env_seconds is not None:
+            print(f"| env+storage only | {env_seconds * 1e3:.2f} | "
+                  f"{cfg.env.num_envs * cfg.seeds / env_seconds:.0f} | - | - | - |")
         base = base or seconds
         env_sps = cfg.env.num_envs * cfg.seeds / seconds
         grad_sps = cfg.grad_steps * cfg.seeds / seconds
         print(f"| {sampler} | {seconds * 1e3:.2f} | {env_sps:.0f} | {grad_sps:.0f} | "
-              f"{seconds / base:.3f}x |", flush=True)
+              f"{seconds / base:.3f}x | {compile_s:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -73,6 +73,34 @@ def test_zero_weight_leaves_never_drawn_under_extreme_range() -> None:
         assert (values[np.asarray(idx)] > 0).all()
 
 
+@pytest.mark.parametrize("prefix", ["matmul", "masked", "cumsum"])
+def test_prefix_methods_keep_zero_leaves_unreachable(prefix: str) -> None:
+    tree = sumtree.from_leaves(jnp.array([1.0, 2.0, 3.0, 0.0, 0.0]), arity=4)
+    tot = sumtree.total(tree)
+    u = jnp.array([0.0, 0.999, 1.0, 2.999, 3.0, tot, tot * 1.0001])
+    idx = jax.jit(lambda t, x: sumtree.descend(t, x, prefix))(tree, u)
+    np.testing.assert_array_equal(idx, [0, 0, 1, 1, 2, 2, 2])
+
+
+@pytest.mark.parametrize("dtype", [jnp.int32, jnp.float32])
+def test_prefix_methods_agree(dtype) -> None:
+    """All prefix-sum methods pick the same leaves (exactly for int32; float32 may differ
+    only for points within rounding of an interval edge)."""
+    rng = np.random.default_rng(7)
+    values = rng.integers(0, 50, 5000) if dtype == jnp.int32 else rng.exponential(1.0, 5000)
+    values[rng.choice(5000, 500, replace=False)] = 0
+    tree = sumtree.from_leaves(jnp.asarray(values, dtype), arity=16)
+    key = jax.random.PRNGKey(8)
+    picks = {m: np.asarray(jax.jit(lambda t, k, m=m: sumtree.sample(t, k, 8192, False, m))(
+        tree, key)) for m in ("matmul", "masked", "cumsum")}
+    for m in ("masked", "cumsum"):
+        mismatch = np.mean(picks[m] != picks["matmul"])
+        assert mismatch == 0 if dtype == jnp.int32 else mismatch < 1e-3, (m, mismatch)
+        assert (values[picks[m]] > 0).all()
+    with pytest.raises(ValueError, match="prefix method must be one of"):
+        sumtree.descend(tree, jnp.zeros(2), "scan")
+
+
 def _chi_square(counts: np.ndarray, expected: np.ndarray) -> float:
     """p-value with cells of expected count < 5 pooled (the usual validity rule)."""
     small = expected < 5

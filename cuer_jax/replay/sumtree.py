@@ -171,41 +171,68 @@ def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -
     return u * tot
 
 
-def descend(tree: SumTree, u: Array) -> Array:
+# How each level's inclusive prefix sums over the k children are computed (all exact for int32):
+# "matmul" multiplies by an upper-triangular ones matrix (on CPU ~10x faster than a cumsum,
+# which lowers to a reduce-window); "masked" sums a [B, k, k] masked broadcast, one fusible
+# reduction with no library call (for GPUs, where a matmul is a separate cuBLAS launch);
+# "cumsum" is jnp.cumsum. "auto" picks per backend, from BENCHMARKS.md's measurements.
+PREFIX_METHODS = ("auto", "matmul", "masked", "cumsum")
+
+
+def _prefix_method(method: str) -> str:
+    if method not in PREFIX_METHODS:
+        raise ValueError(f"prefix method must be one of {PREFIX_METHODS}, got {method!r}")
+    if method == "auto":
+        return "matmul" if jax.default_backend() == "cpu" else "masked"
+    return method
+
+
+def _inclusive_prefix(children: Array, method: str) -> Array:
+    """Inclusive prefix sums of ``children`` [B, k] along the last axis."""
+    k = children.shape[-1]
+    if method == "matmul":
+        # HIGHEST keeps float32 exact (no TF32 on GPU).
+        upper = jnp.triu(jnp.ones((k, k), children.dtype))
+        return jnp.matmul(children, upper, precision=jax.lax.Precision.HIGHEST)
+    if method == "masked":
+        lower = jnp.arange(k)[:, None] >= jnp.arange(k)[None, :]  # [i, j]: j <= i
+        return jnp.sum(jnp.where(lower, children[:, None, :], 0), axis=-1)
+    return jnp.cumsum(children, axis=-1)
+
+
+def descend(tree: SumTree, u: Array, prefix: str = "auto") -> Array:
     """Leaf index [B] holding each point ``u`` [B] of ``[0, total)`` (half-open intervals).
 
     At each level the chosen child is the first one with positive weight whose inclusive
     prefix sum exceeds ``u``; the explicit positivity mask (not rounding luck) is what makes
     zero-weight leaves unreachable. If rounding leaves no such child, the last positive one
-    is taken.
+    is taken. ``prefix`` picks how prefix sums are computed (see ``PREFIX_METHODS``).
     """
     k = arity(tree)
-    dtype = tree.levels[0].dtype
-    # Prefix sums as a matmul with an upper-triangular ones matrix: on CPU this is ~10x
-    # faster than jnp.cumsum (a reduce-window); HIGHEST keeps float32 exact (no TF32 on GPU).
-    upper = jnp.triu(jnp.ones((k, k), dtype))
+    method = _prefix_method(prefix)
     child_ids = jnp.arange(k, dtype=jnp.int32)
     node = jnp.zeros(u.shape, jnp.int32)
     for level in tree.levels[1:]:  # unrolled: the depth is static and small
         children = level.reshape(-1, k)[node]  # [B, k]
-        prefix = jnp.matmul(children, upper, precision=jax.lax.Precision.HIGHEST)
+        prefix_sums = _inclusive_prefix(children, method)
         positive = children > 0
-        first = jnp.min(jnp.where(positive & (prefix > u[:, None]), child_ids, k), axis=-1)
+        first = jnp.min(jnp.where(positive & (prefix_sums > u[:, None]), child_ids, k), axis=-1)
         last_positive = jnp.max(jnp.where(positive, child_ids, 0), axis=-1)
         j = jnp.where(first < k, first, last_positive)
         chosen = jnp.take_along_axis(children, j[:, None], axis=-1)[:, 0]
-        left_mass = jnp.take_along_axis(prefix, j[:, None], axis=-1)[:, 0] - chosen
+        left_mass = jnp.take_along_axis(prefix_sums, j[:, None], axis=-1)[:, 0] - chosen
         # Past the right edge stays past the right edge (u = the child's mass) all the way down.
         u = jnp.where(first < k, jnp.maximum(u - left_mass, 0), chosen)
         node = node * k + j
     return node
 
 
-def sample(tree: SumTree, key: Array, batch_size: int, stratified: bool = False) -> Array:
+def sample(tree: SumTree, key: Array, batch_size: int, stratified: bool = False,
+           prefix: str = "auto") -> Array:
     """Draw ``batch_size`` leaf indices [B] with probability leaf / total by batched descent.
 
     ``stratified`` splits ``[0, total)`` into B equal strata, one draw each (lower variance,
     fewer duplicates). A draw never lands on a zero-weight leaf while ``total > 0``; with
     ``total == 0`` the result is meaningless (callers handle that case, e.g. CUER's fallback).
     """
-    return descend(tree, _draw_points(tree, key, batch_size, stratified))
+    return descend(tree, _draw_points(tree, key, batch_size, stratified), prefix)

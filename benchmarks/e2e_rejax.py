@@ -1,0 +1,113 @@
+"""End-to-end TD3 on brax hopper against rejax 0.1.3's TD3, same config, same process.
+
+rejax's tuned TD3 config for brax hopper (positional backend): 128 envs, 128 gradient steps per
+iteration, batch 256, 2^20 buffer, 8192 warm-up steps, 64x64 nets, policy delay 3, evaluation
+of 128 episodes every 262,144 steps. Ours runs the same sizes (``train_step.PRESETS``) with
+uniform and CUER replay. Both are compiled ahead of time, so compile and train time are
+separate columns. Needs the ``rejax`` and ``gymnax`` packages (not a project dependency).
+
+    python benchmarks/e2e_rejax.py                          # 1 seed, ours uniform+CUER, rejax
+    python benchmarks/e2e_rejax.py --seeds 16 --which ours-cuer,rejax
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+
+from cuer_jax import config as C
+from cuer_jax import loop
+
+EVAL_EVERY = 262_144
+EVAL_EPISODES = 128
+
+
+def ours(sampler: str, seeds: int, total_steps: int) -> dict:
+    from train_step import PRESETS  # benchmarks/ is on sys.path when run as a script
+
+    overrides = [*PRESETS["rejax_hopper"], f"sampler={sampler}", f"seeds={seeds}",
+                 f"total_steps={total_steps}", f"eval_every={EVAL_EVERY}",
+                 f"eval_episodes={EVAL_EPISODES}", "progress=false"]
+    cfg = C.load(overrides)
+    trainer = loop.make_train(cfg)
+    t0 = time.perf_counter()
+    init = jax.jit(jax.vmap(trainer.init))
+    state = init(loop.seed_keys(cfg.seed, seeds))
+    warm = jax.jit(jax.vmap(trainer.warmup_chunk), donate_argnums=0).lower(state).compile()
+    train = jax.jit(jax.vmap(trainer.train_chunk), donate_argnums=0).lower(state).compile()
+    evaluate = jax.jit(jax.vmap(trainer.evaluate)).lower(
+        state.agent, loop.seed_keys(0, seeds)).compile()
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    eval_root = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 0x5EED)
+    t0 = time.perf_counter()
+    steps, returns = 0, []
+    while steps < cfg.total_steps:
+        state, metrics = (warm if steps < cfg.warmup_steps else train)(state)
+        steps += cfg.log_every
+        if steps % cfg.eval_every == 0 or steps >= cfg.total_steps:
+            returns.append(evaluate(state.agent, loop.eval_keys(eval_root, seeds, steps)))
+    returns = np.asarray(jax.device_get(returns))  # [evals, seeds, episodes]
+    train_s = time.perf_counter() - t0
+    return {"impl": f"cuer_jax td3+{sampler}", "seeds": seeds, "compile_s": compile_s,
+            "train_s": train_s, "env_steps": steps, "final_return": np.nanmean(returns[-1], -1)}
+
+
+def rejax_td3(seeds: int, total_steps: int) -> dict:
+    from rejax import TD3
+
+    cfg = {"env": "brax/hopper", "env_params": {"backend": "positional"},
+           "actor_kwargs": {"activation": "tanh"}, "critic_kwargs": {"activation": "tanh"},
+           "num_envs": 128, "buffer_size": 1_048_576, "fill_buffer": 8192, "batch_size": 256,
+           "learning_rate": 0.00018789279685460533, "num_epochs": 128,
+           "total_timesteps": total_steps, "eval_freq": EVAL_EVERY, "gamma": 0.995,
+           "polyak": 0.95, "max_grad_norm": 2, "exploration_noise": 0.5, "target_noise": 0.8,
+           "target_noise_clip": 0.5, "policy_delay": 3, "normalize_observations": True,
+           "skip_initial_evaluation": True}
+    algo = TD3.create(**cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    t0 = time.perf_counter()
+    train = jax.jit(jax.vmap(algo.train)).lower(keys).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _, (lengths, returns) = jax.block_until_ready(train(keys))
+    train_s = time.perf_counter() - t0
+    returns = np.asarray(returns)  # [seeds, evals, episodes]
+    return {"impl": "rejax 0.1.3 td3", "seeds": seeds, "compile_s": compile_s,
+            "train_s": train_s, "env_steps": total_steps,
+            "final_return": returns[:, -1].mean(-1)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--which", default="ours-uniform,ours-cuer,rejax")
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--total-steps", type=int, default=1_048_576)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    device = jax.devices()[0]
+    print(f"# TD3 brax hopper (positional), {device.platform} ({device.device_kind}), jax "
+          f"{jax.__version__}, {time.strftime('%Y-%m-%d')}, {args.total_steps} env steps\n")
+    print("| impl | seeds | compile s | train s | env-steps/s (all seeds) | final return "
+          "(mean over seeds; min..max) |")
+    print("|---|---|---|---|---|---|")
+    rows = []
+    for which in args.which.split(","):
+        row = (rejax_td3(args.seeds, args.total_steps) if which == "rejax"
+               else ours(which.removeprefix("ours-"), args.seeds, args.total_steps))
+        ret = np.asarray(row["final_return"], np.float64)
+        print(f"| {row['impl']} | {row['seeds']} | {row['compile_s']:.1f} | "
+              f"{row['train_s']:.1f} | {row['env_steps'] * row['seeds'] / row['train_s']:.0f} | "
+              f"{ret.mean():.0f} ({ret.min():.0f}..{ret.max():.0f}) |", flush=True)
+        rows.append({**row, "final_return": ret.tolist(), "device": device.device_kind})
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

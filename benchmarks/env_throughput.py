@@ -1,0 +1,87 @@
+"""Env-steps/s of our brax adapter against raw brax with its own training wrappers, same run.
+
+Ours: ``cuer_jax.envs.make_env`` (true final observation, termination vs truncation, fresh
+reset keys, lazy reset). Raw brax: ``brax.envs.training.wrap`` (vmap + episode limit +
+auto-reset that reuses the first reset state). Both step random actions in a jitted
+``lax.scan`` of S steps; median of R repeats.
+
+    python benchmarks/env_throughput.py --envs ant hopper --num-envs 128 4096 --backend mjx
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from cuer_jax.envs import make_env
+
+
+def time_scan(step, carry, steps: int, repeats: int) -> float:
+    """Seconds per scan step (median over repeats, compile excluded)."""
+    def run(carry, key):
+        return jax.lax.scan(step, carry, jax.random.split(key, steps))[0]
+
+    run = jax.jit(run, donate_argnums=0)
+    carry = jax.block_until_ready(run(carry, jax.random.PRNGKey(0)))
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        carry = jax.block_until_ready(run(carry, jax.random.PRNGKey(r + 1)))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) / steps
+
+
+def ours(name: str, n: int, backend: str, steps: int, repeats: int) -> float:
+    env = make_env(name, n, backend=backend)
+    state, _ = env.reset(jax.random.PRNGKey(0))
+
+    def step(state, key):
+        k_act, k_env = jax.random.split(key)
+        action = jax.random.uniform(k_act, (n, env.action_dim), jnp.float32, -1.0, 1.0)
+        state, ts = env.step(state, action, k_env)
+        return state, None
+
+    return time_scan(step, state, steps, repeats)
+
+
+def raw_brax(name: str, n: int, backend: str, steps: int, repeats: int) -> float:
+    from brax import envs as brax_envs
+
+    env = brax_envs.training.wrap(brax_envs.get_environment(name, backend=backend),
+                                  episode_length=1000)
+    state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), n))
+
+    def step(state, key):
+        action = jax.random.uniform(key, (n, env.action_size), jnp.float32, -1.0, 1.0)
+        return env.step(state, action), None
+
+    return time_scan(step, state, steps, repeats)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--envs", nargs="+", default=["ant", "hopper"])
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[128, 4096])
+    parser.add_argument("--backend", default="mjx")
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    device = jax.devices()[0]
+    print(f"# env throughput, backend {args.backend}, {device.platform} ({device.device_kind}), "
+          f"jax {jax.__version__}, {time.strftime('%Y-%m-%d')}, {args.steps} steps per scan\n")
+    print("| env | num envs | ours env-steps/s | raw brax env-steps/s | ours / raw time |")
+    print("|---|---|---|---|---|")
+    for name in args.envs:
+        for n in args.num_envs:
+            t_ours = ours(name, n, args.backend, args.steps, args.repeats)
+            t_raw = raw_brax(name, n, args.backend, args.steps, args.repeats)
+            print(f"| {name} | {n} | {n / t_ours:,.0f} | {n / t_raw:,.0f} | "
+                  f"{t_ours / t_raw:.3f}x |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The GPU measurements of a session in one device call (see BENCHMARKS.md, "GPU").
+#   bash benchmarks/gpu_suite.sh STAGE...     stages: info sumtree sumtree_table trainstep
+#                                             trainstep_cmdbuf env e2e e2e_seeds
+# The device machine has jax with CUDA but not this project's other packages: wheels carried
+# in .whl/ (see BENCHMARKS.md for the list) are installed into /tmp/site first. gymnax imports
+# seaborn at module level only for rendering; an empty module stands in for it.
+# Logs go to $OUT/<stage>.log (and JSON where a script writes it).
+set -uo pipefail
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+if [ -d .whl ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site \
+    .whl/*.whl || exit 1
+  mkdir -p /tmp/site/seaborn && : > /tmp/site/seaborn/__init__.py
+  export PYTHONPATH=/tmp/site:$PWD:$PWD/benchmarks
+else
+  export PYTHONPATH=$PWD:$PWD/benchmarks
+fi
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+run() {  # run NAME TIMEOUT CMD...: log to $OUT/NAME.log, show the tables
+  local name=$1 limit=$2; shift 2
+  echo "=== $name: $*"
+  local t0=$SECONDS
+  timeout "$limit" "$@" > "$OUT/$name.log" 2>&1; local rc=$?
+  grep -E '^(\||#)' "$OUT/$name.log"; [ $rc -ne 0 ] && tail -5 "$OUT/$name.log"
+  echo "=== $name rc=$rc $((SECONDS - t0)) s"
+}
+CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+for stage in "$@"; do
+  case $stage in
+    info) nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.mem --format=csv
+          python3 -c "import jax; print(jax.__version__, jax.devices())" ;;
+    sumtree) run sumtree 240 python3 benchmarks/sumtree.py --batch 256 --capacity 1048576 \
+          --seeds 1 16 --arity 4 8 16 32 --prefix matmul masked cumsum --steps 200 \
+          --repeats 5 --json "$OUT/sumtree.json" ;;
+    sumtree_table) run sumtree_table 240 python3 benchmarks/sumtree.py --arity ${ARITY:-16 32} \
+          --prefix ${PREFIX:-auto} --steps 200 --repeats 5 --json "$OUT/sumtree_table.json" ;;
+    trainstep) run trainstep 330 python3 benchmarks/train_step.py --preset rejax_hopper ;;
+    trainstep_cmdbuf) XLA_FLAGS="$CMDBUF" run trainstep_cmdbuf 200 python3 \
+          benchmarks/train_step.py --preset rejax_hopper --samplers uniform,cuer ;;
+    env) run env 400 python3 benchmarks/env_throughput.py --envs ant hopper \
+          --num-envs 128 4096 --backend mjx ;;
+    e2e) run e2e 590 python3 benchmarks/e2e_rejax.py --which ${WHICH:-ours-uniform,ours-cuer,rejax} \
+          --json "$OUT/e2e.json" ;;
+    e2e_seeds) run e2e_seeds 590 python3 benchmarks/e2e_rejax.py --seeds 16 \
+          --total-steps ${STEPS:-262144} --which ${WHICH:-ours-cuer,rejax} --json "$OUT/e2e_seeds.json" ;;
+    *) echo "unknown stage $stage"; exit 2 ;;
+  esac
+done
