@@ -75,6 +75,7 @@ class TrainConfig:
     paper: dict | None = None  # set by configs/paper/*.yaml (a record of the protocol)
     seed: int = 0
     seeds: int = 1  # independent seeds run at once with jax.vmap
+    devices: int | None = None  # local devices the seeds are sharded over; None = all that fit
     total_steps: int = 12_000  # env steps per seed, warm-up included
     warmup_steps: int = 2_000  # random-action steps before learning starts
     batch_size: int = 256  # B

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from cuer_jax import replay
+from cuer_jax import sharding as seed_sharding
 from cuer_jax.agents import Agent, SACConfig, TD3Config, Transition, make_sac, make_td3
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import VecEnv, make_env
@@ -236,8 +237,14 @@ class Compiled(NamedTuple):
     evaluate: Callable
 
 
-def compile_trainer(trainer: Trainer) -> Compiled:
-    """vmap over the leading seed axis; donate the state; each is traced at most once."""
+def compile_trainer(trainer: Trainer, sharding: jax.sharding.Sharding | None = None
+                    ) -> Compiled:
+    """vmap over the leading seed axis; donate the state; each is traced at most once.
+
+    ``sharding`` (from ``cuer_jax.sharding``) places the seed axis of every input and output
+    leaf over devices; None keeps everything on the default device.
+    """
+    placed = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
     def traced_once(chunk, name):
         # chex.assert_max_traces counts per code object (process-wide), which would fire when
         # a second trainer is built; this counts per compiled function instead.
@@ -251,36 +258,54 @@ def compile_trainer(trainer: Trainer) -> Compiled:
                                      "the train state changed between chunks")
             return jax.vmap(chunk)(state)
 
-        return jax.jit(seeds_chunk, donate_argnums=0)
+        return jax.jit(seeds_chunk, donate_argnums=0, **placed)
 
     return Compiled(
-        init=jax.jit(jax.vmap(trainer.init)),
+        init=jax.jit(jax.vmap(trainer.init), **placed),
         warmup_chunk=traced_once(trainer.warmup_chunk, "warmup_chunk"),
         train_chunk=traced_once(trainer.train_chunk, "train_chunk"),
-        evaluate=jax.jit(jax.vmap(trainer.evaluate)),
+        evaluate=jax.jit(jax.vmap(trainer.evaluate), **placed),
     )
 
 
-def seed_keys(seed: int, seeds: int) -> Array:
-    """Independent per-seed keys: split of one root key (never the same key twice)."""
-    return jax.random.split(jax.random.PRNGKey(seed), seeds)
+def seed_keys(seed: int, seeds: int, first: int = 0, count: int | None = None) -> Array:
+    """Independent per-seed keys: split of one root key (never the same key twice).
+
+    ``first``/``count`` select a block of the global seeds (a process's share): seed i gets
+    the same key wherever it runs.
+    """
+    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+    return keys[first:first + (seeds - first if count is None else count)]
 
 
-def eval_keys(root: Array, seeds: int, env_steps: int) -> Array:
-    """Per-seed evaluation keys for the evaluation at ``env_steps`` (a separate stream)."""
+def eval_keys(root: Array, seeds: int, env_steps: int, first: int = 0) -> Array:
+    """Per-seed evaluation keys for the evaluation at ``env_steps`` (a separate stream);
+    global seed indices ``first .. first + seeds - 1``."""
     return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(root, i), env_steps))(
-        jnp.arange(seeds))
+        jnp.arange(first, first + seeds))
 
 
-def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None):
+def placement(config: TrainConfig, process_id: int = 0, num_processes: int = 1
+              ) -> seed_sharding.SeedPlacement:
+    """This process's share of the seeds and their sharding over its local devices."""
+    try:
+        return seed_sharding.placement(config.seeds, config.devices, process_id, num_processes)
+    except ValueError as err:
+        raise ConfigError(f"{err} (config keys seeds, devices)") from None
+
+
+def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None,
+        where: seed_sharding.SeedPlacement | None = None):
     """Train all seeds to ``total_steps`` without any file or terminal output.
 
     ``on_chunk(state, metrics, eval_returns_or_None)`` is called after every chunk (host side).
+    ``where`` (default: all seeds, over the local devices) selects this process's seeds.
     Returns the final state and the list of per-chunk host metrics.
     """
+    where = where or placement(config)
     trainer = make_train(config)
-    fns = compile_trainer(trainer)
-    state = fns.init(seed_keys(config.seed, config.seeds))
+    fns = compile_trainer(trainer, where.sharding)
+    state = fns.init(seed_keys(config.seed, config.seeds, where.first_seed, where.num_seeds))
     eval_root = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
     history = []
     steps = 0
@@ -291,7 +316,7 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
         metrics = jax.device_get(metrics)
         returns = None
         if steps % config.eval_every == 0 or steps >= config.total_steps:
-            keys = eval_keys(eval_root, config.seeds, steps)
+            keys = eval_keys(eval_root, where.num_seeds, steps, where.first_seed)
             returns = jax.device_get(fns.evaluate(state.agent, keys))
         history.append((metrics, returns))
         if on_chunk is not None:
