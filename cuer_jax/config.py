@@ -87,6 +87,9 @@ class TrainConfig:
     run_name: str | None = None  # override the generated directory name
     progress: bool = True  # progress bar on the terminal
     tensorboard: bool = True
+    checkpoint_every: int | None = None  # env steps between checkpoints; None = eval_every, 0 = off
+    keep_checkpoints: int = 3  # the newest N checkpoints are kept in RUN_DIR/checkpoints/
+    resume: str | None = None  # a run directory to continue (python -m cuer_jax.train resume=DIR)
 
 
 _STORE_READY = False
@@ -154,6 +157,32 @@ def load(overrides: list[str] | None = None, config_dir: Path | None = None) -> 
     return result
 
 
+def load_over(base: str, overrides: list[str]) -> TrainConfig:
+    """``overrides`` (plain ``key=value``) applied on a stored ``config.yaml`` text (resume).
+
+    Config groups (``algo=sac``) cannot be switched here: the stored config is the reference.
+    """
+    try:
+        stored = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.create(base))
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"the stored config is not a valid cuer_jax config: "
+                          f"{_clean_message(err)}") from None
+    for item in overrides:
+        key, sep, _ = item.partition("=")
+        if not sep or key.startswith(("+", "~")):
+            raise ConfigError(f"on resume, overrides must be plain key=value, got {item!r}")
+        if key in ("env", "algo", "sampler", "paper"):
+            raise ConfigError(f"cannot apply {item!r} on resume: config groups cannot be "
+                              "switched; the run's stored config.yaml is the reference")
+        try:
+            stored = OmegaConf.merge(stored, OmegaConf.from_dotlist([item]))
+        except OmegaConfBaseException as err:
+            raise ConfigError(f"cannot apply {item!r} on resume: {_clean_message(err)}") from None
+    result = OmegaConf.to_object(stored)
+    validate(result)
+    return result
+
+
 def to_yaml(config: TrainConfig) -> str:
     return OmegaConf.to_yaml(OmegaConf.structured(config))
 
@@ -199,6 +228,11 @@ def validate(c: TrainConfig) -> None:
         # Every jitted chunk is log_every env steps: one compiled shape, no re-tracing.
         need(getattr(c, key) % c.log_every == 0,
              f"{key} ({getattr(c, key)}) must be a multiple of log_every ({c.log_every})")
+    if c.checkpoint_every is not None:
+        need(c.checkpoint_every >= 0 and c.checkpoint_every % c.log_every == 0,
+             f"checkpoint_every ({c.checkpoint_every}) must be 0 (off) or a multiple of "
+             f"log_every ({c.log_every})")
+    need(c.keep_checkpoints >= 1, f"keep_checkpoints must be >= 1, got {c.keep_checkpoints}")
     need(c.sampler.arity >= 2, f"sampler.arity must be >= 2, got {c.sampler.arity}")
     if c.sampler.cer_num_recent is not None:
         need(1 <= c.sampler.cer_num_recent <= c.batch_size,

@@ -272,18 +272,26 @@ def eval_keys(root: Array, seeds: int, env_steps: int) -> Array:
         jnp.arange(seeds))
 
 
-def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None):
+def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None,
+        resume_from: Callable[[TrainState], tuple[TrainState, int] | None] | None = None):
     """Train all seeds to ``total_steps`` without any file or terminal output.
 
     ``on_chunk(state, metrics, eval_returns_or_None)`` is called after every chunk (host side).
-    Returns the final state and the list of per-chunk host metrics.
+    ``resume_from(abstract_state) -> (state, env_steps) | None`` replaces the fresh initial
+    state (a checkpoint restore; ``abstract_state`` holds the shapes and dtypes it must match;
+    None: nothing to restore, start fresh). Returns the final state and the list of per-chunk
+    host metrics of this call.
     """
     trainer = make_train(config)
     fns = compile_trainer(trainer)
-    state = fns.init(seed_keys(config.seed, config.seeds))
+    keys = seed_keys(config.seed, config.seeds)
+    restored = None if resume_from is None else resume_from(jax.eval_shape(fns.init, keys))
+    if restored is None:
+        state, steps = fns.init(keys), 0
+    else:
+        state, steps = jax.device_put(restored[0]), restored[1]
     eval_root = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
     history = []
-    steps = 0
     while steps < config.total_steps:
         chunk = fns.warmup_chunk if steps < config.warmup_steps else fns.train_chunk
         state, metrics = chunk(state)

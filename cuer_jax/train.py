@@ -5,9 +5,16 @@ files and the terminal.
     python -m cuer_jax.train algo=sac sampler=per seeds=4
     python -m cuer_jax.train paper=td3_hopper sampler=cuer seeds=6
 
+    python -m cuer_jax.train resume=runs/NAME [total_steps=N]   # continue a run
+
 Writes ``runs/{env}__{algo}__{sampler}__{time}/``: ``config.yaml`` (resolved),
 ``metrics_seed{i}.jsonl`` (one row per chunk, fields documented in README.md),
-``tb/seed{i}/`` TensorBoard events, ``learning_curve.png`` and ``summary.txt``.
+``tb/seed{i}/`` TensorBoard events, ``checkpoints/<env_step>/`` (the whole training state,
+see ``cuer_jax/checkpoint.py``), ``learning_curve.png`` and ``summary.txt``.
+
+Exit codes: 0 done; 2 config, resume or checkpoint error; 3 training stopped (NaN/inf or a
+failed write); 4 stopped by SIGINT/SIGTERM after writing a checkpoint (resume it); 130 forced
+stop by a second signal.
 """
 
 from __future__ import annotations
@@ -15,9 +22,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -112,32 +121,120 @@ def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str) ->
     plt.close(fig)
 
 
+class Stopped(Exception):
+    """SIGINT/SIGTERM arrived; the chunk in flight finished and a checkpoint was written."""
+
+    def __init__(self, signal_name: str, steps: int, run_dir: Path):
+        super().__init__(f"stopped by {signal_name} after env step {steps}; checkpoint "
+                         f"written to {run_dir / 'checkpoints' / str(steps)}. Resume with: "
+                         f"python -m cuer_jax.train resume={run_dir}")
+
+
+class StopRequest:
+    """SIGINT/SIGTERM handler: the first signal asks the loop to stop after the current chunk,
+    a second one stops at once (KeyboardInterrupt; the last complete checkpoint is kept)."""
+
+    def __init__(self) -> None:
+        self.signal_name: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> StopRequest:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        if self.signal_name is not None:
+            raise KeyboardInterrupt
+        self.signal_name = signal.Signals(signum).name
+        print(f"\n{self.signal_name} received: finishing the current chunk, then writing a "
+              "checkpoint (send it again to stop at once)", file=sys.stderr, flush=True)
+
+
+def checkpoint_due(config: TrainConfig, steps: int) -> bool:
+    every = config.eval_every if config.checkpoint_every is None else config.checkpoint_every
+    return steps >= config.total_steps or (every > 0 and steps % every == 0)
+
+
 def train(config: TrainConfig) -> Path:
-    """Run ``config`` with logging, progress and outputs. Returns the run directory."""
-    from tqdm import tqdm
-
-    from cuer_jax import loop
-
+    """Run ``config`` in a new run directory with logging, progress, outputs and checkpoints.
+    Returns the run directory."""
     run_dir = make_run_dir(config)
     (run_dir / "config.yaml").write_text(to_yaml(config))
-    seeds = config.seeds
-    files = [open(run_dir / f"metrics_seed{i}.jsonl", "w") for i in range(seeds)]  # noqa: SIM115
-    writers = []
-    if config.tensorboard:
-        from tensorboardX import SummaryWriter
+    return _train(config, run_dir, resuming=False)
 
-        writers = [SummaryWriter(str(run_dir / "tb" / f"seed{i}")) for i in range(seeds)]
+
+def resume(run_dir: Path, overrides: list[str]) -> Path:
+    """Continue the run in ``run_dir`` from its latest checkpoint (see README.md)."""
+    from cuer_jax import checkpoint
+
+    _, config = checkpoint.read_run_config(run_dir, overrides)
+    return _train(config, run_dir, resuming=True)
+
+
+def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
+    import jax
+    from tqdm import tqdm
+
+    from cuer_jax import checkpoint, loop
+
+    checkpoint.quiet_orbax_logging()
+    seeds = config.seeds
+    ckpts = checkpoint.Checkpoints(run_dir, config.keep_checkpoints)
+    progress = checkpoint.Progress.empty(seeds)
+    files: list = []
+    writers: list = []
     title = f"{config.env.name} / {config.algo.name} / {sampler_label(config)}"
-    bar = tqdm(total=config.total_steps, unit="step", disable=not config.progress,
-               dynamic_ncols=True, desc=title)
-    eval_steps: list[int] = []
-    eval_returns: list[np.ndarray] = []
+    bar = None
     start = last = time.perf_counter()
 
+    def open_outputs() -> None:
+        """Metrics files, TensorBoard writers and the progress bar, continuing ``progress``."""
+        nonlocal bar
+        for i in range(seeds):
+            path = run_dir / f"metrics_seed{i}.jsonl"
+            checkpoint.write_rows(path, progress.rows[i])
+            files.append(open(path, "a"))  # noqa: SIM115
+        if config.tensorboard:
+            from tensorboardX import SummaryWriter
+
+            # purge_step hides events a killed run logged after the checkpoint.
+            purge = progress.steps + 1 if resuming else None
+            writers.extend(SummaryWriter(str(run_dir / "tb" / f"seed{i}"), purge_step=purge)
+                           for i in range(seeds))
+        bar = tqdm(total=config.total_steps, initial=progress.steps, unit="step",
+                   disable=not config.progress, dynamic_ncols=True, desc=title)
+
+    def restore(template):
+        nonlocal progress, start, last
+        step = ckpts.latest()
+        if step is None:
+            print(f"resuming {run_dir}: no checkpoint yet, starting from the beginning",
+                  file=sys.stderr)
+            open_outputs()
+            return None
+        state, progress = ckpts.restore(step, template, config)
+        if progress.steps > config.total_steps:
+            raise ConfigError(f"total_steps ({config.total_steps}) is below the "
+                              f"{progress.steps} env steps this run has done: raise total_steps")
+        checkpoint.write_text_atomic(run_dir / "config.yaml", to_yaml(config))
+        print(f"resuming {run_dir} from env step {progress.steps} (checkpoint "
+              f"{ckpts.path(step)})", file=sys.stderr)
+        start = last = time.perf_counter() - progress.wall_seconds
+        open_outputs()
+        return state, progress.steps
+
     def on_chunk(state, metrics, returns):
-        nonlocal last
+        nonlocal last, progress
         now = time.perf_counter()
-        check_finite(metrics, seeds)
+        try:
+            check_finite(metrics, seeds)
+        except TrainingError as err:
+            raise TrainingError(f"{err}; {ckpts.last_good()}") from None
         steps = int(np.asarray(metrics["env_steps"])[0])
         chunk_seconds = now - last
         last = now
@@ -148,37 +245,58 @@ def train(config: TrainConfig) -> Path:
                                       if steps > config.warmup_steps else 0.0)}
         if returns is not None:
             returns = np.asarray(returns)
-            eval_steps.append(steps)
-            eval_returns.append(np.nanmean(returns, axis=1))
+            progress.eval_steps.append(steps)
+            progress.eval_returns.append(np.nanmean(returns, axis=1).tolist())
         for i in range(seeds):
             row = _row(metrics, i, extra)
             if returns is not None:
                 row["eval_return_mean"] = float(np.nanmean(returns[i]))
                 row["eval_return_std"] = float(np.nanstd(returns[i]))
+            progress.rows[i].append(row)
             files[i].write(json.dumps(row) + "\n")
             files[i].flush()
             for w in writers[i:i + 1]:
                 for key, value in row.items():
                     if isinstance(value, float) and math.isfinite(value):
                         w.add_scalar(key, value, steps)
+        progress = progress._replace(steps=steps, wall_seconds=now - start)
+        if checkpoint_due(config, steps) or stop.signal_name:
+            bad = checkpoint.first_nonfinite(checkpoint.named_leaves(
+                jax.device_get(state.agent)))
+            if bad is not None:
+                raise TrainingError(f"agent parameter {bad[1]} became non-finite for seed "
+                                    f"{bad[0]} by env step {steps}: lower the learning rates; "
+                                    f"{ckpts.last_good()}")
+            ckpts.save(state, progress, config)
         postfix = {"sps": f"{extra['env_steps_per_s']:.0f}"}
-        if eval_returns:
-            postfix["eval"] = f"{float(np.mean(eval_returns[-1])):.1f}"
+        if progress.eval_returns:
+            postfix["eval"] = f"{float(np.mean(progress.eval_returns[-1])):.1f}"
         bar.set_postfix(postfix)
         bar.update(config.log_every)
+        if stop.signal_name:
+            raise Stopped(stop.signal_name, steps, run_dir)
 
-    try:
-        loop.run(config, on_chunk)
-    finally:
-        bar.close()
-        for f in files:
-            f.close()
-        for w in writers:
-            w.close()
+    with StopRequest() as stop:
+        try:
+            if not resuming:
+                open_outputs()
+            loop.run(config, on_chunk, restore if resuming else None)
+        except BaseException:
+            ckpts.close(raise_errors=False)
+            raise
+        else:
+            ckpts.close()
+        finally:
+            if bar is not None:
+                bar.close()
+            for f in files:
+                f.close()
+            for w in writers:
+                w.close()
     wall = time.perf_counter() - start
-    returns = np.stack(eval_returns)  # [evals, seeds]
-    plot_curve(run_dir / "learning_curve.png", eval_steps, returns, title)
-    summary = summarise(config, eval_steps, returns, wall, run_dir)
+    returns = np.asarray(progress.eval_returns)  # [evals, seeds]
+    plot_curve(run_dir / "learning_curve.png", progress.eval_steps, returns, title)
+    summary = summarise(config, progress.eval_steps, returns, wall, run_dir)
     (run_dir / "summary.txt").write_text(summary + "\n")
     print(summary)
     return run_dir
@@ -206,22 +324,42 @@ def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: 
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The CLI. Exit codes: 0 done; 2 config, resume or checkpoint error (nothing ran);
+    3 training stopped (NaN/inf, or a checkpoint/metrics write failed); 4 stopped by
+    SIGINT/SIGTERM with a checkpoint written (resumable); 130 forced stop by a second signal
+    (the last complete checkpoint is kept)."""
+    from cuer_jax.checkpoint import CheckpointError, CheckpointWriteError
+
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__)
         return 0
+    resume_dir = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
     try:
-        config = load(argv)
-        train(config)
+        if resume_dir:
+            resume(Path(resume_dir), argv)
+        else:
+            train(load(argv))
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
+        return 2
+    except CheckpointWriteError as err:
+        print(f"training stopped: {err}", file=sys.stderr)
+        return 3
+    except CheckpointError as err:
+        print(f"checkpoint error: {err}", file=sys.stderr)
         return 2
     except TrainingError as err:
         print(f"training stopped: {err}", file=sys.stderr)
         return 3
+    except Stopped as err:
+        print(str(err), file=sys.stderr)
+        return 4
     except KeyboardInterrupt:
-        print("interrupted: the metrics written so far are kept in the run directory",
-              file=sys.stderr)
+        where = f"python -m cuer_jax.train resume={resume_dir}" if resume_dir else (
+            "python -m cuer_jax.train resume=<the run directory>")
+        print("interrupted: the metrics written so far and the last complete checkpoint are "
+              f"kept; continue with {where}", file=sys.stderr)
         return 130
     return 0
 

@@ -1,0 +1,380 @@
+"""Checkpoint/resume and failure handling, end to end on real training subprocesses (CPU).
+
+One small SAC + PER run (2 vmapped seeds, a checkpoint every 250-step chunk) is the reference;
+runs killed with SIGKILL, stopped with SIGINT or interrupted mid-write are resumed and must
+end bit-identical to it: every leaf of the final state and every metrics row (wall-clock
+fields aside). The subprocesses share a persistent XLA compilation cache so that each resume
+does not recompile for half a minute on a 2-core machine; the cache only stores executables.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from cuer_jax import checkpoint as ck
+from cuer_jax import config as C
+from cuer_jax import loop
+from cuer_jax import train as T
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# 3000 env steps in 12 chunks of 250, a checkpoint after each, 2 seeds; SAC (temperature and
+# its optimiser) with PER (float sum-tree, running max priority, beta schedule).
+ARGS = ["algo=sac", "sampler=per", "total_steps=3000", "warmup_steps=500", "log_every=250",
+        "eval_every=500", "checkpoint_every=250", "algo.hidden_sizes=[16,16]",
+        "buffer_capacity=5000", "batch_size=32", "seeds=2", "eval_episodes=2", "progress=false",
+        "tensorboard=false"]
+TIMING = ("wall_seconds", "env_steps_per_s", "grad_steps_per_s")
+FSIZE_LIMIT_KIB = 16  # above config.yaml and a metrics file, below a checkpoint's files
+
+
+@pytest.fixture(scope="module")
+def xla_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("xla_cache")
+
+
+def cli(args: list[str], cwd: Path, cache: Path, shell_prefix: str = "") -> subprocess.Popen:
+    """``python -m cuer_jax.train ARGS`` (after ``shell_prefix`` commands in bash, if any)."""
+    command = [sys.executable, "-m", "cuer_jax.train", *args]
+    if shell_prefix:
+        command = ["bash", "-c", f'{shell_prefix}; exec "$0" "$@"', *command]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu",
+           "JAX_COMPILATION_CACHE_DIR": str(cache),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+           "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    return subprocess.Popen(command, cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 600) -> tuple[int, str]:
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out + err
+
+
+def rows(run: Path, seed: int = 0) -> list[dict]:
+    path = run / f"metrics_seed{seed}.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def untimed(run: Path) -> list[list[dict]]:
+    return [[{k: v for k, v in r.items() if k not in TIMING} for r in rows(run, s)]
+            for s in range(2)]
+
+
+def row_count(run: Path) -> int:
+    path = run / "metrics_seed0.jsonl"
+    return path.read_text().count("\n") if path.exists() else -1
+
+
+def assert_same_run(run: Path, reference: Path) -> None:
+    """Bit-identical final state (every leaf) and metrics rows."""
+    _, state, progress = ck.load_latest(run)
+    _, ref_state, ref_progress = ck.load_latest(reference)
+    assert progress.steps == ref_progress.steps == 3000
+    named, ref_named = ck.named_leaves(state), ck.named_leaves(ref_state)
+    assert list(named) == list(ref_named)
+    for name in named:
+        np.testing.assert_array_equal(named[name], ref_named[name], err_msg=name)
+        assert named[name].dtype == ref_named[name].dtype, name
+    assert untimed(run) == untimed(reference)
+    assert progress.eval_returns == ref_progress.eval_returns
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory, xla_cache: Path) -> Path:
+    root = tmp_path_factory.mktemp("reference")
+    code, out = finish(cli([*ARGS, f"run_root={root}", "run_name=ref"], root, xla_cache))
+    assert code == 0, out[-3000:]
+    return root / "ref"
+
+
+def test_sigkill_at_random_points_then_resume_is_bit_identical(
+        tmp_path: Path, reference: Path, xla_cache: Path) -> None:
+    """Kill one run with SIGKILL at several random points (the first before any checkpoint),
+    resuming after each; the final state and metrics equal the uninterrupted run's."""
+    rng = random.Random(20261214)
+    run = tmp_path / "chain"
+    targets = [0, *sorted(rng.sample(range(1, 12), 3))]  # metric rows written before the kill
+    kills, outputs = 0, []
+    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=chain"], tmp_path, xla_cache)
+    for target in targets:
+        while proc.poll() is None and row_count(run) < target:
+            time.sleep(0.01)
+        time.sleep(rng.uniform(0.0, 0.4))
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        code, out = finish(proc)
+        outputs.append(out)
+        if code == 0:
+            break
+        assert code == -signal.SIGKILL, out[-3000:]
+        proc = cli([f"resume={run}"], tmp_path, xla_cache)
+    else:
+        code, out = finish(proc)
+        outputs.append(out)
+    assert code == 0, outputs[-1][-3000:]
+    assert kills >= 3, (targets, [o[-300:] for o in outputs])
+    # The first kill came before any checkpoint; later resumes continue from one.
+    assert "no checkpoint yet, starting from the beginning" in outputs[1]
+    assert any("resuming" in o and "from env step" in o for o in outputs[2:])
+    assert_same_run(run, reference)
+
+
+def test_checkpoint_interrupted_mid_write_is_ignored(
+        tmp_path: Path, reference: Path, xla_cache: Path) -> None:
+    """Freeze the process (SIGSTOP) while orbax writes a checkpoint, SIGKILL it; the unfinished
+    checkpoint is never used and the run resumes from the previous one, bit-identical."""
+    run = tmp_path / "midwrite"
+    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=midwrite"], tmp_path, xla_cache)
+    caught = None
+    while proc.poll() is None and caught is None:
+        ckdir = run / "checkpoints"
+        tmp = [p for p in ckdir.iterdir() if ".orbax-checkpoint-tmp" in p.name] if (
+            ckdir.is_dir()) else []
+        if tmp and int(tmp[0].name.split(".")[0]) >= 1000:
+            proc.send_signal(signal.SIGSTOP)
+            while Path(f"/proc/{proc.pid}/stat").read_text().split(") ")[1][0] != "T":
+                time.sleep(0.001)
+            if tmp[0].exists():  # still unfinished while frozen: kill it mid-write
+                caught = tmp[0]
+                proc.send_signal(signal.SIGKILL)
+            proc.send_signal(signal.SIGCONT)
+        time.sleep(0.001)
+    code, out = finish(proc)
+    assert caught is not None and code == -signal.SIGKILL, f"no write was caught: {out[-2000:]}"
+    unfinished = int(caught.name.split(".")[0])
+    complete = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    assert caught.exists() and unfinished not in complete and complete
+    assert complete[-1] == unfinished - 250
+    code, out = finish(cli([f"resume={run}"], tmp_path, xla_cache))
+    assert code == 0, out[-3000:]
+    assert f"from env step {complete[-1]}" in out
+    assert not caught.exists()  # cleaned up by the resumed run
+    assert_same_run(run, reference)
+
+
+def test_sigint_finishes_the_chunk_checkpoints_and_resumes(
+        tmp_path: Path, reference: Path, xla_cache: Path) -> None:
+    run = tmp_path / "sigint"
+    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=sigint"], tmp_path, xla_cache)
+    while proc.poll() is None and row_count(run) < 3:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    code, out = finish(proc)
+    assert code == 4, out[-3000:]
+    assert "SIGINT received: finishing the current chunk" in out
+    stopped = rows(run)[-1]["env_steps"]
+    assert (f"stopped by SIGINT after env step {stopped}; checkpoint written to "
+            f"{run / 'checkpoints' / str(stopped)}. Resume with: python -m cuer_jax.train "
+            f"resume={run}") in out
+    assert "Traceback" not in out
+    assert (run / "checkpoints" / str(stopped)).is_dir() and stopped < 3000
+    assert untimed(run)[0] == untimed(reference)[0][:stopped // 250]
+    code, out = finish(cli([f"resume={run}"], tmp_path, xla_cache))
+    assert code == 0, out[-3000:]
+    assert f"from env step {stopped}" in out
+    assert_same_run(run, reference)
+
+
+def test_nan_stops_naming_seed_step_and_quantity_keeping_checkpoints(
+        tmp_path: Path, xla_cache: Path) -> None:
+    """A learning rate of 1e30 makes the first gradient steps diverge (no test hook needed)."""
+    run = tmp_path / "nan"
+    code, out = finish(cli([*ARGS, "algo.critic_lr=1e30", f"run_root={tmp_path}",
+                            "run_name=nan"], tmp_path, xla_cache))
+    assert code == 3, out[-3000:]
+    assert "Traceback" not in out
+    assert ("became nan for seed 0 by env step 750: lower the learning rates or check the "
+            f"env's rewards/observations; the last good checkpoint is {run}/checkpoints/500"
+            ) in out
+    assert [r["env_steps"] for r in rows(run)] == [250, 500]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["250", "500"]
+    _, state, progress = ck.load_latest(run)  # the last good checkpoint restores, finite
+    assert progress.steps == 500 and ck.first_nonfinite(ck.named_leaves(state)) is None
+
+
+def test_full_disk_stops_with_one_message_and_keeps_the_metrics(
+        tmp_path: Path, reference: Path, xla_cache: Path) -> None:
+    """A file size limit (``ulimit -f``) makes every write past it fail with EFBIG, as a full
+    disk fails with ENOSPC: the first checkpoint cannot be written. (The reference run filled
+    the XLA cache, so this run only reads it.)"""
+    code, out = finish(cli([*ARGS, f"run_root={tmp_path}", "run_name=full"], tmp_path,
+                           xla_cache, shell_prefix=f"trap '' XFSZ; ulimit -f {FSIZE_LIMIT_KIB}"))
+    assert code == 3, out[-3000:]
+    assert "Traceback" not in out and "ERROR" not in out
+    assert (f"training stopped: cannot write checkpoint step 250 to {tmp_path}/full/checkpoints "
+            "(File too large): free disk space or make the directory writable; no complete "
+            "checkpoint exists yet") in out
+    # The write of step 250 failed in the background; it is reported at the next checkpoint.
+    assert [r["env_steps"] for r in rows(tmp_path / "full")] == [250, 500]
+    assert not [p for p in (tmp_path / "full" / "checkpoints").iterdir() if p.name.isdigit()]
+
+
+def test_unwritable_output_dir_is_one_config_error(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    assert T.main([*ARGS, f"run_root={blocker}/runs"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("config error: cannot write the run directory ")
+    assert "(Not a directory): set run_root to a writable directory" in err
+    assert err.count("\n") == 1
+
+
+def copy_run(reference: Path, dest: Path) -> Path:
+    shutil.copytree(reference, dest)
+    return dest
+
+
+def test_resume_refuses_a_changed_config_naming_the_keys(
+        tmp_path: Path, reference: Path, capsys: pytest.CaptureFixture) -> None:
+    run = copy_run(reference, tmp_path / "run")
+    before = untimed(run)
+    assert T.main([f"resume={run}", "algo.actor_lr=0.001", "batch_size=64", "progress=true"]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"config error: cannot resume {run}: the config differs from its "
+                   "config.yaml in algo.actor_lr (0.0003 -> 0.001), batch_size (32 -> 64); "
+                   "only eval_every, checkpoint_every, keep_checkpoints, progress, tensorboard "
+                   "may change on resume (start a new run to change the others)\n")
+    # PER: total_steps sets beta's schedule, so it may not change either.
+    assert T.main([f"resume={run}", "total_steps=4000"]) == 2
+    assert "total_steps (3000 -> 4000; PER anneals beta over total_steps)" in (
+        capsys.readouterr().err)
+    assert T.main([f"resume={run}", "algo=td3"]) == 2
+    assert "config groups cannot be switched" in capsys.readouterr().err
+    assert untimed(run) == before  # nothing was touched
+
+
+def test_allowed_keys_on_resume_depend_on_the_sampler() -> None:
+    stored = C.load(["sampler=cuer"])
+    longer = C.load_over(C.to_yaml(stored), ["total_steps=50000", "eval_every=4000",
+                                            "keep_checkpoints=1"])
+    ck.check_resumable(stored, longer, Path("run"))  # CUER: total_steps only moves the end
+    assert ck.fingerprint(stored) == ck.fingerprint(longer)
+    with pytest.raises(C.ConfigError, match=r"log_every \(1000 -> 500\)"):
+        ck.check_resumable(stored, C.load_over(C.to_yaml(stored), ["log_every=500"]),
+                           Path("run"))
+    with pytest.raises(C.ConfigError, match="must be 0 .off. or a multiple of log_every"):
+        C.load(["checkpoint_every=1500"])
+    with pytest.raises(C.ConfigError, match="keep_checkpoints must be >= 1"):
+        C.load(["keep_checkpoints=0"])
+
+
+def newest(run: Path) -> Path:
+    return max((p for p in (run / "checkpoints").iterdir() if p.name.isdigit()),
+               key=lambda p: int(p.name))
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "delete_meta_file"])
+def test_corrupted_checkpoint_is_one_error_naming_the_fix(
+        tmp_path: Path, reference: Path, capsys: pytest.CaptureFixture, damage: str) -> None:
+    run = copy_run(reference, tmp_path / "run")
+    before = {p.name: p.read_bytes() for p in run.glob("*.jsonl")}
+    ckpt = newest(run)
+    data = max((p for p in (ckpt / "state").rglob("*") if p.is_file() and p.parent.name == "d"),
+               key=lambda p: p.stat().st_size)
+    if damage == "truncate":
+        data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    elif damage == "flip":
+        raw = bytearray(data.read_bytes())
+        raw[len(raw) // 2] ^= 0xFF
+        data.write_bytes(bytes(raw))
+    else:
+        (ckpt / "meta" / "metadata").unlink()
+    assert T.main([f"resume={run}"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"checkpoint error: checkpoint {ckpt} is corrupted (")
+    assert err.endswith(f"): delete that directory to resume from step {int(ckpt.name) - 250}\n")
+    assert err.count("\n") == 1
+    assert {p.name: p.read_bytes() for p in run.glob("*.jsonl")} == before
+
+
+def test_foreign_checkpoints_are_refused(tmp_path: Path, reference: Path,
+                                         capsys: pytest.CaptureFixture) -> None:
+    run = copy_run(reference, tmp_path / "run")
+    text = (run / "config.yaml").read_text()
+    (run / "config.yaml").write_text(text.replace("\nseed: 0\n", "\nseed: 7\n"))
+    assert T.main([f"resume={run}"]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"checkpoint error: {newest(run)} was written by a different run: its "
+                   f"config differs from {run / 'config.yaml'} in seed (0 -> 7); it does not "
+                   "belong to this run directory: move it away\n")
+    # An orbax checkpoint that some other program wrote.
+    import orbax.checkpoint as ocp
+
+    other = copy_run(reference, tmp_path / "other")
+    shutil.rmtree(other / "checkpoints")
+    with ocp.CheckpointManager((other / "checkpoints").resolve()) as mngr:
+        mngr.save(100, args=ocp.args.Composite(
+            state=ocp.args.StandardSave({"w": np.ones(3)})))
+    assert T.main([f"resume={other}"]) == 2
+    assert capsys.readouterr().err == (
+        f"checkpoint error: {other / 'checkpoints' / '100'} is not a cuer_jax checkpoint (it "
+        f"has no 'meta' item): remove it from {other / 'checkpoints'}\n")
+
+
+def test_state_round_trips_exactly_through_orbax(tmp_path: Path) -> None:
+    """Every leaf (uint32 keys, int32 counters and trees, float32 nets) comes back with its
+    dtype and bits; the layout check rejects a state of another shape."""
+    cfg = C.load(ARGS + ["sampler=cuer", "algo=td3"])
+    fns = loop.compile_trainer(loop.make_train(cfg))
+    rng = np.random.default_rng(0)
+
+    def scramble(x):  # arbitrary bits in every leaf, as after training
+        x = np.asarray(x)
+        if x.dtype == np.float32:
+            return rng.standard_normal(x.shape).astype(np.float32)
+        return rng.integers(0, 1000, x.shape).astype(x.dtype)
+
+    state = jax.tree.map(scramble, fns.init(loop.seed_keys(0, 2)))
+    named = {n: np.asarray(x) for n, x in ck.named_leaves(state).items()}
+    assert named["key"].dtype == np.uint32 and named["sampler/tree/levels/0"].dtype == np.int32
+    ckpts = ck.Checkpoints(tmp_path, keep=2)
+    progress = ck.Progress(250, [[{"a": 1.0}], [{"a": float("nan")}]], [250], [[1.0, 2.0]], 3.0)
+    ckpts.save(state, progress, cfg)
+    ckpts.wait()
+    template = jax.eval_shape(fns.init, loop.seed_keys(0, 2))
+    restored, back = ckpts.restore(250, template, cfg)
+    assert jax.tree_util.tree_structure(restored) == jax.tree_util.tree_structure(state)
+    for name, x in ck.named_leaves(restored).items():
+        assert x.dtype == named[name].dtype, name
+        np.testing.assert_array_equal(x, named[name], err_msg=name)
+    assert back.steps == 250 and back.rows[0] == [{"a": 1.0}] and np.isnan(back.rows[1][0]["a"])
+    bigger = C.load(ARGS + ["sampler=cuer", "algo=td3", "algo.hidden_sizes=[32,32]"])
+    other = jax.eval_shape(jax.vmap(loop.make_train(bigger).init), loop.seed_keys(0, 2))
+    with pytest.raises(ck.CheckpointError, match="was written by a different run"):
+        ckpts.restore(250, other, bigger)
+    ckpts.close()
+
+
+def test_first_nonfinite_names_seed_and_leaf() -> None:
+    named = {"a": np.zeros((3, 2), np.float32), "b": np.zeros((3,), np.int32),
+             "c": np.array([[0.0], [0.0], [np.inf]], np.float32)}
+    assert ck.first_nonfinite(named) == (2, "c")
+    named["c"][2] = 0.0
+    assert ck.first_nonfinite(named) is None
+
+
+def test_stop_request_first_signal_asks_second_forces() -> None:
+    before = signal.getsignal(signal.SIGTERM)
+    with T.StopRequest() as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        assert stop.signal_name == "SIGTERM"
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+    assert signal.getsignal(signal.SIGTERM) is before
