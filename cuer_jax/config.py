@@ -87,7 +87,8 @@ class TrainConfig:
     run_name: str | None = None  # override the generated directory name
     progress: bool = True  # progress bar on the terminal
     tensorboard: bool = True
-    checkpoint_every: int | None = None  # env steps between checkpoints; None = eval_every, 0 = off
+    # env steps between checkpoints; None = eval_every; 0 = only at the end and on SIGINT/SIGTERM
+    checkpoint_every: int | None = None
     keep_checkpoints: int = 3  # the newest N checkpoints are kept in RUN_DIR/checkpoints/
     resume: str | None = None  # a run directory to continue (python -m cuer_jax.train resume=DIR)
 
@@ -230,8 +231,8 @@ def validate(c: TrainConfig) -> None:
              f"{key} ({getattr(c, key)}) must be a multiple of log_every ({c.log_every})")
     if c.checkpoint_every is not None:
         need(c.checkpoint_every >= 0 and c.checkpoint_every % c.log_every == 0,
-             f"checkpoint_every ({c.checkpoint_every}) must be 0 (off) or a multiple of "
-             f"log_every ({c.log_every})")
+             f"checkpoint_every ({c.checkpoint_every}) must be 0 (only at the end) or a "
+             f"multiple of log_every ({c.log_every})")
     need(c.keep_checkpoints >= 1, f"keep_checkpoints must be >= 1, got {c.keep_checkpoints}")
     need(c.sampler.arity >= 2, f"sampler.arity must be >= 2, got {c.sampler.arity}")
     if c.sampler.cer_num_recent is not None:

@@ -273,7 +273,7 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
             postfix["eval"] = f"{float(np.mean(progress.eval_returns[-1])):.1f}"
         bar.set_postfix(postfix)
         bar.update(config.log_every)
-        if stop.signal_name:
+        if stop.signal_name and steps < config.total_steps:  # at the end: just finish
             raise Stopped(stop.signal_name, steps, run_dir)
 
     with StopRequest() as stop:

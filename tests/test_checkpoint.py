@@ -267,7 +267,7 @@ def test_allowed_keys_on_resume_depend_on_the_sampler() -> None:
     with pytest.raises(C.ConfigError, match=r"log_every \(1000 -> 500\)"):
         ck.check_resumable(stored, C.load_over(C.to_yaml(stored), ["log_every=500"]),
                            Path("run"))
-    with pytest.raises(C.ConfigError, match="must be 0 .off. or a multiple of log_every"):
+    with pytest.raises(C.ConfigError, match="must be 0 .only at the end. or a multiple of"):
         C.load(["checkpoint_every=1500"])
     with pytest.raises(C.ConfigError, match="keep_checkpoints must be >= 1"):
         C.load(["keep_checkpoints=0"])

@@ -1,0 +1,110 @@
+"""Checkpoint size and write/restore time for a full 1M-capacity buffer on brax Ant.
+
+Builds the real training state of ``paper=td3_ant`` (or ``paper=sac_ant``) for each sampler
+(brax ant: obs 27, action 8; 2x256 networks; 1M transitions), fills every storage and sampler
+leaf with random bits (a full buffer after 1M steps; random floats are incompressible, so the
+sizes are an upper bound), then writes it with :class:`cuer_jax.checkpoint.Checkpoints` as the
+trainer does. Columns:
+
+* state: bytes of all leaves in memory; on disk: ``du`` of the checkpoint directory;
+* blocking: time the training loop waits (host copy, CRC-32s, orbax's synchronous part);
+* write: until the checkpoint is finalised on disk (the rest runs in orbax's background thread);
+* restore: read and verify (layout, CRC-32s) into a template.
+
+Median of ``--repeats`` (default 3) writes per sampler.
+
+    python benchmarks/checkpoint.py
+    python benchmarks/checkpoint.py --repeats 5 algo=sac seeds=2
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from cuer_jax import checkpoint as ck
+from cuer_jax import config as C
+from cuer_jax import loop
+
+
+def scrambled(state: loop.TrainState, seed: int = 0) -> loop.TrainState:
+    """``state`` with random bits in every storage and sampler leaf (a full buffer)."""
+    rng = np.random.default_rng(seed)
+
+    def fill(x):
+        x = np.asarray(x)
+        if np.issubdtype(x.dtype, np.floating):
+            return rng.standard_normal(x.shape, np.float32).astype(x.dtype)
+        return rng.integers(0, 2**20, x.shape).astype(x.dtype)
+
+    return state._replace(storage=jax.tree.map(fill, state.storage),
+                          sampler=jax.tree.map(fill, state.sampler))
+
+
+def du_bytes(path: Path) -> int:
+    return int(subprocess.run(["du", "-sb", str(path)], capture_output=True, text=True,
+                              check=True).stdout.split()[0])
+
+
+def measure(overrides: list[str], repeats: int, root: Path) -> dict[str, float]:
+    cfg = C.load(["paper=td3_ant", *overrides])
+    trainer = loop.make_train(cfg)
+    keys = loop.seed_keys(cfg.seed, cfg.seeds)
+    state = scrambled(jax.device_get(jax.jit(jax.vmap(trainer.init))(keys)))
+    template = jax.eval_shape(jax.vmap(trainer.init), keys)
+    state_bytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(state))
+    blocking, write, restore, disk = [], [], [], []
+    for r in range(repeats):
+        run_dir = root / f"r{r}"
+        ckpts = ck.Checkpoints(run_dir, keep=1)
+        progress = ck.Progress(1_000_000, [[] for _ in range(cfg.seeds)], [], [], 0.0)
+        t0 = time.perf_counter()
+        ckpts.save(state, progress, cfg)
+        t1 = time.perf_counter()
+        ckpts.wait()
+        t2 = time.perf_counter()
+        restored, _ = ckpts.restore(1_000_000, template, cfg)
+        t3 = time.perf_counter()
+        ckpts.close()
+        assert ck.named_leaves(restored)["storage/data/obs"].shape[-2:] == (1_000_000, 27)
+        blocking.append(t1 - t0)
+        write.append(t2 - t0)
+        restore.append(t3 - t2)
+        disk.append(du_bytes(ckpts.path(1_000_000)))
+        del restored
+        shutil.rmtree(run_dir)
+    return {"state": state_bytes, "disk": statistics.median(disk),
+            "blocking": statistics.median(blocking), "write": statistics.median(write),
+            "restore": statistics.median(restore)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("overrides", nargs="*", help="config overrides, e.g. algo=sac seeds=2")
+    args = parser.parse_args()
+    ck.quiet_orbax_logging()
+    device = jax.devices()[0]
+    print(f"# checkpoint of a full 1M buffer, brax ant (obs 27, act 8), {device.platform}, "
+          f"jax {jax.__version__}, {time.strftime('%Y-%m-%d')}; paper=td3_ant "
+          f"{' '.join(args.overrides)}\n")
+    print("| sampler | state MB | on disk MB | blocking s | write s | write MB/s | restore s |")
+    print("|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory(dir=".") as tmp:
+        for sampler in ("uniform", "per", "cuer"):
+            m = measure([f"sampler={sampler}", *args.overrides], args.repeats, Path(tmp))
+            print(f"| {sampler} | {m['state'] / 1e6:.0f} | {m['disk'] / 1e6:.0f} | "
+                  f"{m['blocking']:.2f} | {m['write']:.2f} | {m['state'] / 1e6 / m['write']:.0f}"
+                  f" | {m['restore']:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
