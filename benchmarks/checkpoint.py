@@ -2,12 +2,13 @@
 
 Builds the real training state of ``paper=td3_ant`` (or ``paper=sac_ant``) for each sampler
 (brax ant: obs 27, action 8; 2x256 networks; 1M transitions), fills every storage and sampler
-leaf with random bits (a full buffer after 1M steps; random floats are incompressible, so the
-sizes are an upper bound), then writes it with :class:`cuer_jax.checkpoint.Checkpoints` as the
-trainer does. Columns:
+leaf with random bits (a full buffer after 1M steps; random floats barely compress, so the
+sizes are close to an upper bound), then writes it with :class:`cuer_jax.checkpoint.Checkpoints`
+as the trainer does. Columns:
 
 * state: bytes of all leaves in memory; on disk: ``du`` of the checkpoint directory;
 * blocking: time the training loop waits (host copy, CRC-32s, orbax's synchronous part);
+  copy+crc: the first two of those alone;
 * write: until the checkpoint is finalised on disk (the rest runs in orbax's background thread);
 * restore: read and verify (layout, CRC-32s) into a template.
 
@@ -61,8 +62,13 @@ def measure(overrides: list[str], repeats: int, root: Path) -> dict[str, float]:
     state = scrambled(jax.device_get(jax.jit(jax.vmap(trainer.init))(keys)))
     template = jax.eval_shape(jax.vmap(trainer.init), keys)
     state_bytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(state))
-    blocking, write, restore, disk = [], [], [], []
+    blocking, write, restore, disk, copy_crc = [], [], [], [], []
     for r in range(repeats):
+        t0 = time.perf_counter()
+        named = {n: np.array(x, copy=True) for n, x in ck.named_leaves(state).items()}
+        _ = [ck.checksum(x) for x in named.values()]
+        copy_crc.append(time.perf_counter() - t0)
+        del named
         run_dir = root / f"r{r}"
         ckpts = ck.Checkpoints(run_dir, keep=1)
         progress = ck.Progress(1_000_000, [[] for _ in range(cfg.seeds)], [], [], 0.0)
@@ -82,6 +88,7 @@ def measure(overrides: list[str], repeats: int, root: Path) -> dict[str, float]:
         del restored
         shutil.rmtree(run_dir)
     return {"state": state_bytes, "disk": statistics.median(disk),
+            "copy_crc": statistics.median(copy_crc),
             "blocking": statistics.median(blocking), "write": statistics.median(write),
             "restore": statistics.median(restore)}
 
@@ -96,14 +103,15 @@ def main() -> None:
     print(f"# checkpoint of a full 1M buffer, brax ant (obs 27, act 8), {device.platform}, "
           f"jax {jax.__version__}, {time.strftime('%Y-%m-%d')}; paper=td3_ant "
           f"{' '.join(args.overrides)}\n")
-    print("| sampler | state MB | on disk MB | blocking s | write s | write MB/s | restore s |")
-    print("|---|---|---|---|---|---|---|")
+    print("| sampler | state MB | on disk MB | blocking s | copy+crc s | write s | write MB/s "
+          "| restore s |")
+    print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory(dir=".") as tmp:
         for sampler in ("uniform", "per", "cuer"):
             m = measure([f"sampler={sampler}", *args.overrides], args.repeats, Path(tmp))
             print(f"| {sampler} | {m['state'] / 1e6:.0f} | {m['disk'] / 1e6:.0f} | "
-                  f"{m['blocking']:.2f} | {m['write']:.2f} | {m['state'] / 1e6 / m['write']:.0f}"
-                  f" | {m['restore']:.2f} |", flush=True)
+                  f"{m['blocking']:.2f} | {m['copy_crc']:.2f} | {m['write']:.2f} | "
+                  f"{m['state'] / 1e6 / m['write']:.0f} | {m['restore']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

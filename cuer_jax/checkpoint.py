@@ -15,6 +15,9 @@ place once complete, so a process killed mid-write leaves a temporary directory 
 listed as a checkpoint (and is removed when the next run opens the directory). The CRC-32s
 catch what orbax does not check: a finalised file that was later truncated or altered.
 
+jax is imported inside the functions that need it, so that the CLI can report a config error
+without importing jax.
+
 Arrays are copied to host NumPy before the (asynchronous) write: the training state is donated
 to the next jitted chunk, so orbax must never hold a reference to its device buffers. The RNG
 keys are raw ``uint32[2]`` arrays (``jax.random.PRNGKey``), which orbax stores like any other
@@ -35,7 +38,6 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import jax
 import numpy as np
 
 from cuer_jax.config import ConfigError, TrainConfig, as_dict, load_over
@@ -88,12 +90,16 @@ def _key_name(key: Any) -> str:
 
 def leaf_names(tree: Any) -> list[str]:
     """One ``a/b/c`` name per leaf, in flattening order."""
+    import jax
+
     paths = jax.tree_util.tree_flatten_with_path(tree)[0]
     return ["/".join(_key_name(k) for k in path) for path, _ in paths]
 
 
 def named_leaves(tree: Any) -> dict[str, Any]:
     """``{name: leaf}`` in flattening order (see :func:`leaf_names`)."""
+    import jax
+
     return dict(zip(leaf_names(tree), jax.tree_util.tree_leaves(tree), strict=True))
 
 
@@ -104,6 +110,8 @@ def layout(named: dict[str, Any]) -> dict[str, list]:
 
 def rebuild(template: Any, named: dict[str, Any]) -> Any:
     """The pytree of ``template``'s structure with the leaves of ``named``."""
+    import jax
+
     treedef = jax.tree_util.tree_structure(template)
     return jax.tree_util.tree_unflatten(treedef, [named[n] for n in leaf_names(template)])
 
@@ -238,6 +246,8 @@ def read_run_config(run_dir: Path, overrides: list[str]) -> tuple[TrainConfig, T
 def load_latest(run_dir: Path) -> tuple[TrainConfig, Any, Progress]:
     """``(config, state, progress)`` of a run's newest checkpoint, read only (for analysis
     and tests); ``state`` is the vmapped TrainState with NumPy leaves."""
+    import jax
+
     from cuer_jax import loop
 
     config = stored_config(run_dir)
@@ -379,6 +389,8 @@ class Checkpoints:
 
         Raises CheckpointError if the checkpoint is corrupted or belongs to another run.
         """
+        import jax
+
         args = self._ocp.args
         if not (self.path(step) / "meta").is_dir():
             raise CheckpointError(f"{self.path(step)} is not a cuer_jax checkpoint (it has no "

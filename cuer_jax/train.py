@@ -130,6 +130,10 @@ class Stopped(Exception):
                          f"python -m cuer_jax.train resume={run_dir}")
 
 
+class ForcedStop(Exception):
+    """A second SIGINT/SIGTERM stopped the run at once; the message says how to resume."""
+
+
 class StopRequest:
     """SIGINT/SIGTERM handler: the first signal asks the loop to stop after the current chunk,
     a second one stops at once (KeyboardInterrupt; the last complete checkpoint is kept)."""
@@ -281,6 +285,16 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
             if not resuming:
                 open_outputs()
             loop.run(config, on_chunk, restore if resuming else None)
+        except KeyboardInterrupt:
+            where = ckpts.last_good()
+            ckpts.close(raise_errors=False)
+            raise ForcedStop(f"interrupted: the metrics so far are kept and {where}; continue "
+                             f"with python -m cuer_jax.train resume={run_dir}") from None
+        except OSError as err:  # a metrics or TensorBoard write (checkpoints raise their own)
+            where = ckpts.last_good()
+            ckpts.close(raise_errors=False)
+            raise TrainingError(f"cannot write to {run_dir} ({err.strerror or err}): free disk "
+                                f"space or make it writable; {where}") from None
         except BaseException:
             ckpts.close(raise_errors=False)
             raise
@@ -355,6 +369,9 @@ def main(argv: list[str] | None = None) -> int:
     except Stopped as err:
         print(str(err), file=sys.stderr)
         return 4
+    except ForcedStop as err:
+        print(str(err), file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
         where = f"python -m cuer_jax.train resume={resume_dir}" if resume_dir else (
             "python -m cuer_jax.train resume=<the run directory>")
