@@ -33,6 +33,7 @@ import json
 import logging
 import os
 import re
+import sys
 import zlib
 from collections.abc import Iterable
 from pathlib import Path
@@ -267,8 +268,26 @@ def load_latest(run_dir: Path) -> tuple[TrainConfig, Any, Progress]:
 # ----------------------------------------------------------------------------- orbax I/O
 
 def quiet_orbax_logging() -> None:
-    """orbax logs its own tracebacks through absl; the CLI reports errors in one line."""
+    """The CLI reports checkpoint errors in one line, so silence orbax's own reports of them.
+
+    orbax logs the traceback of a failed write through absl; and after a failed read or write,
+    a tensorstore callback may still be scheduled on orbax's already closed asyncio loop, which
+    Python prints as "Exception ignored ... RuntimeError: Event loop is closed". Only that
+    exception is dropped; every other unraisable exception still reaches the previous hook.
+    """
     logging.getLogger("absl").setLevel(logging.CRITICAL)
+    previous = sys.unraisablehook
+    if getattr(previous, "_cuer_jax_filter", False):
+        return
+
+    def hook(unraisable: Any) -> None:
+        err = unraisable.exc_value
+        if isinstance(err, RuntimeError) and str(err) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook._cuer_jax_filter = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
 
 
 def _reason(err: BaseException) -> str:
