@@ -53,8 +53,10 @@ FORMAT_VERSION = 1
 # total_steps only moves the end (except for PER, see allowed_on_resume).
 RESUME_ALLOWED = ("total_steps", "eval_every", "checkpoint_every", "keep_checkpoints",
                   "progress", "tensorboard")
-# Not compared at all: the run directory is given by resume= itself.
-RESUME_IGNORED = ("resume", "run_root", "run_name")
+# Not compared at all: the run directory is given by resume= itself; each process of a
+# multi-process run resumes its own block (checkpoints/process{id}) with its own id.
+RESUME_IGNORED = ("resume", "run_root", "run_name", "distributed.process_id",
+                  "distributed.coordinator_address")
 
 
 class CheckpointError(RuntimeError):
@@ -308,17 +310,30 @@ def _reason(err: BaseException) -> str:
 class Checkpoints:
     """The checkpoints of one run directory (an orbax ``CheckpointManager``)."""
 
-    def __init__(self, run_dir: Path, keep: int, read_only: bool = False):
+    def __init__(self, run_dir: Path, keep: int, read_only: bool = False,
+                 process: int | None = None):
         import orbax.checkpoint as ocp
 
         self.run_dir = run_dir
+        # One directory per process of a multi-process run (each holds its own seeds).
         self.directory = run_dir / CHECKPOINTS
+        if process is not None:
+            self.directory = self.directory / f"process{process}"
         self._ocp = ocp
         # cleanup_tmp_directories: a write interrupted by a kill left <step>.orbax-checkpoint-
         # tmp*; orbax never lists it as a step, and removes it here.
+        multi = {}
+        import jax
+
+        if jax.process_count() > 1:
+            # Under jax.distributed orbax by default lets process 0 write for all and syncs the
+            # others at barriers; here each process saves its own seeds, alone.
+            me = jax.process_index()
+            multi["multiprocessing_options"] = ocp.options.MultiprocessingOptions(
+                primary_host=me, active_processes={me})
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=not read_only, read_only=read_only,
-            cleanup_tmp_directories=not read_only, enable_async_checkpointing=True)
+            cleanup_tmp_directories=not read_only, enable_async_checkpointing=True, **multi)
         try:
             self._manager = ocp.CheckpointManager(self.directory.resolve(), options=options)
         except Exception as err:  # orbax raises OSError/ValueError subclasses

@@ -68,10 +68,22 @@ class SamplerConfig:
 
 
 @dataclass
+class DistributedConfig:
+    """Several processes (hosts) sharing one run: each runs a block of the seeds."""
+
+    num_processes: int = 1  # 1 = a single process, nothing to coordinate
+    process_id: int = 0  # this process, in [0, num_processes)
+    # host:port of process 0 for jax.distributed.initialize; None = independent processes
+    # (e.g. a SLURM array), "auto" = let JAX detect the cluster (SLURM, Open MPI, ...)
+    coordinator_address: str | None = None
+
+
+@dataclass
 class TrainConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
     paper: dict | None = None  # set by configs/paper/*.yaml (a record of the protocol)
     seed: int = 0
     seeds: int = 1  # independent seeds run at once with jax.vmap
@@ -115,7 +127,8 @@ def _valid_keys(full_key: str) -> list[str]:
         hint = {f.name: f for f in fields(node)}.get(part) if is_dataclass(node) else None
         if hint is None:
             return []
-        node = {"env": EnvConfig, "algo": AlgoConfig, "sampler": SamplerConfig}.get(part)
+        node = {"env": EnvConfig, "algo": AlgoConfig, "sampler": SamplerConfig,
+                "distributed": DistributedConfig}.get(part)
     return [f.name for f in fields(node)] if is_dataclass(node) else []
 
 
@@ -236,6 +249,16 @@ def validate(c: TrainConfig) -> None:
              f"multiple of log_every ({c.log_every})")
     need(c.keep_checkpoints >= 1, f"keep_checkpoints must be >= 1, got {c.keep_checkpoints}")
     need(c.sampler.arity >= 2, f"sampler.arity must be >= 2, got {c.sampler.arity}")
+    d = c.distributed
+    need(d.num_processes >= 1, f"distributed.num_processes must be >= 1, got {d.num_processes}")
+    need(0 <= d.process_id < d.num_processes,
+         f"distributed.process_id ({d.process_id}) must be in [0, distributed.num_processes="
+         f"{d.num_processes})")
+    need(c.seeds % d.num_processes == 0,
+         f"seeds ({c.seeds}) do not divide over distributed.num_processes ({d.num_processes}): "
+         "set seeds to a multiple of it")
+    need(d.num_processes == 1 or c.run_name is not None,
+         "several processes write one run directory: set run_name (the same on every process)")
     if c.sampler.cer_num_recent is not None:
         need(1 <= c.sampler.cer_num_recent <= c.batch_size,
              f"sampler.cer_num_recent must be in [1, batch_size={c.batch_size}]")

@@ -45,8 +45,9 @@ def make_run_dir(config: TrainConfig) -> Path:
     name = config.run_name or (f"{config.env.name}__{config.algo.name}__"
                                f"{sampler_label(config)}__{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir = Path(config.run_root) / name
+    shared = config.distributed.num_processes > 1  # every process writes into the same dir
     try:
-        run_dir.mkdir(parents=True, exist_ok=False)
+        run_dir.mkdir(parents=True, exist_ok=shared)
         probe = run_dir / ".write_test"
         probe.write_text("ok")
         probe.unlink()
@@ -80,8 +81,9 @@ def _row(metrics: dict, seed: int, extra: dict) -> dict:
     return row
 
 
-def check_finite(metrics: dict, seeds: int) -> None:
-    """Stop at the first NaN/inf loss, Q value or priority, naming seed, step and quantity."""
+def check_finite(metrics: dict, seeds: int, first: int = 0) -> None:
+    """Stop at the first NaN/inf loss, Q value or priority, naming seed, step and quantity
+    (``first``: the global index of this process's first seed)."""
     watched = [k for k in metrics if k.endswith("_loss") or k in ("q_mean", "alpha")]
     steps = np.asarray(metrics["env_steps"])
     for key in watched:
@@ -89,13 +91,13 @@ def check_finite(metrics: dict, seeds: int) -> None:
         bad = np.nonzero(~np.isfinite(values))[0]
         if bad.size:
             s = int(bad[0])
-            raise TrainingError(f"{key} became {values[s]} for seed {s} by env step "
+            raise TrainingError(f"{key} became {values[s]} for seed {first + s} by env step "
                                 f"{int(steps[s])}: lower the learning rates or check the env's "
                                 "rewards/observations")
     bad_priorities = np.asarray(metrics.get("replay/nonfinite_priorities", np.zeros(seeds)))
     if (bad_priorities > 0).any():
         s = int(np.nonzero(bad_priorities > 0)[0][0])
-        raise TrainingError(f"PER received NaN/inf TD errors for seed {s} by env step "
+        raise TrainingError(f"PER received NaN/inf TD errors for seed {first + s} by env step "
                             f"{int(steps[s])}: the critic diverged; lower the learning rates")
 
 
@@ -167,9 +169,33 @@ def checkpoint_due(config: TrainConfig, steps: int) -> bool:
 def train(config: TrainConfig) -> Path:
     """Run ``config`` in a new run directory with logging, progress, outputs and checkpoints.
     Returns the run directory."""
+    start_distributed(config)
     run_dir = make_run_dir(config)
-    (run_dir / "config.yaml").write_text(to_yaml(config))
+    if config.distributed.process_id == 0:
+        (run_dir / "config.yaml").write_text(to_yaml(config))
     return _train(config, run_dir, resuming=False)
+
+
+def start_distributed(config: TrainConfig) -> None:
+    """``jax.distributed.initialize`` for a coordinated multi-process run (before any JAX
+    computation). Independent processes (no coordinator) need nothing."""
+    d = config.distributed
+    if d.coordinator_address is None:
+        return
+    import jax
+
+    try:
+        if d.coordinator_address == "auto":
+            jax.distributed.initialize()
+        else:
+            jax.distributed.initialize(d.coordinator_address, d.num_processes, d.process_id)
+    except Exception as err:  # JAX raises RuntimeError/ValueError with long texts
+        raise ConfigError(f"jax.distributed.initialize failed ({str(err).splitlines()[0]}): "
+                          "check distributed.coordinator_address (host:port of process 0), "
+                          "distributed.num_processes and distributed.process_id") from None
+    if jax.process_count() != d.num_processes:
+        raise ConfigError(f"JAX sees {jax.process_count()} processes but "
+                          f"distributed.num_processes is {d.num_processes}: make them agree")
 
 
 def resume(run_dir: Path, overrides: list[str]) -> Path:
@@ -177,6 +203,7 @@ def resume(run_dir: Path, overrides: list[str]) -> Path:
     from cuer_jax import checkpoint
 
     _, config = checkpoint.read_run_config(run_dir, overrides)
+    start_distributed(config)
     return _train(config, run_dir, resuming=True)
 
 
@@ -187,8 +214,13 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
     from cuer_jax import checkpoint, loop
 
     checkpoint.quiet_orbax_logging()
-    seeds = config.seeds
-    ckpts = checkpoint.Checkpoints(run_dir, config.keep_checkpoints)
+    dist = config.distributed
+    multi = dist.num_processes > 1
+    # This process's block of the global seeds; files are named by the global seed index.
+    where = loop.placement(config, dist.process_id, dist.num_processes)
+    seeds, first = where.num_seeds, where.first_seed
+    ckpts = checkpoint.Checkpoints(run_dir, config.keep_checkpoints,
+                                   process=dist.process_id if multi else None)
     progress = checkpoint.Progress.empty(seeds)
     files: list = []
     writers: list = []
@@ -200,7 +232,7 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
         """Metrics files, TensorBoard writers and the progress bar, continuing ``progress``."""
         nonlocal bar
         for i in range(seeds):
-            path = run_dir / f"metrics_seed{i}.jsonl"
+            path = run_dir / f"metrics_seed{first + i}.jsonl"
             checkpoint.write_rows(path, progress.rows[i])
             files.append(open(path, "a"))  # noqa: SIM115
         if config.tensorboard:
@@ -208,8 +240,8 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
 
             # purge_step hides events a killed run logged after the checkpoint.
             purge = progress.steps + 1 if resuming else None
-            writers.extend(SummaryWriter(str(run_dir / "tb" / f"seed{i}"), purge_step=purge)
-                           for i in range(seeds))
+            writers.extend(SummaryWriter(str(run_dir / "tb" / f"seed{first + i}"),
+                                         purge_step=purge) for i in range(seeds))
         bar = tqdm(total=config.total_steps, initial=progress.steps, unit="step",
                    disable=not config.progress, dynamic_ncols=True, desc=title)
 
@@ -225,7 +257,8 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
         if progress.steps > config.total_steps:
             raise ConfigError(f"total_steps ({config.total_steps}) is below the "
                               f"{progress.steps} env steps this run has done: raise total_steps")
-        checkpoint.write_text_atomic(run_dir / "config.yaml", to_yaml(config))
+        if dist.process_id == 0:
+            checkpoint.write_text_atomic(run_dir / "config.yaml", to_yaml(config))
         print(f"resuming {run_dir} from env step {progress.steps} (checkpoint "
               f"{ckpts.path(step)})", file=sys.stderr)
         start = last = time.perf_counter() - progress.wall_seconds
@@ -236,7 +269,7 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
         nonlocal last, progress
         now = time.perf_counter()
         try:
-            check_finite(metrics, seeds)
+            check_finite(metrics, seeds, first)
         except TrainingError as err:
             raise TrainingError(f"{err}; {ckpts.last_good()}") from None
         steps = int(np.asarray(metrics["env_steps"])[0])
@@ -253,6 +286,7 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
             progress.eval_returns.append(np.nanmean(returns, axis=1).tolist())
         for i in range(seeds):
             row = _row(metrics, i, extra)
+            row["seed"] = first + i
             if returns is not None:
                 row["eval_return_mean"] = float(np.nanmean(returns[i]))
                 row["eval_return_std"] = float(np.nanstd(returns[i]))
@@ -269,7 +303,8 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
                 jax.device_get(state.agent)))
             if bad is not None:
                 raise TrainingError(f"agent parameter {bad[1]} became non-finite for seed "
-                                    f"{bad[0]} by env step {steps}: lower the learning rates; "
+                                    f"{first + bad[0]} by env step {steps}: lower the "
+                                    "learning rates; "
                                     f"{ckpts.last_good()}")
             ckpts.save(state, progress, config)
         postfix = {"sps": f"{extra['env_steps_per_s']:.0f}"}
@@ -284,7 +319,7 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
         try:
             if not resuming:
                 open_outputs()
-            loop.run(config, on_chunk, restore if resuming else None)
+            loop.run(config, on_chunk, restore if resuming else None, where)
         except KeyboardInterrupt:
             where = ckpts.last_good()
             ckpts.close(raise_errors=False)
@@ -309,15 +344,17 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
                 w.close()
     wall = time.perf_counter() - start
     returns = np.asarray(progress.eval_returns)  # [evals, seeds]
-    plot_curve(run_dir / "learning_curve.png", progress.eval_steps, returns, title)
-    summary = summarise(config, progress.eval_steps, returns, wall, run_dir)
-    (run_dir / "summary.txt").write_text(summary + "\n")
+    # Each process of a multi-process run summarises its own seeds (the report merges them).
+    suffix = f"_process{dist.process_id}" if multi else ""
+    plot_curve(run_dir / f"learning_curve{suffix}.png", progress.eval_steps, returns, title)
+    summary = summarise(config, progress.eval_steps, returns, wall, run_dir, seeds)
+    (run_dir / f"summary{suffix}.txt").write_text(summary + "\n")
     print(summary)
     return run_dir
 
 
 def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: float,
-              run_dir: Path) -> str:
+              run_dir: Path, seeds: int) -> str:
     mean, half = confidence_interval(returns[-1:], axis=1)
     first_mean = float(np.mean(returns[0]))
     best = int(np.argmax(returns.mean(axis=1)))
@@ -325,12 +362,12 @@ def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: 
     lines = [
         f"run      {run_dir}",
         f"task     {config.env.name} | {config.algo.name} | {sampler_label(config)} | "
-        f"{config.seeds} seed(s) | {config.total_steps} env steps each",
+        f"{seeds} seed(s) | {config.total_steps} env steps each",
         f"eval     first ({steps[0]} steps): {first_mean:.1f}   "
         f"final ({steps[-1]} steps): {float(mean[0]):.1f} +- {float(half[0]):.1f} (95% CI)",
         f"best     {float(returns[best].mean()):.1f} at {steps[best]} steps",
         f"seeds    final returns: {per_seed}",
-        f"time     {wall:.0f} s, {config.total_steps * config.seeds / wall:.0f} env-steps/s "
+        f"time     {wall:.0f} s, {config.total_steps * seeds / wall:.0f} env-steps/s "
         "(compilation included)",
         f"files    metrics_seed*.jsonl, tb/, learning_curve.png, config.yaml in {run_dir}",
     ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import loop, sharding
+from cuer_jax import loop, results, sharding
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -67,3 +68,51 @@ def test_config_error_names_the_keys() -> None:
     with pytest.raises(C.ConfigError, match=r"devices=2 but only 1 cpu device\(s\) are visible.*"
                                             r"config keys seeds, devices"):
         loop.placement(cfg)
+
+
+def test_two_coordinated_processes_write_one_run_equal_to_a_single_process(
+        tmp_path: Path) -> None:
+    """jax.distributed on CPU: 2 processes x 2 seeds into one run dir == 1 process x 4 seeds."""
+    common = ["total_steps=1000", "warmup_steps=500", "log_every=250", "eval_every=500",
+              "algo.hidden_sizes=[16,16]", "buffer_capacity=3000", "batch_size=32",
+              "eval_episodes=2", "seeds=4", "progress=false", "tensorboard=false",
+              f"run_root={tmp_path}"]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
+    env.pop("XLA_FLAGS", None)
+    with socket.socket() as s:  # a free port for the coordinator
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    cmd = [sys.executable, "-m", "cuer_jax.train", *common]
+    procs = [subprocess.Popen([*cmd, "run_name=multi", "distributed.num_processes=2",
+                               f"distributed.process_id={p}",
+                               f"distributed.coordinator_address=localhost:{port}"],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for p in (0, 1)]
+    single = subprocess.run([*cmd, "run_name=single"], env=env, capture_output=True, text=True,
+                            timeout=900)
+    for proc in procs:
+        _, err = proc.communicate(timeout=900)
+        assert proc.returncode == 0, err[-2000:]
+    assert single.returncode == 0, single.stderr[-2000:]
+    multi, alone = results.load_metrics(tmp_path / "multi"), results.load_metrics(
+        tmp_path / "single")
+    assert sorted(multi) == sorted(alone) == [0, 1, 2, 3]
+    for seed in alone:
+        assert results.without_timings(multi[seed]) == results.without_timings(alone[seed])
+        assert [row["seed"] for row in multi[seed]] == [seed] * len(multi[seed])
+    run = tmp_path / "multi"
+    assert (run / "config.yaml").exists()
+    for p in (0, 1):  # each process keeps its own checkpoints and summary
+        assert (run / "checkpoints" / f"process{p}" / "1000").is_dir()
+        assert (run / f"summary_process{p}.txt").exists()
+
+
+def test_multi_process_config_errors() -> None:
+    with pytest.raises(C.ConfigError, match="set run_name"):
+        C.load(["seeds=4", "distributed.num_processes=2"])
+    with pytest.raises(C.ConfigError, match=r"seeds \(3\) do not divide over "
+                                            r"distributed.num_processes \(2\)"):
+        C.load(["seeds=3", "distributed.num_processes=2", "run_name=x"])
+    with pytest.raises(C.ConfigError, match=r"distributed.process_id \(2\) must be in"):
+        C.load(["seeds=4", "distributed.num_processes=2", "distributed.process_id=2",
+                "run_name=x"])
