@@ -234,7 +234,7 @@ def read_run_config(run_dir: Path, overrides: list[str]) -> tuple[TrainConfig, T
     """
     stored = stored_config(run_dir)
     try:
-        probe = run_dir / ".write_test"
+        probe = run_dir / f".write_test_{os.getpid()}"  # per process: resumes may share it
         probe.write_text("ok")
         probe.unlink()
     except OSError as err:

@@ -48,7 +48,7 @@ def make_run_dir(config: TrainConfig) -> Path:
     shared = config.distributed.num_processes > 1  # every process writes into the same dir
     try:
         run_dir.mkdir(parents=True, exist_ok=shared)
-        probe = run_dir / ".write_test"
+        probe = run_dir / f".write_test_{os.getpid()}"  # per process: runs may share the dir
         probe.write_text("ok")
         probe.unlink()
     except FileExistsError:
