@@ -29,7 +29,9 @@ class EnvConfig:
     name: str = "pendulum"  # see cuer_jax.envs.make_env for the valid names
     num_envs: int = 1  # E: environments stepped per iteration
     episode_length: int | None = None  # time limit; None = the env's default
-    backend: str | None = None  # brax physics pipeline (mjx, generalized, positional, spring)
+    # brax physics pipeline (mjx, generalized, positional, spring), or 'gymnasium' for the
+    # host loop (the default for a Gymnasium id such as HalfCheetah-v4)
+    backend: str | None = None
 
 
 @dataclass

@@ -1,7 +1,9 @@
 """The jitted training loop: ``make_train(config)`` builds pure functions over one seed's state.
 
 One iteration: E env steps -> sampler.on_add(slots) -> G x (sampler.sample -> gather ->
-agent.update -> sampler.on_sampled) -> storage write. The batch already sees this step's
+agent.update -> sampler.on_sampled) -> storage write; everything after the env step is the
+shared :class:`~cuer_jax.learner.Learner`, which the Gymnasium host loop (``host_loop.py``)
+uses too. The batch already sees this step's
 transitions (``storage.gather_pending``); writing them after the gradient steps is only an
 ordering that lets XLA update the buffer in place. A chunk is a ``lax.scan`` over
 ``log_every / E`` iterations; the host vmaps chunks over seeds, jits them with the state
@@ -22,15 +24,11 @@ import jax.numpy as jnp
 from cuer_jax import replay
 from cuer_jax.agents import Agent, SACConfig, TD3Config, Transition, make_sac, make_td3
 from cuer_jax.config import ConfigError, TrainConfig
-from cuer_jax.envs import VecEnv, make_env
+from cuer_jax.envs import VecEnv, make_env, uses_host_loop
+from cuer_jax.learner import Learner, episode_stats, make_learner
 from cuer_jax.replay import storage as replay_storage
 
 Array = jax.Array
-
-
-# Up to this many gradient steps per iteration are unrolled (see grad_steps below); beyond,
-# a scan keeps compile time bounded and amortises its buffer copy over the steps.
-UNROLL_GRAD_STEPS = 8
 
 
 class TrainState(NamedTuple):
@@ -57,6 +55,7 @@ class Trainer(NamedTuple):
     env: VecEnv
     eval_env: VecEnv
     iters_per_chunk: int
+    learner: Learner  # the post-env-step code shared with the host loop (learner.py)
 
 
 def build_agent(config: TrainConfig, obs_dim: int, action_dim: int) -> Agent:
@@ -112,87 +111,40 @@ def make_train(config: TrainConfig) -> Trainer:
         raise ConfigError(f"sampler: {err} (config keys: capacity is buffer_capacity; "
                           "initial_quota is sampler.initial_quota)") from None
     iters = config.log_every // e
+    learner = make_learner(agent, sampler, env.obs_dim, env.action_dim, e, config.grad_steps,
+                           config.buffer_capacity)
 
     def init(key: Array) -> TrainState:
         k_agent, k_env, key = jax.random.split(key, 3)
-        env_state, obs = env.reset(k_env)
-        example = Transition(obs=obs[0], action=jnp.zeros((env.action_dim,), jnp.float32),
-                             reward=jnp.zeros((), jnp.float32), next_obs=obs[0],
-                             terminal=jnp.zeros((), jnp.float32))
-        return TrainState(agent.init(k_agent), sampler.init(),
-                          replay_storage.init(example, config.buffer_capacity), env_state, key,
+        env_state, _ = env.reset(k_env)
+        agent_state, sampler_state, storage = learner.init(k_agent)
+        return TrainState(agent_state, sampler_state, storage, env_state, key,
                           jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
     def collect(state: TrainState, action: Array, key: Array):
-        """Step the envs and register the new transitions with the sampler; the storage write
-        itself is left to the caller (see ``train_iteration``)."""
+        """Step the envs; the transition goes to the shared learner (``learner.py``)."""
         obs = state.env.obs
         env_state, ts = env.step(state.env, action, key)
         transition = Transition(obs=obs, action=action, reward=ts.reward, next_obs=ts.next_obs,
                                 terminal=ts.terminated)
-        slots = replay_storage.next_slots(state.storage, e)
-        sampler_state = sampler.on_add(state.sampler, slots)
-        done = jnp.maximum(ts.terminated, ts.truncated)
-        episodes = {"episode_return_sum": jnp.sum(ts.episode_return * done),
-                    "episodes": jnp.sum(done), "reward_mean": ts.reward.mean()}
-        state = state._replace(env=env_state, sampler=sampler_state, env_steps=state.env_steps + e)
-        return state, transition, slots, episodes
-
-    def grad_steps(agent_state, sampler_state, storage, pending, pending_slots, key):
-        """G gradient steps reading the buffer as if ``pending`` were already stored."""
-        def grad_step(carry, step_key):
-            agent_state, sampler_state = carry
-            k_sample, k_update = jax.random.split(step_key)
-            batch = sampler.sample(sampler_state, k_sample)
-            data = replay_storage.gather_pending(storage, batch.indices, pending, pending_slots)
-            agent_state, info = agent.update(agent_state, data, batch.weights, k_update)
-            sampler_state = sampler.on_sampled(sampler_state, batch.indices, info["td_error"])
-            scalars = {k: v for k, v in info.items() if jnp.ndim(v) == 0}
-            return (agent_state, sampler_state), scalars
-
-        keys = jax.random.split(key, config.grad_steps)
-        if config.grad_steps > UNROLL_GRAD_STEPS:
-            return jax.lax.scan(grad_step, (agent_state, sampler_state), keys)
-        # Unrolled: a nested while loop that reads the storage makes XLA copy the whole buffer
-        # into it every iteration.
-        carry, infos = (agent_state, sampler_state), []
-        for g in range(config.grad_steps):
-            carry, info = grad_step(carry, keys[g])
-            infos.append(info)
-        return carry, jax.tree.map(lambda *xs: jnp.stack(xs), *infos)
+        episodes = episode_stats(ts.reward, jnp.maximum(ts.terminated, ts.truncated),
+                                 ts.episode_return)
+        return state._replace(env=env_state), transition, episodes
 
     def warmup_iteration(state: TrainState, _):
         key, k_act, k_env = jax.random.split(state.key, 3)
         action = jax.random.uniform(k_act, (e, env.action_dim), jnp.float32, -1.0, 1.0)
-        state, transition, _, episodes = collect(state._replace(key=key), action, k_env)
-        storage, _ = replay_storage.add(state.storage, transition)
-        return state._replace(storage=storage), episodes
+        state, transition, episodes = collect(state._replace(key=key), action, k_env)
+        return learner.store(state, transition), episodes
 
     def train_iteration(state: TrainState, _):
         key, k_act, k_env, k_update = jax.random.split(state.key, 4)
         action = agent.act(state.agent, state.env.obs, k_act, False)
-        state, transition, slots, episodes = collect(state._replace(key=key), action, k_env)
-        # Learn first (the batch sees this step's transitions through gather_pending), write
-        # after: reading the buffer after writing it in the same step made XLA:CPU copy the
-        # whole buffer every iteration (6.6 vs 1.4 ms per step at 1M vs 10k capacity).
-        (agent_state, sampler_state), infos = grad_steps(state.agent, state.sampler,
-                                                         state.storage, transition, slots,
-                                                         k_update)
-        storage, _ = replay_storage.add(state.storage, transition)
-        state = state._replace(agent=agent_state, sampler=sampler_state, storage=storage,
-                               grad_steps=state.grad_steps + config.grad_steps)
-        return state, {**episodes, **jax.tree.map(jnp.mean, infos)}
+        state, transition, episodes = collect(state._replace(key=key), action, k_env)
+        state, infos = learner.learn(state, transition, k_update)
+        return state, {**episodes, **infos}
 
-    def summarise(state: TrainState, per_iter: dict[str, Array]):
-        metrics = {k: v.mean() for k, v in per_iter.items()
-                   if k not in ("episode_return_sum", "episodes")}
-        metrics["episodes"] = per_iter["episodes"].sum()
-        metrics["train_episode_return"] = (per_iter["episode_return_sum"].sum()
-                                           / jnp.maximum(metrics["episodes"], 1.0))
-        metrics.update({f"replay/{k}": v for k, v in sampler.diagnostics(state.sampler).items()})
-        metrics["env_steps"] = state.env_steps
-        metrics["grad_steps"] = state.grad_steps
-        return replay.reset_window(state.sampler), metrics
+    summarise = learner.summarise
 
     def warmup_chunk(state: TrainState):
         state, per_iter = jax.lax.scan(warmup_iteration, state, None, length=iters)
@@ -224,7 +176,7 @@ def make_train(config: TrainConfig) -> Trainer:
         return jnp.where(finished, returns, jnp.nan)
 
     return Trainer(init, warmup_chunk, train_chunk, evaluate, agent, sampler, env, eval_env,
-                   iters)
+                   iters, learner)
 
 
 class Compiled(NamedTuple):
@@ -278,6 +230,10 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
     ``on_chunk(state, metrics, eval_returns_or_None)`` is called after every chunk (host side).
     Returns the final state and the list of per-chunk host metrics.
     """
+    if uses_host_loop(config.env.name, config.env.backend):
+        from cuer_jax import host_loop  # Gymnasium envs: stepped on the host
+
+        return host_loop.run(config, on_chunk)
     trainer = make_train(config)
     fns = compile_trainer(trainer)
     state = fns.init(seed_keys(config.seed, config.seeds))

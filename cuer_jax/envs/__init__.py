@@ -8,11 +8,16 @@
   trivial test env ``'fast'`` (time limit 1000), ``backend`` one of ``'generalized'``,
   ``'mjx'``, ``'positional'``, ``'spring'`` (None: brax's default, 'generalized'). brax is
   imported only when a brax env is made.
+
+The thesis's exact Gymnasium tasks (:data:`GYM_ENV_IDS`, e.g. ``'HalfCheetah-v4'``) are not
+jittable ``VecEnv``s: they run on the host in the host loop (``cuer_jax/host_loop.py``, envs in
+``gym_env.py``); :func:`uses_host_loop` tells which backend a config needs.
 """
 
 from __future__ import annotations
 
 from cuer_jax.envs.base import EnvState, EnvStep, VecEnv, build_vec_env
+from cuer_jax.envs.gym_env import GYM_BACKEND, GYM_ENV_IDS
 from cuer_jax.envs.pendulum import make_pendulum
 from cuer_jax.envs.pointmass import make_pointmass
 
@@ -25,6 +30,9 @@ BRAX_BACKENDS: tuple[str, ...] = ("generalized", "mjx", "positional", "spring")
 ENV_NAMES: tuple[str, ...] = NATIVE_ENVS + BRAX_TASKS
 
 __all__ = [
+    "GYM_BACKEND",
+    "GYM_ENV_IDS",
+    "uses_host_loop",
     "BRAX_BACKENDS",
     "BRAX_TASKS",
     "ENV_NAMES",
@@ -36,6 +44,12 @@ __all__ = [
     "make_pendulum",
     "make_pointmass",
 ]
+
+
+def uses_host_loop(name: str, backend: str | None) -> bool:
+    """True for the Gymnasium host-loop backend: ``backend='gymnasium'``, or a Gymnasium id
+    with no backend given."""
+    return backend == GYM_BACKEND or (backend is None and name in GYM_ENV_IDS)
 
 
 def make_env(
@@ -75,4 +89,8 @@ def make_env(
 
         length = DEFAULT_EPISODE_LENGTH if episode_length is None else episode_length
         return make_brax_env(name, num_envs, length, backend)
-    raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+    if uses_host_loop(name, backend):
+        raise ValueError(f"{name!r} is a Gymnasium env: it runs in the host loop "
+                         "(cuer_jax.host_loop.run), not as a jittable VecEnv")
+    raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)} (jitted), "
+                     f"{', '.join(GYM_ENV_IDS)} (Gymnasium, host loop)")

@@ -1,0 +1,239 @@
+"""Host-side Gymnasium environments for the host-loop backend (``cuer_jax/host_loop.py``).
+
+The thesis's exact tasks (MuJoCo v4/v5, LunarLanderContinuous, Pendulum) run on the host as
+one ``gymnasium.vector.SyncVectorEnv`` of seeds x E sub-envs (sub-env ``s * E + i`` is env i of
+seed s). Episode handling:
+
+* **Autoreset mode SAME_STEP.** A sub-env whose episode ends is reset inside the same
+  ``step``: the returned observation is the first one of the new episode, and the real final
+  observation is ``info["final_obs"][i]`` (mask ``info["_final_obs"]``). So every step is a
+  transition: ``(obs_t, a_t, r_t, final-or-next obs, terminated)``, and no step is a reset
+  step to skip (Gymnasium's default NEXT_STEP mode spends the step after an episode end on the
+  reset, with a zero reward; that step is not a transition). :func:`split_final_obs` builds
+  the pair (observation to act on next, true next observation) and checks that a final
+  observation came with every episode end.
+* **Terminal vs truncated** as Gymnasium reports them: ``terminated`` (no bootstrap) is
+  stored as the transition's terminal flag; ``truncated`` (the ``TimeLimit`` wrapper's time
+  limit) bootstraps from the true final observation. A step that is both counts as terminal.
+* **Actions**: the policy acts in [-1, 1]; :func:`rescale_action` maps that affinely onto each
+  env's own ``Box`` bounds (Humanoid's are [-0.4, 0.4], Pendulum's [-2, 2]). The replay stores
+  the [-1, 1] action.
+* Observations and rewards are cast to float32 on the host.
+
+Seeding: the train sub-envs are reset once with seeds from ``np.random.SeedSequence`` of
+(config seed, seed index, sub-env); later episodes continue each env's own generator, so a run
+reproduces exactly. Evaluation uses separate env instances (:class:`EvalEnvs`), reset with
+seeds derived from the evaluation's env step, stepped with the deterministic policy until
+each has finished one episode.
+
+gymnasium, mujoco and Box2D are imported only here, only when such an env is built.
+"""
+
+from __future__ import annotations
+
+import importlib
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+# The tasks the host loop is tested on; keys are Gymnasium ids, values the module each needs.
+GYM_ENVS: dict[str, str] = {
+    **{f"{task}-{v}": "mujoco" for task in ("Ant", "HalfCheetah", "Hopper", "Humanoid",
+                                            "Walker2d") for v in ("v4", "v5")},
+    "LunarLanderContinuous-v3": "Box2D",
+    "Pendulum-v1": "gymnasium",
+}
+GYM_ENV_IDS: tuple[str, ...] = tuple(GYM_ENVS)
+GYM_BACKEND = "gymnasium"
+INSTALL_HINT = "pip install -e '.[gym]' (gymnasium[mujoco,box2d])"
+
+
+class GymEnvError(ValueError):
+    """An env that cannot be built: unknown id, or its optional dependency is missing."""
+
+
+def check_env_id(env_id: str) -> None:
+    """Refuse an unknown id (listing the valid ones) or a missing extra (naming the install)."""
+    if env_id not in GYM_ENVS:
+        raise GymEnvError(f"unknown Gymnasium env {env_id!r}; valid: {', '.join(GYM_ENV_IDS)}")
+    for module in dict.fromkeys(("gymnasium", GYM_ENVS[env_id])):
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            raise GymEnvError(f"env {env_id!r} needs the '{module}' package, which is not "
+                              f"installed: {INSTALL_HINT}") from None
+
+
+def _make_one(env_id: str, episode_length: int | None) -> Any:
+    import gymnasium as gym
+
+    kwargs = {} if episode_length is None else {"max_episode_steps": episode_length}
+    with warnings.catch_warnings():
+        # The v4 tasks are the thesis's on purpose; Gymnasium warns on every make.
+        warnings.filterwarnings("ignore", message=".*is out of date.*")
+        return gym.make(env_id, **kwargs)
+
+
+class Bounds(NamedTuple):
+    """The env's action ``Box`` bounds, float32 ``[action_dim]`` each."""
+
+    low: np.ndarray
+    high: np.ndarray
+
+
+class EnvSpec(NamedTuple):
+    """Static facts of one task, read from a single instance."""
+
+    env_id: str
+    obs_dim: int
+    action_dim: int
+    bounds: Bounds
+    episode_length: int
+
+
+def env_spec(env_id: str, episode_length: int | None = None) -> EnvSpec:
+    """Check ``env_id`` and read its sizes, action bounds and time limit."""
+    check_env_id(env_id)
+    import gymnasium as gym
+
+    env = _make_one(env_id, episode_length)
+    try:
+        obs_space, act_space = env.observation_space, env.action_space
+        if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1
+                and isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1):
+            raise GymEnvError(f"{env_id}: the host loop needs flat Box observation and action "
+                              f"spaces, got {obs_space} and {act_space}")
+        low, high = act_space.low.astype(np.float32), act_space.high.astype(np.float32)
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(high > low)):
+            raise GymEnvError(f"{env_id}: action bounds must be finite with high > low, got "
+                              f"{act_space}")
+        limit = env.spec.max_episode_steps if env.spec is not None else None
+        if limit is None:
+            raise GymEnvError(f"{env_id} has no time limit: set env.episode_length")
+        return EnvSpec(env_id, int(obs_space.shape[0]), int(act_space.shape[0]),
+                       Bounds(low, high), int(limit))
+    finally:
+        env.close()
+
+
+def rescale_action(action: Any, bounds: Bounds) -> Any:
+    """Map a policy action in [-1, 1] (clipped) onto ``[low, high]`` per dimension.
+
+    Works on NumPy and JAX arrays; exact at the ends (-1 -> low, 1 -> high)."""
+    lib = np if isinstance(action, np.ndarray) else _jnp()
+    a = lib.clip(action, -1.0, 1.0)
+    low, high = lib.asarray(bounds.low), lib.asarray(bounds.high)
+    return lib.where(a >= 1.0, high, low + (a + 1.0) * 0.5 * (high - low))
+
+
+def _jnp():
+    import jax.numpy as jnp
+
+    return jnp
+
+
+def env_seeds(seed: int, seeds: int, per_seed: int, stream: int, step: int = 0) -> list[int]:
+    """Reset seeds for ``seeds x per_seed`` sub-envs (seed-major), distinct per stream/step.
+
+    Seed s's envs depend only on (seed, s), not on how many seeds run together."""
+    out: list[int] = []
+    for s in range(seeds):
+        sq = np.random.SeedSequence([seed, s, stream, step])
+        out.extend(int(x) for x in sq.generate_state(per_seed))
+    return out
+
+
+class HostStep(NamedTuple):
+    """One vectorised step as the learner needs it (leading axis: sub-envs), float32."""
+
+    obs: np.ndarray  # [N, obs_dim] observation to act on next (a reset one after an end)
+    next_obs: np.ndarray  # [N, obs_dim] true next observation (the final one after an end)
+    reward: np.ndarray  # [N]
+    terminated: np.ndarray  # [N] 1.0 = termination (no bootstrap)
+    truncated: np.ndarray  # [N] 1.0 = time limit without termination (bootstrap)
+
+
+def split_final_obs(obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
+                    info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """SAME_STEP autoreset output -> (obs to act on next, true next obs), both float32.
+
+    Where an episode ended, ``obs`` is already the reset observation and the real final one
+    is in ``info["final_obs"]``; raises if an ended episode came without one (i.e. the vector
+    env is not in SAME_STEP mode)."""
+    done = np.logical_or(terminated, truncated)
+    obs = np.asarray(obs, np.float32)
+    next_obs = obs.copy()
+    mask = np.asarray(info.get("_final_obs", np.zeros(len(done), bool)), bool)
+    if not np.array_equal(mask, done):
+        raise RuntimeError("Gymnasium vector env returned episode ends without final_obs "
+                           f"(ended {np.nonzero(done)[0]}, final_obs {np.nonzero(mask)[0]}): "
+                           "it must use autoreset_mode=SAME_STEP")
+    for i in np.nonzero(done)[0]:
+        next_obs[i] = np.asarray(info["final_obs"][i], np.float32)
+    return obs, next_obs
+
+
+class TrainEnvs:
+    """``N = seeds x E`` sub-envs in one SyncVectorEnv with SAME_STEP autoreset.
+
+    ``reset() -> obs [N, obs_dim]``; ``step(env_action [N, action_dim]) -> HostStep``
+    (actions already in the env's bounds, see :func:`rescale_action`)."""
+
+    def __init__(self, spec: EnvSpec, num: int, reset_seeds: Sequence[int],
+                 episode_length: int | None = None) -> None:
+        import gymnasium as gym
+
+        if len(reset_seeds) != num:
+            raise ValueError(f"need {num} reset seeds, got {len(reset_seeds)}")
+        self.spec, self.num, self.reset_seeds = spec, num, list(reset_seeds)
+        fns: list[Callable[[], Any]] = [lambda: _make_one(spec.env_id, episode_length)] * num
+        self.vec = gym.vector.SyncVectorEnv(
+            fns, copy=False, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+    def reset(self) -> np.ndarray:
+        obs, _ = self.vec.reset(seed=self.reset_seeds)
+        return np.asarray(obs, np.float32)
+
+    def step(self, env_action: np.ndarray) -> HostStep:
+        obs, reward, terminated, truncated, info = self.vec.step(env_action)
+        obs, next_obs = split_final_obs(obs, terminated, truncated, info)
+        term = np.asarray(terminated, np.float32)
+        trunc = np.asarray(truncated & ~terminated, np.float32)
+        return HostStep(obs, next_obs, np.asarray(reward, np.float32), term, trunc)
+
+    def close(self) -> None:
+        self.vec.close()
+
+
+class EvalEnvs:
+    """Separate env instances for evaluation: one episode on each of ``num`` envs."""
+
+    def __init__(self, spec: EnvSpec, num: int, episode_length: int | None = None) -> None:
+        self.spec, self.num = spec, num
+        self.envs = [_make_one(spec.env_id, episode_length) for _ in range(num)]
+
+    def run(self, policy: Callable[[np.ndarray], np.ndarray], reset_seeds: Sequence[int]
+            ) -> np.ndarray:
+        """Undiscounted return of one episode per env, float64 ``[num]``.
+
+        ``policy(obs [num, obs_dim] float32) -> env_action [num, action_dim]`` is called once
+        per step for all envs (finished ones keep their last observation and are not
+        stepped)."""
+        obs = np.stack([np.asarray(env.reset(seed=int(s))[0], np.float32)
+                        for env, s in zip(self.envs, reset_seeds, strict=True)])
+        returns = np.zeros(self.num)
+        active = np.ones(self.num, bool)
+        while active.any():
+            action = np.asarray(policy(obs))
+            for i in np.nonzero(active)[0]:
+                o, r, term, trunc, _ = self.envs[i].step(action[i])
+                obs[i] = o
+                returns[i] += float(r)
+                active[i] = not (term or trunc)
+        return returns
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()

@@ -1,0 +1,278 @@
+"""The host-loop backend: Gymnasium envs stepped on the host, everything else in one jitted call.
+
+Per iteration (``log_every / E`` of them per chunk, all seeds at once)::
+
+    host:   env_action [S*E, A] -> TrainEnvs.step -> HostStep (SAME_STEP autoreset, true
+            final obs) -> pack into one float32 array [S, E, 2*obs_dim + 3]      (transfer in)
+    device: step(state, packed), vmapped over seeds, state donated:
+              transition = (obs_t, a_t, r_t, true next obs, terminated)  from state + packed
+              learner.store / learner.learn  (the same Learner as the jitted loop: E adds,
+                                              G gradient steps, sampler updates)
+              next action: uniform in [-1, 1] during warm-up, else the exploring policy,
+              rescaled to the env's bounds                                  (transfer out)
+
+So the host does the env step and one transfer each way; metrics accumulate on the device
+(``HostEnvState.sums``) and are read once per chunk. The action for step t+1 is chosen after
+the gradient steps of step t, which is the jitted loop's order too. Evaluation runs the
+deterministic policy on separate env instances (``EvalEnvs``), K episodes per seed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cuer_jax import replay
+from cuer_jax.agents import Agent, Transition
+from cuer_jax.config import ConfigError, TrainConfig
+from cuer_jax.envs import gym_env
+from cuer_jax.learner import Learner, episode_stats, make_learner
+from cuer_jax.loop import TrainState, build_agent, build_sampler, seed_keys
+
+Array = jax.Array
+EPISODE_KEYS = ("episode_return_sum", "episodes", "reward_mean")
+
+
+class HostEnvState(NamedTuple):
+    """The env side of one seed's ``TrainState`` in the host loop (leaves are arrays)."""
+
+    obs: Array  # [E, obs_dim] float32 observation the envs are at (to act on next)
+    action: Array  # [E, action_dim] float32 policy-space action sent for the current step
+    episode_return: Array  # [E] float32 return of the running episodes
+    sums: dict[str, Array]  # per-iteration metrics summed since the last chunk summary
+    iters: Array  # int32 [] iterations since the last chunk summary
+
+
+def pack(step: gym_env.HostStep, seeds: int, num_envs: int) -> np.ndarray:
+    """HostStep with leading axis ``S*E`` -> one float32 array ``[S, E, 2*obs_dim + 3]``."""
+    flat = np.concatenate([step.obs, step.next_obs, step.reward[:, None],
+                           step.terminated[:, None], step.truncated[:, None]], axis=1)
+    return flat.astype(np.float32, copy=False).reshape(seeds, num_envs, -1)
+
+
+def unpack(packed: Array, obs_dim: int) -> gym_env.HostStep:
+    """Inverse of :func:`pack` for one seed: ``[E, 2*obs_dim + 3]`` -> HostStep of arrays."""
+    d = obs_dim
+    return gym_env.HostStep(packed[:, :d], packed[:, d:2 * d], packed[:, 2 * d],
+                            packed[:, 2 * d + 1], packed[:, 2 * d + 2])
+
+
+class HostTrainer(NamedTuple):
+    """Single-seed device functions of the host loop plus the static pieces."""
+
+    init: Callable[[Array], TrainState]
+    begin: Callable[[TrainState, Array], tuple[TrainState, Array]]  # (state, obs [E, d])
+    warmup_step: Callable[[TrainState, Array], tuple[TrainState, Array]]  # (state, packed)
+    train_step: Callable[[TrainState, Array], tuple[TrainState, Array]]
+    summarise_warmup: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
+    summarise_train: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
+    act_eval: Callable[[Any, Array], Array]  # (agent_state, obs [K, d]) -> env action [K, A]
+    agent: Agent
+    learner: Learner  # the same post-env-step code as the jitted loop (learner.py)
+    spec: gym_env.EnvSpec
+    iters_per_chunk: int
+
+
+def make_host_train(config: TrainConfig) -> HostTrainer:
+    """Build the host loop's device functions for ``config`` (its env a Gymnasium id)."""
+    try:
+        spec = gym_env.env_spec(config.env.name, config.env.episode_length)
+    except gym_env.GymEnvError as err:
+        raise ConfigError(f"env: {err} (config key env.name)") from None
+    e, d, a = config.env.num_envs, spec.obs_dim, spec.action_dim
+    agent = build_agent(config, d, a)
+    try:
+        sampler = build_sampler(config)
+    except replay.ReplayConfigError as err:
+        raise ConfigError(f"sampler: {err} (config keys: capacity is buffer_capacity; "
+                          "initial_quota is sampler.initial_quota)") from None
+    learner = make_learner(agent, sampler, d, a, e, config.grad_steps, config.buffer_capacity)
+    bounds = gym_env.Bounds(jnp.asarray(spec.bounds.low), jnp.asarray(spec.bounds.high))
+
+    def proto_state(key: Array) -> TrainState:
+        agent_state, sampler_state, storage = learner.init(key)
+        return TrainState(agent_state, sampler_state, storage, None, key,
+                          jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+    def proto_transition() -> Transition:
+        z = jnp.zeros((e,), jnp.float32)
+        return Transition(jnp.zeros((e, d)), jnp.zeros((e, a)), z, jnp.zeros((e, d)), z)
+
+    info_shapes = jax.eval_shape(
+        lambda k: learner.learn(proto_state(k), proto_transition(), k)[1],
+        jax.random.PRNGKey(0))
+    sum_keys = EPISODE_KEYS + tuple(info_shapes)
+
+    def zero_sums() -> dict[str, Array]:
+        return {k: jnp.zeros((), jnp.float32) for k in sum_keys}
+
+    def init(key: Array) -> TrainState:
+        k_agent, key = jax.random.split(key)
+        state = proto_state(k_agent)
+        env = HostEnvState(jnp.zeros((e, d), jnp.float32), jnp.zeros((e, a), jnp.float32),
+                           jnp.zeros((e,), jnp.float32), zero_sums(), jnp.zeros((), jnp.int32))
+        return state._replace(env=env, key=key)
+
+    def choose(state: TrainState, obs: Array, key: Array, may_explore_randomly: bool) -> Array:
+        """Policy-space action for ``obs`` [E, d]: uniform while still in warm-up."""
+        policy = agent.act(state.agent, obs, key, False)
+        if not may_explore_randomly:
+            return policy
+        uniform = jax.random.uniform(key, (e, a), jnp.float32, -1.0, 1.0)
+        return jnp.where(state.env_steps < config.warmup_steps, uniform, policy)
+
+    def begin(state: TrainState, obs: Array) -> tuple[TrainState, Array]:
+        """After the envs' reset: the first action."""
+        chex.assert_shape(obs, (e, d))
+        key, k_act = jax.random.split(state.key)
+        action = choose(state, obs, k_act, True)
+        env = state.env._replace(obs=obs.astype(jnp.float32), action=action)
+        return state._replace(env=env, key=key), gym_env.rescale_action(action, bounds)
+
+    def step(state: TrainState, packed: Array, learn: bool) -> tuple[TrainState, Array]:
+        chex.assert_shape(packed, (e, 2 * d + 3))
+        host = unpack(packed, d)
+        env = state.env
+        transition = Transition(obs=env.obs, action=env.action, reward=host.reward,
+                                next_obs=host.next_obs, terminal=host.terminated)
+        done = jnp.maximum(host.terminated, host.truncated)
+        running = env.episode_return + host.reward
+        per_iter = episode_stats(host.reward, done, running)
+        key, k_act, k_update = jax.random.split(state.key, 3)
+        state = state._replace(key=key)
+        if learn:
+            state, infos = learner.learn(state, transition, k_update)
+            per_iter.update(infos)
+        else:
+            state = learner.store(state, transition)
+        sums = {k: v + per_iter[k] if k in per_iter else v for k, v in env.sums.items()}
+        action = choose(state, host.obs, k_act, not learn)
+        env = HostEnvState(host.obs, action, jnp.where(done > 0, 0.0, running), sums,
+                           env.iters + 1)
+        return state._replace(env=env), gym_env.rescale_action(action, bounds)
+
+    def summarise(state: TrainState, with_infos: bool) -> tuple[TrainState, dict[str, Array]]:
+        sums, n = state.env.sums, jnp.maximum(state.env.iters, 1).astype(jnp.float32)
+        keys = sum_keys if with_infos else EPISODE_KEYS
+        per_iter = {k: (sums[k] if k in ("episode_return_sum", "episodes") else sums[k] / n)[None]
+                    for k in keys}
+        sampler_state, metrics = learner.summarise(state, per_iter)
+        env = state.env._replace(sums=zero_sums(), iters=jnp.zeros((), jnp.int32))
+        return state._replace(sampler=sampler_state, env=env), metrics
+
+    def act_eval(agent_state: Any, obs: Array) -> Array:
+        action = agent.act(agent_state, obs, jax.random.PRNGKey(0), True)
+        return gym_env.rescale_action(action, bounds)
+
+    return HostTrainer(
+        init=init, begin=begin,
+        warmup_step=lambda s, p: step(s, p, False), train_step=lambda s, p: step(s, p, True),
+        summarise_warmup=lambda s: summarise(s, False),
+        summarise_train=lambda s: summarise(s, True),
+        act_eval=act_eval, agent=agent, learner=learner, spec=spec,
+        iters_per_chunk=config.log_every // e)
+
+
+class CompiledHost(NamedTuple):
+    """The vmapped (over seeds), jitted functions; state arguments are donated."""
+
+    init: Callable
+    begin: Callable
+    warmup_step: Callable
+    train_step: Callable
+    summarise_warmup: Callable
+    summarise_train: Callable
+    act_eval: Callable
+
+
+def compile_host(trainer: HostTrainer) -> CompiledHost:
+    def donated(fn: Callable) -> Callable:
+        return jax.jit(jax.vmap(fn), donate_argnums=0)
+
+    return CompiledHost(
+        init=jax.jit(jax.vmap(trainer.init)),
+        begin=donated(trainer.begin),
+        warmup_step=donated(trainer.warmup_step),
+        train_step=donated(trainer.train_step),
+        summarise_warmup=donated(trainer.summarise_warmup),
+        summarise_train=donated(trainer.summarise_train),
+        act_eval=jax.jit(jax.vmap(trainer.act_eval)),
+    )
+
+
+TRAIN_STREAM, EVAL_STREAM = 0, 1
+
+
+def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: gym_env.EvalEnvs,
+             config: TrainConfig, env_steps: int) -> np.ndarray:
+    """K deterministic episodes per seed on the evaluation envs -> float32 ``[S, K]``."""
+    s, k = config.seeds, config.eval_episodes
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        out = fns.act_eval(agent_state, obs.reshape(s, k, -1))
+        return np.asarray(out).reshape(s * k, -1)
+
+    seeds = gym_env.env_seeds(config.seed, s, k, EVAL_STREAM, env_steps)
+    return eval_envs.run(policy, seeds).reshape(s, k).astype(np.float32)
+
+
+def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None):
+    """Train all seeds on a Gymnasium env to ``total_steps``; same contract as ``loop.run``.
+
+    Each chunk's metrics also carry the host's wall time split, per seed axis:
+    ``host/env_seconds`` (env steps + packing) and ``host/device_seconds`` (the jitted calls,
+    including the wait for the action) and ``host/eval_seconds``.
+    """
+    trainer = make_host_train(config)
+    fns = compile_host(trainer)
+    s, e = config.seeds, config.env.num_envs
+    spec = trainer.spec
+    envs = gym_env.TrainEnvs(spec, s * e, gym_env.env_seeds(config.seed, s, e, TRAIN_STREAM),
+                             config.env.episode_length)
+    eval_envs = gym_env.EvalEnvs(spec, s * config.eval_episodes, config.env.episode_length)
+    history = []
+    try:
+        state = fns.init(seed_keys(config.seed, s))
+        obs = envs.reset().reshape(s, e, spec.obs_dim)
+        state, action = fns.begin(state, obs)
+        action = np.asarray(action).reshape(s * e, spec.action_dim)
+        steps = 0
+        while steps < config.total_steps:
+            warm = steps < config.warmup_steps
+            step_fn = fns.warmup_step if warm else fns.train_step
+            env_seconds = device_seconds = 0.0
+            for _ in range(trainer.iters_per_chunk):
+                t0 = time.perf_counter()
+                packed = pack(envs.step(action), s, e)
+                t1 = time.perf_counter()
+                state, action = step_fn(state, packed)
+                action = np.asarray(action).reshape(s * e, spec.action_dim)
+                env_seconds += t1 - t0
+                device_seconds += time.perf_counter() - t1
+            state, metrics = (fns.summarise_warmup if warm else fns.summarise_train)(state)
+            steps += config.log_every
+            metrics = jax.device_get(metrics)
+            returns, eval_seconds = None, 0.0
+            if steps % config.eval_every == 0 or steps >= config.total_steps:
+                t0 = time.perf_counter()
+                returns = evaluate(fns, state.agent, eval_envs, config, steps)
+                eval_seconds = time.perf_counter() - t0
+            for key, value in (("host/env_seconds", env_seconds),
+                               ("host/device_seconds", device_seconds),
+                               ("host/eval_seconds", eval_seconds)):
+                metrics[key] = np.full((s,), value, np.float32)
+            history.append((metrics, returns))
+            if on_chunk is not None:
+                on_chunk(state, metrics, returns)
+    finally:
+        envs.close()
+        eval_envs.close()
+    return state, history
+
+
