@@ -28,11 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cuer_jax import learner as shared
 from cuer_jax import replay
 from cuer_jax.agents import Agent, Transition
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import gym_env
-from cuer_jax.learner import Learner, episode_stats, make_learner
+from cuer_jax.learner import Learner, episode_stats
 from cuer_jax.loop import TrainState, build_agent, build_sampler, seed_keys
 
 Array = jax.Array
@@ -92,7 +93,8 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
     except replay.ReplayConfigError as err:
         raise ConfigError(f"sampler: {err} (config keys: capacity is buffer_capacity; "
                           "initial_quota is sampler.initial_quota)") from None
-    learner = make_learner(agent, sampler, d, a, e, config.grad_steps, config.buffer_capacity)
+    learner = shared.make_learner(agent, sampler, d, a, e, config.grad_steps,
+                                  config.buffer_capacity)
     bounds = gym_env.Bounds(jnp.asarray(spec.bounds.low), jnp.asarray(spec.bounds.high))
 
     def proto_state(key: Array) -> TrainState:

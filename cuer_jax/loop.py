@@ -21,11 +21,12 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from cuer_jax import learner as shared
 from cuer_jax import replay
 from cuer_jax.agents import Agent, SACConfig, TD3Config, Transition, make_sac, make_td3
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import VecEnv, make_env, uses_host_loop
-from cuer_jax.learner import Learner, episode_stats, make_learner
+from cuer_jax.learner import Learner, episode_stats
 from cuer_jax.replay import storage as replay_storage
 
 Array = jax.Array
@@ -111,8 +112,8 @@ def make_train(config: TrainConfig) -> Trainer:
         raise ConfigError(f"sampler: {err} (config keys: capacity is buffer_capacity; "
                           "initial_quota is sampler.initial_quota)") from None
     iters = config.log_every // e
-    learner = make_learner(agent, sampler, env.obs_dim, env.action_dim, e, config.grad_steps,
-                           config.buffer_capacity)
+    learner = shared.make_learner(agent, sampler, env.obs_dim, env.action_dim, e,
+                                  config.grad_steps, config.buffer_capacity)
 
     def init(key: Array) -> TrainState:
         k_agent, k_env, key = jax.random.split(key, 3)

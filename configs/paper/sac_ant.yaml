@@ -7,7 +7,7 @@ defaults:
   - override /env: ant
   - override /algo: sac
 paper:
-  source: "thesis section 3.2.2 (brax version of the task; exact Gymnasium v4 tasks are a later issue)"
+  source: "thesis section 3.2.2 (brax version of the task; the thesis's exact Gymnasium task is paper=sac_ant_v4)"
   seeds_in_thesis: 6
 env:
   num_envs: 1

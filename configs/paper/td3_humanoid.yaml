@@ -7,7 +7,7 @@ defaults:
   - override /env: humanoid
   - override /algo: td3
 paper:
-  source: "thesis section 3.2.2 (brax version of the task; exact Gymnasium v4 tasks are a later issue)"
+  source: "thesis section 3.2.2 (brax version of the task; the thesis's exact Gymnasium task is paper=td3_humanoid_v4)"
   seeds_in_thesis: 6
 env:
   num_envs: 1

@@ -1,0 +1,5 @@
+defaults: [env_schema]
+# Gymnasium Humanoid-v4 (MuJoCo C), stepped on the host by the host loop (cuer_jax/host_loop.py)
+name: Humanoid-v4
+num_envs: 1
+backend: gymnasium

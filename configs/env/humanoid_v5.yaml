@@ -1,0 +1,5 @@
+defaults: [env_schema]
+# Gymnasium Humanoid-v5 (MuJoCo C), stepped on the host by the host loop (cuer_jax/host_loop.py)
+name: Humanoid-v5
+num_envs: 1
+backend: gymnasium

@@ -1,0 +1,23 @@
+# @package _global_
+# The thesis's protocol (section 3.2.2) for sac on Gymnasium LunarLanderContinuous-v3
+# (the thesis ran v2, which Gymnasium 1.x replaced by v3; Box2D on the host,
+# cuer_jax/host_loop.py): 2x256 MLPs, Adam 3e-4, batch 256, 25k random warm-up steps,
+# evaluation every 5k steps, one env and one update per step.
+# The thesis does not state its step budget; 1M is the TD3/SAC papers' budget.
+# Use: python -m cuer_jax.train paper=sac_lunarlander_v3 sampler=cuer seeds=6
+defaults:
+  - override /env: lunarlander_continuous_v3
+  - override /algo: sac
+paper:
+  source: "thesis section 3.2.2, Gymnasium LunarLanderContinuous-v3 (v2 in the thesis)"
+  seeds_in_thesis: 6
+env:
+  num_envs: 1
+total_steps: 1000000
+warmup_steps: 25000
+batch_size: 256
+grad_steps: 1
+buffer_capacity: 1000000
+eval_every: 5000
+eval_episodes: 10
+log_every: 5000
