@@ -208,3 +208,17 @@ def validate(c: TrainConfig) -> None:
     if c.sampler.initial_quota is not None:
         need(c.sampler.initial_quota >= 1,
              f"sampler.initial_quota must be >= 1, got {c.sampler.initial_quota}")
+    _validate_gym_env(c.env)
+
+
+def _validate_gym_env(env: EnvConfig) -> None:
+    """A Gymnasium id must be one the host loop knows, with its extra installed."""
+    from cuer_jax.envs import uses_host_loop
+
+    if uses_host_loop(env.name, env.backend):
+        from cuer_jax.envs.gym_env import GymEnvError, check_env_id
+
+        try:
+            check_env_id(env.name)
+        except GymEnvError as err:
+            raise ConfigError(f"env.name: {err}") from None

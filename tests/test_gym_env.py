@@ -1,0 +1,315 @@
+"""The Gymnasium host-loop backend: autoreset handling, true final observations, truncation vs
+termination, action rescaling, evaluation, errors, reproducibility, shared learner code and
+short learning runs on Gymnasium's Pendulum-v1."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cuer_jax import config as C
+from cuer_jax import host_loop, loop
+from cuer_jax import learner as shared
+from cuer_jax.envs import gym_env
+
+ROOT = Path(__file__).resolve().parent.parent
+COUNT_ID = "CuerCount-v0"
+COUNT_LIMIT = 6
+
+
+class CountEnv(gym.Env):
+    """obs = [episode id, t]; reward = t + 1 on the step from t; terminates on reaching
+    ``t == term_at`` where ``term_at`` cycles over 3, 6 (= the time limit: terminated AND
+    truncated on the same step) and never (truncated at the limit). Episode ids are distinct
+    across envs (drawn from the seeded generator at the first reset) and count up."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    action_space = gym.spaces.Box(-3.0, 3.0, (1,), np.float32)
+
+    def __init__(self) -> None:
+        self.episode = -1
+        self.base = None
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if self.base is None:
+            self.base = int(self.np_random.integers(1, 10_000)) * 100
+        self.episode += 1
+        self.t = 0
+        return self._obs(), {}
+
+    def _obs(self):
+        return np.array([self.base + self.episode, self.t], np.float32)
+
+    def term_at(self) -> int | None:
+        return (3, COUNT_LIMIT, None)[self.episode % 3]
+
+    def step(self, action):
+        self.t += 1
+        return self._obs(), float(self.t), self.t == self.term_at(), False, {}
+
+
+gym.register(COUNT_ID, entry_point=CountEnv, max_episode_steps=COUNT_LIMIT)
+
+TINY = ["warmup_steps=120", "log_every=60", "eval_every=120", "total_steps=180",
+        "algo.hidden_sizes=[8,8]", "batch_size=16", "buffer_capacity=1000", "eval_episodes=2",
+        "progress=false", "tensorboard=false"]
+
+
+@pytest.fixture
+def count_env(monkeypatch):
+    monkeypatch.setitem(gym_env.GYM_ENVS, COUNT_ID, "gymnasium")
+
+
+def test_split_final_obs_takes_the_real_final_observation() -> None:
+    obs = np.arange(8, dtype=np.float64).reshape(4, 2)  # row 1 and 3 are reset observations
+    final = np.full(4, None, object)
+    final[1], final[3] = np.array([-1.0, -1.0]), np.array([-3.0, -3.0])
+    info = {"final_obs": final, "_final_obs": np.array([False, True, False, True])}
+    act_on, next_obs = gym_env.split_final_obs(
+        obs, np.array([False, True, False, False]), np.array([False, False, False, True]), info)
+    np.testing.assert_array_equal(act_on, obs)
+    np.testing.assert_array_equal(next_obs, [[0, 1], [-1, -1], [4, 5], [-3, -3]])
+    assert act_on.dtype == next_obs.dtype == np.float32
+    with pytest.raises(RuntimeError, match="SAME_STEP"):  # e.g. a NEXT_STEP vector env
+        gym_env.split_final_obs(obs, np.array([True, False, False, False]), np.zeros(4, bool),
+                                {})
+
+
+def test_rescale_action_maps_onto_each_envs_bounds() -> None:
+    bounds = gym_env.Bounds(np.array([-0.4, 0.0], np.float32), np.array([0.4, 2.0], np.float32))
+    a = np.array([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.5], [3.0, -7.0]], np.float32)
+    expect = [[-0.4, 0.0], [0.4, 2.0], [0.0, 1.5], [0.4, 0.0]]
+    np.testing.assert_allclose(gym_env.rescale_action(a, bounds), expect, atol=1e-7)
+    np.testing.assert_allclose(gym_env.rescale_action(jnp.asarray(a), bounds), expect, atol=1e-7)
+
+
+def test_pack_roundtrip() -> None:
+    rng = np.random.default_rng(0)
+    step = gym_env.HostStep(*(rng.normal(size=s).astype(np.float32)
+                              for s in ((6, 3), (6, 3), (6,), (6,), (6,))))
+    packed = host_loop.pack(step, 2, 3)
+    assert packed.shape == (2, 3, 9)
+    for s in range(2):
+        back = host_loop.unpack(jnp.asarray(packed[s]), 3)
+        for got, want in zip(back, step, strict=True):
+            np.testing.assert_array_equal(got, want[s * 3:(s + 1) * 3])
+
+
+def test_stored_transitions_never_cross_an_episode_boundary(count_env) -> None:
+    """Every env step is one stored transition; next_obs is the same episode's next state
+    (the real final one at an end); terminal iff terminated; truncation stores terminal 0."""
+    cfg = C.load([f"env.name={COUNT_ID}", "env.backend=gymnasium", "env.num_envs=3", "seeds=2",
+                  *TINY])
+    state, history = host_loop.run(cfg)
+    data = jax.device_get(state.storage.data)
+    n = cfg.total_steps  # env steps per seed: every one of them is stored
+    assert (np.asarray(state.storage.size) == n).all()
+    obs, next_obs = data.obs[:, :n], data.next_obs[:, :n]
+    np.testing.assert_array_equal(next_obs[..., 0], obs[..., 0])  # same episode id
+    np.testing.assert_array_equal(next_obs[..., 1], obs[..., 1] + 1)  # the next step of it
+    np.testing.assert_array_equal(data.reward[:, :n], obs[..., 1] + 1)
+    t_next = next_obs[..., 1]
+    cycle = (obs[..., 0] % 100) % 3  # episode index mod 3 -> 0: ends at 3, 1: at 6, 2: never
+    terminated = ((cycle == 0) & (t_next == 3)) | ((cycle == 1) & (t_next == COUNT_LIMIT))
+    np.testing.assert_array_equal(data.terminal[:, :n], terminated.astype(np.float32))
+    truncated = (cycle == 2) & (t_next == COUNT_LIMIT)
+    assert truncated.sum() > 0 and terminated.sum() > 0
+    assert (data.terminal[:, :n][truncated] == 0).all()  # bootstrap through the time limit
+    # Every step of every episode is there exactly once: no reset step is stored or lost.
+    for s in range(cfg.seeds):
+        pairs = {(int(e), int(t)) for e, t in obs[s]}
+        assert len(pairs) == n
+        episodes = {}
+        for e, t in pairs:
+            episodes.setdefault(e, set()).add(t)
+        lengths = [max(ts) + 1 for ts in episodes.values()]
+        assert all(ts == set(range(max(ts) + 1)) for ts in episodes.values())
+        assert sum(lengths) == n
+    # The stored actions are the policy's [-1, 1] ones (the env's bounds are [-3, 3]).
+    assert np.abs(data.action[:, :n]).max() <= 1.0 and np.abs(data.action[:, :n]).max() > 0.5
+    # Episode statistics: returns 1+2+3 = 6 or 1+..+6 = 21 per finished episode.
+    rets = [m["train_episode_return"] for m, _ in history]
+    assert all(((r >= 6) & (r <= 21)).all() for r in rets)
+
+
+def test_real_final_observations_on_hopper() -> None:
+    """Replay the stored actions through single Hopper-v4 envs reset with the same seeds:
+    stored obs/next_obs/reward/terminal match, including the real final observation of
+    episodes that terminated (random actions make Hopper fall within ~20-60 steps)."""
+    cfg = C.load(["env=hopper_v4", "env.num_envs=2", "seeds=1", *TINY])
+    state, _ = host_loop.run(cfg)
+    data = jax.device_get(state.storage.data)
+    n = int(state.storage.size[0])
+    seeds = gym_env.env_seeds(cfg.seed, 1, 2, host_loop.TRAIN_STREAM)
+    bounds = gym_env.env_spec("Hopper-v4").bounds
+    ends = 0
+    for i in range(2):
+        env = gym.make("Hopper-v4")
+        obs, _ = env.reset(seed=seeds[i])
+        for t in range(i, n, 2):  # env i's transitions sit at slots i, i+2, ...
+            np.testing.assert_allclose(data.obs[0, t], obs, rtol=1e-6, atol=1e-6)
+            nxt, r, term, trunc, _ = env.step(gym_env.rescale_action(data.action[0, t], bounds))
+            np.testing.assert_allclose(data.next_obs[0, t], nxt, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(data.reward[0, t], r, rtol=1e-5, atol=1e-5)
+            assert data.terminal[0, t] == float(term)
+            obs = nxt
+            if term or trunc:
+                ends += 1
+                obs, _ = env.reset()
+                assert not np.allclose(data.next_obs[0, t], data.obs[0, t + 2] if t + 2 < n
+                                       else obs)
+        env.close()
+    assert ends > 0
+
+
+def test_evaluation_is_deterministic_on_separate_envs() -> None:
+    spec = gym_env.env_spec("Pendulum-v1")
+    evals = gym_env.EvalEnvs(spec, 3)
+    policy = lambda obs: np.clip(-2.0 * obs[:, 2:3], -2.0, 2.0)  # damping torque
+    first = evals.run(policy, [1, 2, 3])
+    np.testing.assert_array_equal(first, evals.run(policy, [1, 2, 3]))
+    manual = []
+    for seed in (1, 2, 3):  # the same episodes by hand
+        env, ret, done = gym.make("Pendulum-v1"), 0.0, False
+        obs, _ = env.reset(seed=seed)
+        while not done:
+            obs, r, term, trunc, _ = env.step(policy(obs[None].astype(np.float32))[0])
+            ret, done = ret + r, term or trunc
+        manual.append(ret)
+    np.testing.assert_allclose(first, manual, rtol=1e-6)
+
+
+def test_every_listed_env_builds_steps_and_rescales() -> None:
+    for env_id in gym_env.GYM_ENV_IDS:
+        spec = gym_env.env_spec(env_id)
+        envs = gym_env.TrainEnvs(spec, 2, [0, 1])
+        obs = envs.reset()
+        assert obs.shape == (2, spec.obs_dim) and obs.dtype == np.float32
+        for _ in range(3):
+            step = envs.step(gym_env.rescale_action(np.ones((2, spec.action_dim), np.float32),
+                                                    spec.bounds))
+            assert step.next_obs.shape == (2, spec.obs_dim) and step.reward.shape == (2,)
+        envs.close()
+    assert gym_env.env_spec("Humanoid-v4").bounds.high.max() == pytest.approx(0.4)
+    assert gym_env.env_spec("Pendulum-v1").bounds.low.min() == pytest.approx(-2.0)
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["env.name=Hopper-v9", "env.backend=gymnasium"],
+     "unknown Gymnasium env 'Hopper-v9'; valid: Ant-v4, "),
+    (["env.name=Hopper-v9"], "unknown env 'Hopper-v9'; valid: pendulum"),
+])
+def test_unknown_env_id_lists_the_valid_ones(overrides, message) -> None:
+    with pytest.raises(C.ConfigError) as err:
+        loop.run(C.load([*overrides, *TINY]))
+    assert message in str(err.value)
+    assert "LunarLanderContinuous-v3" in str(err.value)
+
+
+def test_missing_extra_names_the_install(monkeypatch) -> None:
+    real = gym_env.importlib.import_module
+
+    def no_mujoco(name, *args):
+        if name == "mujoco":
+            raise ImportError("No module named 'mujoco'")
+        return real(name, *args)
+
+    monkeypatch.setattr(gym_env.importlib, "import_module", no_mujoco)
+    with pytest.raises(C.ConfigError, match=r"needs the 'mujoco' package.*pip install -e "):
+        C.load(["env=halfcheetah_v4", *TINY])
+
+
+def test_cli_error_is_one_line(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    result = subprocess.run([sys.executable, "-m", "cuer_jax.train", "env.name=Foo-v0",
+                             "env.backend=gymnasium", f"run_root={tmp_path}"], env=env,
+                            capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("config error: ") and "Foo-v0" in lines[0]
+    assert not any(tmp_path.iterdir())  # refused before a run directory was made
+
+
+def test_backends_share_the_learner_code(monkeypatch) -> None:
+    """Both backends build their iteration from learner.make_learner, and the compiled steps
+    go through its store/learn (counted while tracing)."""
+    calls = {"store": 0, "learn": 0}
+    real = shared.make_learner
+
+    def spying(*args, **kwargs):
+        built = real(*args, **kwargs)
+
+        def store(*a):
+            calls["store"] += 1
+            return built.store(*a)
+
+        def learn(*a):
+            calls["learn"] += 1
+            return built.learn(*a)
+
+        return built._replace(store=store, learn=learn)
+
+    monkeypatch.setattr(shared, "make_learner", spying)
+    jitted = loop.make_train(C.load(["env=pendulum", *TINY]))
+    state = jitted.init(jax.random.PRNGKey(0))
+    jax.eval_shape(jitted.warmup_chunk, state)
+    jax.eval_shape(jitted.train_chunk, state)
+    assert calls == {"store": 1, "learn": 1}
+    host = host_loop.make_host_train(C.load(["env=pendulum_v1", *TINY]))
+    state = host.init(jax.random.PRNGKey(0))
+    packed = jnp.zeros((1, 2 * host.spec.obs_dim + 3))
+    jax.eval_shape(host.warmup_step, state, packed)
+    n_learn = calls["learn"]
+    jax.eval_shape(host.train_step, state, packed)
+    assert calls["store"] == 2 and calls["learn"] == n_learn + 1
+    # The very same functions (code objects), closed over each backend's sizes.
+    for name in ("init", "summarise"):
+        assert getattr(jitted.learner, name).__code__ is getattr(host.learner, name).__code__
+
+
+def test_same_seed_reproduces_and_seeds_differ() -> None:
+    over = ["env=pendulum_v1", "seeds=2", "env.num_envs=2", *TINY]
+    state_a, hist_a = host_loop.run(C.load(over))
+    state_b, hist_b = host_loop.run(C.load(over))
+    for (ma, ra), (mb, rb) in zip(hist_a, hist_b, strict=True):
+        for key in ma:
+            if not key.startswith("host/"):  # wall times
+                np.testing.assert_array_equal(ma[key], mb[key], err_msg=key)
+        if ra is not None:
+            np.testing.assert_array_equal(ra, rb)
+    for a, b in zip(jax.tree.leaves(state_a), jax.tree.leaves(state_b), strict=True):
+        np.testing.assert_array_equal(a, b)
+    data = jax.device_get(state_a.storage.data)
+    assert not np.allclose(data.obs[0], data.obs[1])  # the two seeds saw different episodes
+    returns = np.stack([r for _, r in hist_a if r is not None])
+    assert not np.allclose(returns[:, 0], returns[:, 1])
+
+
+# Same fast settings as tests/test_train.py's JAX-Pendulum learning tests, and the same
+# threshold: a random policy scores about -1200..-1500, one that never swings up stays below
+# about -900, a learned one -150..-250.
+FAST = ["total_steps=12000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
+        "algo.hidden_sizes=[64,64]", "algo.actor_lr=1e-3", "algo.critic_lr=1e-3",
+        "algo.alpha_lr=1e-3", "eval_episodes=5", "buffer_capacity=20000", "batch_size=128",
+        "seeds=2", "progress=false", "tensorboard=false"]
+PENDULUM_THRESHOLD = -600.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_host_loop_learns_gymnasium_pendulum(algo: str) -> None:
+    _, history = loop.run(C.load(["env=pendulum_v1", f"algo={algo}", "sampler=cuer", *FAST]))
+    evals = np.stack([np.nanmean(r, axis=1) for _, r in history if r is not None])
+    assert np.isfinite(evals).all()
+    assert evals[0].mean() < -900  # starts like a random policy
+    assert evals[-3:].mean() > PENDULUM_THRESHOLD, evals
