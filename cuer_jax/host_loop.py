@@ -224,6 +224,43 @@ def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: gym_env.EvalEnvs,
     return eval_envs.run(policy, seeds).reshape(s, k).astype(np.float32)
 
 
+def iterate(step_fn: Callable, state: TrainState, action: np.ndarray, envs: gym_env.TrainEnvs,
+            iters: int, seeds: int, num_envs: int
+            ) -> tuple[TrainState, np.ndarray, float, float]:
+    """``iters`` host-loop iterations: env step + pack (host), then one device call.
+
+    ``action`` [S*E, A] is in the env's bounds. Returns the state, the next action and the
+    seconds spent in the env step (with packing) and in the device call (with the wait for
+    the action, so the device's compute is all counted there)."""
+    env_seconds = device_seconds = 0.0
+    action_dim = action.shape[-1]
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        packed = pack(envs.step(action), seeds, num_envs)
+        t1 = time.perf_counter()
+        state, action = step_fn(state, packed)
+        action = np.asarray(action).reshape(seeds * num_envs, action_dim)
+        env_seconds += t1 - t0
+        device_seconds += time.perf_counter() - t1
+    return state, action, env_seconds, device_seconds
+
+
+def make_train_envs(config: TrainConfig, spec: gym_env.EnvSpec) -> gym_env.TrainEnvs:
+    """The seeds x E training envs, seed-major, reset seeds from ``config.seed``."""
+    s, e = config.seeds, config.env.num_envs
+    return gym_env.TrainEnvs(spec, s * e, gym_env.env_seeds(config.seed, s, e, TRAIN_STREAM),
+                             config.env.episode_length)
+
+
+def start(config: TrainConfig, fns: CompiledHost, envs: gym_env.TrainEnvs
+          ) -> tuple[TrainState, np.ndarray]:
+    """Initial state of all seeds and the first env action ``[S*E, A]`` (envs reset)."""
+    s, e, spec = config.seeds, config.env.num_envs, envs.spec
+    state = fns.init(seed_keys(config.seed, s))
+    state, action = fns.begin(state, envs.reset().reshape(s, e, spec.obs_dim))
+    return state, np.asarray(action).reshape(s * e, spec.action_dim)
+
+
 def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None):
     """Train all seeds on a Gymnasium env to ``total_steps``; same contract as ``loop.run``.
 
@@ -234,29 +271,18 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
     trainer = make_host_train(config)
     fns = compile_host(trainer)
     s, e = config.seeds, config.env.num_envs
-    spec = trainer.spec
-    envs = gym_env.TrainEnvs(spec, s * e, gym_env.env_seeds(config.seed, s, e, TRAIN_STREAM),
-                             config.env.episode_length)
-    eval_envs = gym_env.EvalEnvs(spec, s * config.eval_episodes, config.env.episode_length)
+    envs = make_train_envs(config, trainer.spec)
+    eval_envs = gym_env.EvalEnvs(trainer.spec, s * config.eval_episodes,
+                                 config.env.episode_length)
     history = []
     try:
-        state = fns.init(seed_keys(config.seed, s))
-        obs = envs.reset().reshape(s, e, spec.obs_dim)
-        state, action = fns.begin(state, obs)
-        action = np.asarray(action).reshape(s * e, spec.action_dim)
+        state, action = start(config, fns, envs)
         steps = 0
         while steps < config.total_steps:
             warm = steps < config.warmup_steps
             step_fn = fns.warmup_step if warm else fns.train_step
-            env_seconds = device_seconds = 0.0
-            for _ in range(trainer.iters_per_chunk):
-                t0 = time.perf_counter()
-                packed = pack(envs.step(action), s, e)
-                t1 = time.perf_counter()
-                state, action = step_fn(state, packed)
-                action = np.asarray(action).reshape(s * e, spec.action_dim)
-                env_seconds += t1 - t0
-                device_seconds += time.perf_counter() - t1
+            state, action, env_seconds, device_seconds = iterate(
+                step_fn, state, action, envs, trainer.iters_per_chunk, s, e)
             state, metrics = (fns.summarise_warmup if warm else fns.summarise_train)(state)
             steps += config.log_every
             metrics = jax.device_get(metrics)

@@ -1,0 +1,85 @@
+"""Env-steps/s of the Gymnasium host loop and where its time goes, for 1 and 8 seeds, one run.
+
+One iteration = the host steps S x E Gymnasium envs (SAME_STEP autoreset, final-obs
+extraction, packing) + one jitted call for all seeds (E transitions added, G gradient steps,
+sampler updates, next action), whose wall time includes waiting for the action. Timed
+separately for warm-up iterations (no gradient steps) and training iterations, after
+compilation; median over repeats of ``--iters`` iterations.
+
+    python benchmarks/gym_loop.py                                  # HalfCheetah-v4, TD3, 2x256
+    python benchmarks/gym_loop.py --seeds 1 8 --iters 200 -- algo=sac buffer_capacity=1000000
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+
+from cuer_jax import config as C
+from cuer_jax import host_loop
+
+BASE = ["env=halfcheetah_v4", "algo=td3", "sampler=cuer", "batch_size=256",
+        "buffer_capacity=100000", "total_steps=20000", "warmup_steps=10000",
+        "log_every=5000", "eval_every=5000", "eval_episodes=1", "progress=false"]
+
+
+def measure(seeds: int, overrides: list[str], iters: int, repeats: int) -> dict[str, float]:
+    """Seconds per iteration (env part, device part) for warm-up and training iterations."""
+    cfg = C.load([*BASE, f"seeds={seeds}", *overrides])
+    trainer = host_loop.make_host_train(cfg)
+    fns = host_loop.compile_host(trainer)
+    envs = host_loop.make_train_envs(cfg, trainer.spec)
+    s, e = cfg.seeds, cfg.env.num_envs
+    out: dict[str, float] = {}
+    try:
+        state, action = host_loop.start(cfg, fns, envs)
+        # Fill the buffer past batch_size with warm-up steps (compiles the warm-up call).
+        fill = max(cfg.batch_size // e + 1, iters)
+        state, action, _, _ = host_loop.iterate(fns.warmup_step, state, action, envs, fill, s, e)
+        for phase, fn in (("warmup", fns.warmup_step), ("train", fns.train_step)):
+            state, action, _, _ = host_loop.iterate(fn, state, action, envs, 2, s, e)  # compile
+            env_times, device_times = [], []
+            for _ in range(repeats):  # the state is donated: each repeat continues the run
+                state, action, env_s, device_s = host_loop.iterate(fn, state, action, envs,
+                                                                   iters, s, e)
+                env_times.append(env_s)
+                device_times.append(device_s)
+            out[f"{phase}_env"] = statistics.median(env_times) / iters
+            out[f"{phase}_device"] = statistics.median(device_times) / iters
+    finally:
+        envs.close()
+    out["env_steps_per_iter"] = s * e
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
+    parser.add_argument("--iters", type=int, default=300)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("overrides", nargs="*", help="config overrides, e.g. algo=sac")
+    args = parser.parse_args()
+    device = jax.devices()[0]
+    print(f"# Gymnasium host loop, {device.platform} ({device.device_kind}), jax "
+          f"{jax.__version__}, {time.strftime('%Y-%m-%d')}; {args.iters} iterations x "
+          f"{args.repeats} (median); config: {' '.join(BASE + args.overrides)}\n")
+    print("| seeds | phase | env-steps/s | ms / iteration | env step (host) | device call | "
+          "env share |")
+    print("|---|---|---|---|---|---|---|")
+    for seeds in args.seeds:
+        r = measure(seeds, args.overrides, args.iters, args.repeats)
+        for phase in ("warmup", "train"):
+            env_s, dev_s = r[f"{phase}_env"], r[f"{phase}_device"]
+            total = env_s + dev_s
+            print(f"| {seeds} | {phase} | {r['env_steps_per_iter'] / total:.0f} | "
+                  f"{total * 1e3:.2f} | {env_s * 1e3:.2f} ms | {dev_s * 1e3:.2f} ms | "
+                  f"{100 * env_s / total:.0f}% |", flush=True)
+    print("\nenv step (host): SyncVectorEnv.step over seeds x E envs + final-obs extraction + "
+          "packing; device call: the vmapped jitted step incl. the wait for the action.")
+
+
+if __name__ == "__main__":
+    main()
