@@ -8,6 +8,10 @@ compilation; median over repeats of ``--iters`` iterations.
 
     python benchmarks/gym_loop.py                                  # HalfCheetah-v4, TD3, 2x256
     python benchmarks/gym_loop.py --seeds 1 8 --iters 200 -- algo=sac buffer_capacity=1000000
+    python benchmarks/gym_loop.py --capacities 10000 100000 1000000   # + a 1-seed capacity table
+
+The capacity table shows the cost of the replay layer's per-call buffer copies on XLA:CPU
+(see BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -60,6 +64,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--iters", type=int, default=300)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--capacities", type=int, nargs="*", default=[],
+                        help="also time 1-seed training iterations at these buffer capacities")
+    parser.add_argument("--capacity-iters", type=int, default=20)
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. algo=sac")
     args = parser.parse_args()
     device = jax.devices()[0]
@@ -77,6 +84,13 @@ def main() -> None:
             print(f"| {seeds} | {phase} | {r['env_steps_per_iter'] / total:.0f} | "
                   f"{total * 1e3:.2f} | {env_s * 1e3:.2f} ms | {dev_s * 1e3:.2f} ms | "
                   f"{100 * env_s / total:.0f}% |", flush=True)
+    if args.capacities:
+        print("\n| buffer_capacity | ms / training iteration (1 seed) | env step | device call |")
+        print("|---|---|---|---|")
+    for capacity in args.capacities:
+        r = measure(1, [*args.overrides, f"buffer_capacity={capacity}"], args.capacity_iters, 1)
+        print(f"| {capacity} | {(r['train_env'] + r['train_device']) * 1e3:.1f} | "
+              f"{r['train_env'] * 1e3:.2f} ms | {r['train_device'] * 1e3:.1f} ms |", flush=True)
     print("\nenv step (host): SyncVectorEnv.step over seeds x E envs + final-obs extraction + "
           "packing; device call: the vmapped jitted step incl. the wait for the action.")
 

@@ -65,9 +65,17 @@ TINY = ["warmup_steps=120", "log_every=60", "eval_every=120", "total_steps=180",
         "progress=false", "tensorboard=false"]
 
 
-@pytest.fixture
-def count_env(monkeypatch):
-    monkeypatch.setitem(gym_env.GYM_ENVS, COUNT_ID, "gymnasium")
+COUNT_CONFIG = [f"env.name={COUNT_ID}", "env.backend=gymnasium", "env.num_envs=3", "seeds=2",
+                *TINY]
+
+
+@pytest.fixture(scope="module")
+def count_runs():
+    """The same CountEnv run twice (2 seeds x 3 envs): ((state, history), (state, history))."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(gym_env.GYM_ENVS, COUNT_ID, "gymnasium")
+        cfg = C.load(COUNT_CONFIG)
+        yield cfg, host_loop.run(cfg), host_loop.run(cfg)
 
 
 def test_split_final_obs_takes_the_real_final_observation() -> None:
@@ -105,12 +113,10 @@ def test_pack_roundtrip() -> None:
             np.testing.assert_array_equal(got, want[s * 3:(s + 1) * 3])
 
 
-def test_stored_transitions_never_cross_an_episode_boundary(count_env) -> None:
+def test_stored_transitions_never_cross_an_episode_boundary(count_runs) -> None:
     """Every env step is one stored transition; next_obs is the same episode's next state
     (the real final one at an end); terminal iff terminated; truncation stores terminal 0."""
-    cfg = C.load([f"env.name={COUNT_ID}", "env.backend=gymnasium", "env.num_envs=3", "seeds=2",
-                  *TINY])
-    state, history = host_loop.run(cfg)
+    cfg, (state, history), _ = count_runs
     data = jax.device_get(state.storage.data)
     n = cfg.total_steps  # env steps per seed: every one of them is stored
     assert (np.asarray(state.storage.size) == n).all()
@@ -277,10 +283,8 @@ def test_backends_share_the_learner_code(monkeypatch) -> None:
         assert getattr(jitted.learner, name).__code__ is getattr(host.learner, name).__code__
 
 
-def test_same_seed_reproduces_and_seeds_differ() -> None:
-    over = ["env=pendulum_v1", "seeds=2", "env.num_envs=2", *TINY]
-    state_a, hist_a = host_loop.run(C.load(over))
-    state_b, hist_b = host_loop.run(C.load(over))
+def test_same_seed_reproduces_and_seeds_differ(count_runs) -> None:
+    _, (state_a, hist_a), (state_b, hist_b) = count_runs
     for (ma, ra), (mb, rb) in zip(hist_a, hist_b, strict=True):
         for key in ma:
             if not key.startswith("host/"):  # wall times
@@ -290,9 +294,10 @@ def test_same_seed_reproduces_and_seeds_differ() -> None:
     for a, b in zip(jax.tree.leaves(state_a), jax.tree.leaves(state_b), strict=True):
         np.testing.assert_array_equal(a, b)
     data = jax.device_get(state_a.storage.data)
-    assert not np.allclose(data.obs[0], data.obs[1])  # the two seeds saw different episodes
-    returns = np.stack([r for _, r in hist_a if r is not None])
-    assert not np.allclose(returns[:, 0], returns[:, 1])
+    assert not np.allclose(data.obs[0], data.obs[1])  # the two seeds' envs differ
+    assert not np.allclose(data.action[0], data.action[1])  # and so do their actions
+    kernel = max(jax.tree.leaves(state_a.agent.actor_params), key=np.size)
+    assert not np.allclose(kernel[0], kernel[1])
 
 
 # Same fast settings as tests/test_train.py's JAX-Pendulum learning tests, and the same

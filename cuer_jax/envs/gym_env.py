@@ -163,7 +163,7 @@ def split_final_obs(obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarr
     is in ``info["final_obs"]``; raises if an ended episode came without one (i.e. the vector
     env is not in SAME_STEP mode)."""
     done = np.logical_or(terminated, truncated)
-    obs = np.asarray(obs, np.float32)
+    obs = np.array(obs, np.float32)  # a copy: with copy=False the vector env reuses its buffer
     next_obs = obs.copy()
     mask = np.asarray(info.get("_final_obs", np.zeros(len(done), bool)), bool)
     if not np.array_equal(mask, done):
