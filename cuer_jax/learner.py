@@ -72,18 +72,20 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             agent_state, info = agent.update(agent_state, data, batch.weights, k_update)
             sampler_state = sampler.on_sampled(sampler_state, batch.indices, info["td_error"])
             scalars = {k: v for k, v in info.items() if jnp.ndim(v) == 0}
-            return (agent_state, sampler_state), scalars
+            return (agent_state, sampler_state), (scalars, read_token(data))
 
         keys = jax.random.split(key, g)
         if g > UNROLL_GRAD_STEPS:
-            return jax.lax.scan(grad_step, (agent_state, sampler_state), keys)
+            carry, (infos, tokens) = jax.lax.scan(grad_step, (agent_state, sampler_state), keys)
+            return carry, infos, tokens.sum()
         # Unrolled: a nested while loop that reads the storage makes XLA copy the whole buffer
         # into it every iteration.
-        carry, infos = (agent_state, sampler_state), []
+        carry, infos, tokens = (agent_state, sampler_state), [], []
         for i in range(g):
-            carry, info = grad_step(carry, keys[i])
+            carry, (info, token) = grad_step(carry, keys[i])
             infos.append(info)
-        return carry, jax.tree.map(lambda *xs: jnp.stack(xs), *infos)
+            tokens.append(token)
+        return carry, jax.tree.map(lambda *xs: jnp.stack(xs), *infos), sum(tokens)
 
     def check(transition: Transition) -> None:
         chex.assert_shape([transition.obs, transition.next_obs], (e, obs_dim))
@@ -107,9 +109,11 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         """
         check(transition)
         state, slots = register(state)
-        (agent_state, sampler_state), infos = run_grad_steps(
+        (agent_state, sampler_state), infos, token = run_grad_steps(
             state.agent, state.sampler, state.storage, transition, slots, key)
-        storage, _ = replay_storage.add(state.storage, transition)
+        # cursor + token == cursor: the write now depends on every batch read (see read_token).
+        storage = state.storage._replace(cursor=state.storage.cursor + token)
+        storage, _ = replay_storage.add(storage, transition)
         state = state._replace(agent=agent_state, sampler=sampler_state, storage=storage,
                                grad_steps=state.grad_steps + g)
         return state, jax.tree.map(jnp.mean, infos)
@@ -128,6 +132,17 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         return replay.reset_window(state.sampler), metrics
 
     return Learner(init, store, learn, summarise, e, g)
+
+
+def read_token(data: Any) -> Array:
+    """An int32 zero computed from every leaf of a gathered batch (``|x|`` summed is never
+    below -1, NaN included), which XLA cannot fold to a constant.
+
+    Adding it to the storage cursor makes the buffer write depend on the batch reads. Without
+    that dependency XLA:CPU cannot order "gather, then update in place" and copies each
+    storage array every iteration (five [capacity, ...] copies per step: HalfCheetah-v4 at 1M
+    capacity spent ~160 ms per step in them; an ``optimization_barrier`` did not help)."""
+    return sum((jnp.abs(x).sum() < -1.0).astype(jnp.int32) for x in jax.tree.leaves(data))
 
 
 def episode_stats(reward: Array, done: Array, episode_return: Array) -> dict[str, Array]:
