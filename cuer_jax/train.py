@@ -9,6 +9,7 @@ files and the terminal.
 
 Writes ``runs/{env}__{algo}__{sampler}__{time}/``: ``config.yaml`` (resolved),
 ``metrics_seed{i}.jsonl`` (one row per chunk, fields documented in README.md),
+``replay_counters.npz`` (the sampler's final per-slot use counts and insertion steps),
 ``tb/seed{i}/`` TensorBoard events, ``checkpoints/<env_step>/`` (the whole training state,
 see ``cuer_jax/checkpoint.py``), ``learning_curve.png`` and ``summary.txt``.
 
@@ -319,7 +320,7 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
         try:
             if not resuming:
                 open_outputs()
-            loop.run(config, on_chunk, restore if resuming else None, where)
+            final_state, _ = loop.run(config, on_chunk, restore if resuming else None, where)
         except KeyboardInterrupt:
             where = ckpts.last_good()
             ckpts.close(raise_errors=False)
@@ -346,11 +347,32 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
     returns = np.asarray(progress.eval_returns)  # [evals, seeds]
     # Each process of a multi-process run summarises its own seeds (the report merges them).
     suffix = f"_process{dist.process_id}" if multi else ""
+    write_replay_counters(run_dir / f"replay_counters{suffix}.npz", final_state.sampler, first)
     plot_curve(run_dir / f"learning_curve{suffix}.png", progress.eval_steps, returns, title)
     summary = summarise(config, progress.eval_steps, returns, wall, run_dir, seeds)
     (run_dir / f"summary{suffix}.txt").write_text(summary + "\n")
     print(summary)
     return run_dir
+
+
+def write_replay_counters(path: Path, sampler_state: Any, first_seed: int) -> None:
+    """The sampler's final per-slot counters (for the thesis's sample-count figures 3.1/3.14).
+
+    ``sampler_state.stats`` is a :class:`~cuer_jax.replay.stats.SlotStats` with a leading seed
+    axis S. Writes ``use_count`` int32 [S, M], ``insert_step`` int32 [S, M] (-1: never
+    written), ``num_added`` int32 [S], ``size`` int32 [S] (filled slots), ``lifetime_hist``
+    int32 [S, H] and ``seed`` int32 [S] (global seed indices).
+    """
+    import jax
+
+    stats = jax.device_get(sampler_state.stats)
+    use_count = np.asarray(stats.use_count, np.int32)
+    num_added = np.asarray(stats.num_added, np.int32)
+    np.savez_compressed(
+        path, use_count=use_count, insert_step=np.asarray(stats.insert_step, np.int32),
+        num_added=num_added, size=np.minimum(num_added, use_count.shape[1]).astype(np.int32),
+        lifetime_hist=np.asarray(stats.lifetime_hist, np.int32),
+        seed=np.arange(first_seed, first_seed + use_count.shape[0], dtype=np.int32))
 
 
 def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: float,
@@ -369,7 +391,8 @@ def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: 
         f"seeds    final returns: {per_seed}",
         f"time     {wall:.0f} s, {config.total_steps * seeds / wall:.0f} env-steps/s "
         "(compilation included)",
-        f"files    metrics_seed*.jsonl, tb/, learning_curve.png, config.yaml in {run_dir}",
+        f"files    metrics_seed*.jsonl, replay_counters.npz, tb/, learning_curve.png, "
+        f"config.yaml in {run_dir}",
     ]
     return "\n".join(lines)
 
