@@ -1,0 +1,306 @@
+"""``python -m cuer_jax.experiment experiment=NAME [key=value ...]``: run a grid of training runs.
+
+    python -m cuer_jax.experiment experiment=paper_td3                 # the thesis's TD3 grid
+    python -m cuer_jax.experiment experiment=paper_td3 seeds=10 total_steps=300000
+    python -m cuer_jax.experiment experiment=pendulum_cpu dry_run=true   # list cells, run nothing
+    python -m cuer_jax.experiment experiment=paper_sac only='hopper_v4__*'
+
+An experiment (``configs/experiment/NAME.yaml``, or a path to such a file) names its axes,
+each a mapping ``label: [override, ...]``; the grid is their Cartesian product, in file order.
+A cell is one ``cuer_jax.train`` run with every seed vmapped in one process, written to
+``{run_root}/{experiment}/{label}__{label}...`` (``run_root`` defaults to ``runs``). Cells run
+one after another (samplers are not vmapped together: uniform, PER and CUER states have
+different layouts). Every other ``key=value`` is applied to every cell after its own overrides.
+
+Rerunning the same command continues the grid: a cell whose run directory holds a summary and
+metrics up to ``total_steps`` for every seed is skipped; an incomplete one is resumed from its
+latest checkpoint (``resume=``); a jitted run with fewer ``total_steps`` than asked is extended
+the same way. Gymnasium runs cannot resume yet: an incomplete one is moved aside to
+``{cell}.incomplete-{time}`` and started again. A run directory whose config differs from the
+cell's in a key that changes results is an error for that cell (remove it or pick another
+``run_root``).
+
+Exit codes: 0 every cell complete; 2 the experiment cannot be read (nothing ran); 3 some cells
+failed (the others ran; the summary lists them); 4 stopped by SIGINT/SIGTERM (rerun to continue).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import itertools
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+from omegaconf import MISSING, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from cuer_jax.config import CONFIG_DIR, ConfigError, TrainConfig
+
+EXPERIMENT_DIR = CONFIG_DIR / "experiment"
+# Keys of the experiment command itself; every other key=value goes to each cell.
+OWN_KEYS = ("experiment", "run_root", "dry_run", "only")
+
+
+@dataclass
+class ExperimentSpec:
+    """The schema of ``configs/experiment/*.yaml``."""
+
+    name: str = MISSING
+    description: str = ""
+    overrides: list[str] = field(default_factory=list)  # applied to every cell first
+    axes: dict[str, dict[str, list[str]]] = MISSING  # axis -> label -> overrides
+
+
+class Cell(NamedTuple):
+    name: str  # the axis labels joined by "__": the run directory's name
+    overrides: tuple[str, ...]  # train overrides, in order (later wins)
+
+
+class RunRecord(NamedTuple):
+    """What a run directory holds (see :func:`read_run`)."""
+
+    config: TrainConfig | None  # its config.yaml; None if the directory has none
+    finished: bool  # a summary*.txt exists (written once training returned)
+    last_steps: dict[int, int]  # seed -> env_steps of its last metrics row
+    has_checkpoint: bool
+
+
+def available() -> list[str]:
+    return sorted(p.stem for p in EXPERIMENT_DIR.glob("*.yaml"))
+
+
+def experiment_file(name: str) -> Path:
+    """``configs/experiment/{name}.yaml``, or ``name`` itself when it is a path to a file."""
+    path = Path(name)
+    if path.suffix in (".yaml", ".yml") and path.is_file():
+        return path
+    candidate = EXPERIMENT_DIR / f"{name}.yaml"
+    if not candidate.is_file():
+        raise ConfigError(f"unknown experiment {name!r}: valid names are "
+                          f"{', '.join(available())} (files in {EXPERIMENT_DIR}), or a path "
+                          "to a .yaml file")
+    return candidate
+
+
+def parse_spec(text: str, source: str) -> ExperimentSpec:
+    """Type-check an experiment file's text against :class:`ExperimentSpec`."""
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(ExperimentSpec), OmegaConf.create(text))
+        spec = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as err:
+        first = str(err).strip().splitlines()[0]
+        raise ConfigError(f"{source}: {first}") from None
+    if not spec.axes or any(not labels for labels in spec.axes.values()):
+        raise ConfigError(f"{source}: 'axes' must name at least one axis, each with at least "
+                          "one label: [overrides]")
+    return spec
+
+
+def grid(spec: ExperimentSpec, extra: list[str] | tuple[str, ...] = ()) -> list[Cell]:
+    """Every cell of the Cartesian product of ``spec.axes`` (file order), ``extra`` last."""
+    axes = [list(labels.items()) for labels in spec.axes.values()]
+    cells = []
+    for combo in itertools.product(*axes):
+        name = "__".join(label for label, _ in combo)
+        overrides = [*spec.overrides, *(o for _, ov in combo for o in ov), *extra]
+        cells.append(Cell(name, tuple(overrides)))
+    return cells
+
+
+def select(cells: list[Cell], only: str | None) -> list[Cell]:
+    """The cells whose name matches one of the comma-separated glob patterns in ``only``."""
+    if not only:
+        return cells
+    patterns = [p.strip() for p in only.split(",") if p.strip()]
+    chosen = [c for c in cells if any(fnmatch.fnmatchcase(c.name, p) for p in patterns)]
+    if not chosen:
+        raise ConfigError(f"only={only!r} matches no cell; cells are: "
+                          f"{', '.join(c.name for c in cells)}")
+    return chosen
+
+
+def status(record: RunRecord | None, config: TrainConfig) -> str:
+    """``missing`` | ``complete`` | ``extend`` (finished, but below ``total_steps``) |
+    ``incomplete`` (started, not finished)."""
+    if record is None or record.config is None:
+        return "missing"
+    reached = (len(record.last_steps) == config.seeds
+               and all(s >= config.total_steps for s in record.last_steps.values()))
+    if record.finished and reached:
+        return "complete"
+    if record.finished and record.config.total_steps < config.total_steps:
+        return "extend"
+    return "incomplete"
+
+
+def read_run(run_dir: Path) -> RunRecord | None:
+    """The state of ``run_dir`` on disk; None if it does not exist."""
+    from cuer_jax import checkpoint
+    from cuer_jax.results import load_metrics
+
+    if not run_dir.is_dir():
+        return None
+    config = checkpoint.stored_config(run_dir) if (run_dir / "config.yaml").is_file() else None
+    metrics = load_metrics(run_dir)
+    last = {seed: int(rows[-1]["env_steps"]) for seed, rows in metrics.items() if rows}
+    finished = any(run_dir.glob("summary*.txt"))
+    ckpt_dir = run_dir / "checkpoints"
+    has_ckpt = ckpt_dir.is_dir() and any(p.name.isdigit() for p in ckpt_dir.rglob("*"))
+    return RunRecord(config, finished, last, has_ckpt)
+
+
+def resume_overrides(stored: TrainConfig, config: TrainConfig) -> list[str]:
+    """The ``key=value`` list that brings a stored run to ``config`` on resume (allowed keys)."""
+    from cuer_jax.checkpoint import RESUME_ALLOWED
+
+    out = []
+    for key in RESUME_ALLOWED:
+        new = getattr(config, key)
+        if getattr(stored, key) != new:
+            value = "null" if new is None else str(new).lower() if isinstance(new, bool) else new
+            out.append(f"{key}={value}")
+    return out
+
+
+def cell_config(root: Path, spec: ExperimentSpec, cell: Cell) -> TrainConfig:
+    from cuer_jax.config import load
+
+    try:
+        return load([*cell.overrides, f"run_root={root / spec.name}", f"run_name={cell.name}"])
+    except ConfigError as err:
+        raise ConfigError(f"cell {cell.name}: {err}") from None
+
+
+def stamp() -> str:
+    return time.strftime("%Y%m%d-%H%M%S")
+
+
+def check_same_run(record: RunRecord | None, config: TrainConfig, run_dir: Path) -> None:
+    """Refuse a run directory whose config differs from the cell's in a result-changing key."""
+    from cuer_jax import checkpoint
+
+    if record is None or record.config is None:
+        return
+    try:
+        checkpoint.check_resumable(record.config, config, run_dir)
+    except ConfigError as err:
+        why = str(err).partition(": the config differs from its config.yaml in ")[2]
+        why = why.partition("; only ")[0] or str(err)
+        raise ConfigError(f"{run_dir} holds a run with another config ({why}): remove it or "
+                          "choose another run_root") from None
+
+
+def run_cell(config: TrainConfig, run_dir: Path, record: RunRecord | None, state: str) -> str:
+    """Bring one cell to complete; returns what was done. Raises the trainer's errors."""
+    from cuer_jax import train
+    from cuer_jax.envs import uses_host_loop
+
+    if state == "missing":
+        if record is not None:  # a directory without config.yaml: moved aside, not deleted
+            run_dir.rename(run_dir.with_name(f"{run_dir.name}.empty-{stamp()}"))
+        train.train(config)
+        return "ran"
+    if uses_host_loop(config.env.name, config.env.backend):
+        if state == "extend":
+            raise ConfigError(f"{run_dir} finished at {record.config.total_steps} env steps; "
+                              "Gymnasium runs cannot be extended yet: remove it to rerun "
+                              f"with total_steps={config.total_steps}")
+        aside = run_dir.with_name(f"{run_dir.name}.incomplete-{stamp()}")
+        run_dir.rename(aside)
+        print(f"  Gymnasium runs cannot resume: moved the incomplete run to {aside}, "
+              "starting again", file=sys.stderr)
+        train.train(config)
+        return "restarted"
+    train.resume(run_dir, resume_overrides(record.config, config))
+    return "resumed" if state == "incomplete" else "extended"
+
+
+def parse_args(argv: list[str]) -> tuple[dict[str, str], list[str]]:
+    """Split ``key=value`` arguments into the command's own keys and the cells' overrides."""
+    own, extra = {}, []
+    for item in argv:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"arguments are key=value, got {item!r} (see --help)")
+        if key in OWN_KEYS:
+            own[key] = value
+        elif key in ("resume", "run_name"):
+            raise ConfigError(f"{key}= is set by the experiment for each cell; leave it out")
+        else:
+            extra.append(item)
+    if "experiment" not in own:
+        raise ConfigError(f"experiment=NAME is required; valid names: {', '.join(available())}")
+    return own, extra
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The CLI (exit codes in the module docstring)."""
+    from cuer_jax.checkpoint import CheckpointError
+    from cuer_jax.train import ForcedStop, Stopped, TrainingError
+
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    try:
+        own, extra = parse_args(argv)
+        path = experiment_file(own["experiment"])
+        spec = parse_spec(path.read_text(), str(path))
+        root = Path(own.get("run_root", "runs"))
+        cells = select(grid(spec, extra), own.get("only"))
+        configs = [cell_config(root, spec, c) for c in cells]  # every cell checked up front
+        dry = own.get("dry_run", "false").lower() in ("1", "true", "yes")
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+    print(f"experiment {spec.name}: {len(cells)} cell(s) in {root / spec.name}"
+          + (f" -- {spec.description}" if spec.description else ""))
+    outcome: dict[str, str] = {}
+    for i, (cell, config) in enumerate(zip(cells, configs, strict=True), 1):
+        run_dir = root / spec.name / cell.name
+        try:
+            record = read_run(run_dir)
+            check_same_run(record, config, run_dir)
+            state = status(record, config)
+        except ConfigError as err:
+            outcome[cell.name] = f"failed: {err}"
+            print(f"[{i}/{len(cells)}] {cell.name} failed: {err}", file=sys.stderr)
+            continue
+        print(f"[{i}/{len(cells)}] {cell.name}: {state}", flush=True)
+        if state == "complete":
+            outcome[cell.name] = "complete (skipped)"
+            continue
+        if dry:
+            outcome[cell.name] = f"{state} (dry run)"
+            continue
+        try:
+            outcome[cell.name] = run_cell(config, run_dir, record, state)
+        except (ConfigError, CheckpointError, TrainingError) as err:
+            outcome[cell.name] = f"failed: {err}"
+            print(f"  {cell.name} failed: {err}", file=sys.stderr)
+        except (Stopped, ForcedStop, KeyboardInterrupt) as err:
+            print(f"{err}\nexperiment stopped at cell {cell.name}: rerun the same command to "
+                  "continue", file=sys.stderr)
+            return 4
+    print(f"\nexperiment {spec.name}:")
+    width = max(len(n) for n in outcome)
+    for name, what in outcome.items():
+        print(f"  {name:<{width}}  {what}")
+    failed = [n for n, what in outcome.items() if what.startswith("failed")]
+    if failed:
+        print(f"{len(failed)} cell(s) failed; fix them and rerun the same command (complete "
+              "cells are skipped)", file=sys.stderr)
+        return 3
+    if not dry:
+        print(f"report: python -m cuer_jax.report {root / spec.name}/* --out "
+              f"{root / spec.name}_report")
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    sys.exit(main())
