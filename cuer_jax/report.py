@@ -1,0 +1,638 @@
+"""``python -m cuer_jax.report RUN_DIRS... [--out DIR]``: turn finished runs into a report.
+
+    python -m cuer_jax.report runs/pendulum_cpu --out reports/pendulum_cpu   # an experiment dir
+    python -m cuer_jax.report runs/a runs/b runs/c                            # or run dirs
+
+A directory without ``config.yaml`` stands for the run directories inside it (an experiment's
+``{run_root}/{experiment}/``). Runs are grouped by algorithm (a section each), task (a panel
+each) and sampler (a line each); a sampler label gets the buffer size appended where one
+algorithm and task hold runs of that sampler with different sizes (the buffer ablation).
+
+The report directory holds ``report.md`` (readable without the code: what every number and
+figure is), ``final_scores.csv`` (one row per run and seed) and PNGs: learning curves (mean and
+95% Student-t interval over seeds), IQM / mean with 95% stratified-bootstrap intervals and the
+probability of improvement of CUER over each other sampler (rliable), performance profiles,
+the thesis's sample-count figures (use count per slot vs insertion time, from
+``replay_counters.npz``) and the replay diagnostics logged over training.
+
+Exit codes: 0 written; 2 bad input (no or unreadable run dirs, runs that cannot be compared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from cuer_jax.config import ConfigError
+
+REFERENCE = "cuer"  # the sampler whose probability of improvement over the others is reported
+KNOWN_COLOURS = {"uniform": "#4c72b0", "per": "#dd8452", "cuer": "#55a868", "cuer+cer": "#c44e52"}
+DIAGNOSTICS = {  # metrics-row key -> (axis label, needs completed lifetimes)
+    "replay/mean_sample_age": ("mean sample age (transitions)", False),
+    "replay/lifetime_cv": ("lifetime use-count CV", True),
+    "replay/lifetime_gini": ("lifetime use-count Gini", True),
+}
+
+
+class ReportError(ConfigError):
+    """Run directories that cannot be reported on; the message says which and why."""
+
+
+class Run(NamedTuple):
+    """One run directory's numbers (all seeds)."""
+
+    path: str
+    algo: str
+    task: str  # env.name
+    sampler: str  # sampler name, "+cer" appended for CER
+    capacity: int
+    total_steps: int
+    finished: bool
+    eval_steps: np.ndarray  # int [T]
+    returns: np.ndarray  # float [S, T] evaluation return per seed (NaN where missing)
+    chunk_steps: np.ndarray  # int [C]
+    diagnostics: dict[str, np.ndarray]  # key -> float [S, C] (NaN where not logged)
+    random_return: float  # mean training-episode return during the random warm-up (NaN: none)
+    counters: dict[str, np.ndarray] | None  # replay_counters.npz: use_count [S, M], ...
+
+
+# ----------------------------------------------------------------------------- statistics
+
+def mean_ci(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and half-width of the 95% Student-t interval over axis 0 (``values`` [S, ...])."""
+    from cuer_jax.train import confidence_interval
+
+    return confidence_interval(values, axis=0)
+
+
+def final_scores(returns: np.ndarray, last: int = 1) -> np.ndarray:
+    """Per-seed final score [S]: mean of the last ``last`` evaluations of ``returns`` [S, T]."""
+    return np.nanmean(returns[:, -last:], axis=1)
+
+
+def normalise(scores: dict[str, np.ndarray], low: np.ndarray, high: np.ndarray
+              ) -> dict[str, np.ndarray]:
+    """``(x - low) / (high - low)`` per task; ``scores`` label -> [S, K], ``low``/``high`` [K]."""
+    span = np.where(np.abs(high - low) > 1e-12, high - low, 1.0)
+    return {k: (v - low) / span for k, v in scores.items()}
+
+
+def interval_estimates(scores: dict[str, np.ndarray], reps: int, seed: int
+                       ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """IQM and mean with 95% stratified-bootstrap intervals (rliable), ``scores`` label ->
+    [S, K]. Returns (label -> [2] point estimates, label -> [2, 2] (lower/upper x IQM/mean))."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    def iqm_and_mean(x: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
+
+    return rly.get_interval_estimates(scores, iqm_and_mean, reps=reps,
+                                      random_state=np.random.RandomState(seed))
+
+
+def improvement(scores: dict[str, np.ndarray], reference: str, reps: int, seed: int
+                ) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+    """P(reference > other) averaged over tasks, with 95% stratified-bootstrap intervals, for
+    every other label of ``scores`` (label -> [S, K]). Keys ``"reference,other"``."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    pairs = {f"{reference},{other}": (scores[reference], scores[other])
+             for other in scores if other != reference}
+    if not pairs:
+        return {}, {}
+    point, ci = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
+                                           random_state=np.random.RandomState(seed))
+    return ({k: float(v) for k, v in point.items()},
+            {k: np.asarray(v, np.float64).reshape(2) for k, v in ci.items()})
+
+
+def performance_profiles(scores: dict[str, np.ndarray], taus: np.ndarray, reps: int, seed: int
+                         ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Fraction of runs with score > tau, per label, with bootstrap bands (rliable)."""
+    from rliable import library as rly
+
+    np.random.seed(seed)  # rliable's profile bootstrap draws from the global NumPy state
+    return rly.create_performance_profile(scores, taus, reps=reps)
+
+
+def gini(x: np.ndarray) -> float:
+    """Gini coefficient of non-negative ``x`` [N] (0: all equal; (N-1)/N: one holds all)."""
+    x = np.sort(np.asarray(x, np.float64))
+    n, total = x.size, x.sum()
+    if n == 0 or total <= 0:
+        return 0.0
+    ranks = np.arange(1, n + 1)
+    return float(((2 * ranks - n - 1) * x).sum() / (n * total))
+
+
+def oldest_half(use_count: np.ndarray, insert_step: np.ndarray, size: int) -> np.ndarray:
+    """Use counts of the older half of the ``size`` filled slots (by insertion step)."""
+    filled = insert_step >= 0
+    order = np.argsort(insert_step[filled], kind="stable")
+    counts = use_count[filled][order]
+    return counts[: max(1, int(size) // 2)]
+
+
+def count_fairness(use_count: np.ndarray, insert_step: np.ndarray, size: np.ndarray
+                   ) -> tuple[float, float, float]:
+    """(mean, CV, Gini) of the use counts of each seed's older half of the buffer, averaged
+    over seeds; ``use_count``/``insert_step`` [S, M], ``size`` [S]."""
+    out = []
+    for s in range(use_count.shape[0]):
+        c = oldest_half(use_count[s], insert_step[s], size[s]).astype(np.float64)
+        mean = c.mean()
+        out.append((mean, c.std() / mean if mean > 0 else 0.0, gini(c)))
+    return tuple(float(v) for v in np.mean(out, axis=0))
+
+
+def count_profile(use_count: np.ndarray, insert_step: np.ndarray, bins: int = 100
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Use count vs insertion time: (bin centres [bins], mean [bins], 95% half-width [bins])
+    over seeds of the per-seed bin means; ``use_count``/``insert_step`` [S, M], slots with
+    ``insert_step < 0`` (never written) left out."""
+    top = max(int(insert_step.max()) + 1, 1)
+    edges = np.linspace(0, top, bins + 1)
+    per_seed = np.full((use_count.shape[0], bins), np.nan)
+    for s in range(use_count.shape[0]):
+        filled = insert_step[s] >= 0
+        which = np.clip(np.digitize(insert_step[s][filled], edges) - 1, 0, bins - 1)
+        sums = np.bincount(which, use_count[s][filled], minlength=bins)
+        hits = np.bincount(which, minlength=bins)
+        per_seed[s] = np.where(hits > 0, sums / np.maximum(hits, 1), np.nan)
+    mean, half = mean_ci(per_seed)
+    return (edges[:-1] + edges[1:]) / 2, mean, half
+
+
+# ----------------------------------------------------------------------------- grouping
+
+def labels(runs: Sequence[Run]) -> list[str]:
+    """A line label per run: its sampler, plus the buffer size where one algorithm and task
+    hold runs of that sampler with several sizes. Raises ReportError on duplicates."""
+    sizes: dict[tuple, set] = {}
+    for r in runs:
+        sizes.setdefault((r.algo, r.task, r.sampler), set()).add(r.capacity)
+    out = [r.sampler + (f" {human(r.capacity)}" if len(sizes[(r.algo, r.task, r.sampler)]) > 1
+                        else "") for r in runs]
+    seen: dict[tuple, str] = {}
+    for r, label in zip(runs, out, strict=True):
+        key = (r.algo, r.task, label)
+        if key in seen:
+            raise ReportError(f"two run directories hold {r.algo} / {r.task} / {label} with the "
+                              f"same buffer size: {seen[key]} and {r.path}; pass only one")
+        seen[key] = r.path
+    return out
+
+
+def human(n: int) -> str:
+    return f"{n // 1_000_000}M" if n % 1_000_000 == 0 else f"{n // 1000}k" if n % 1000 == 0 \
+        else str(n)
+
+
+def score_table(runs: Sequence[Run], names: Sequence[str], last: int
+                ) -> tuple[list[str], list[str], dict[str, np.ndarray]]:
+    """One algorithm's runs as (tasks, labels, label -> final scores [S, K]).
+
+    Raises ReportError when the labels do not all cover the same tasks, when one label has
+    different seed counts across tasks, or when one task's runs end at different env steps.
+    """
+    tasks = sorted({r.task for r in runs})
+    order = list(dict.fromkeys(sorted(names, key=sort_key)))
+    cells = {(r.task, n): r for r, n in zip(runs, names, strict=True)}
+    missing = [f"{n} on {t}" for n in order for t in tasks if (t, n) not in cells]
+    if missing:
+        raise ReportError(f"{runs[0].algo}: the runs do not cover the same tasks for every "
+                          f"sampler (missing: {', '.join(missing)}): add those runs or leave "
+                          "out the extra ones")
+    for t in tasks:
+        ends = {n: int(cells[(t, n)].eval_steps[-1]) for n in order}
+        if len(set(ends.values())) > 1:
+            raise ReportError(f"{runs[0].algo} / {t}: runs end at different env steps ("
+                              + ", ".join(f"{n}: {s}" for n, s in ends.items())
+                              + "): final scores would not be comparable")
+    scores = {}
+    for n in order:
+        seeds = {t: cells[(t, n)].returns.shape[0] for t in tasks}
+        if len(set(seeds.values())) > 1:
+            raise ReportError(f"{runs[0].algo} / {n}: different seed counts across tasks "
+                              f"({seeds}): the stratified bootstrap needs one per sampler")
+        scores[n] = np.stack([final_scores(cells[(t, n)].returns, last) for t in tasks], axis=1)
+    return tasks, order, scores
+
+
+def sort_key(label: str) -> tuple:
+    base = label.split(" ")[0]
+    rank = list(KNOWN_COLOURS).index(base) if base in KNOWN_COLOURS else len(KNOWN_COLOURS)
+    return rank, label
+
+
+def colour(label: str, order: Sequence[str]) -> str:
+    if label in KNOWN_COLOURS:
+        return KNOWN_COLOURS[label]
+    import matplotlib
+
+    return matplotlib.colormaps["tab10"](order.index(label) % 10)
+
+
+# ----------------------------------------------------------------------------- reading
+
+def run_dirs(paths: Sequence[str]) -> list[Path]:
+    """``paths`` with every directory lacking ``config.yaml`` replaced by the run directories
+    in it (skipping ``*.incomplete-*`` and ``*.empty-*`` left by the experiment runner)."""
+    if not paths:
+        raise ReportError("no run directories given: python -m cuer_jax.report RUN_DIR...")
+    out = []
+    for p in map(Path, paths):
+        if not p.is_dir():
+            raise ReportError(f"{p}: no such directory")
+        if (p / "config.yaml").is_file():
+            out.append(p)
+            continue
+        inner = sorted(d for d in p.iterdir() if (d / "config.yaml").is_file()
+                       and ".incomplete-" not in d.name and ".empty-" not in d.name)
+        if not inner:
+            raise ReportError(f"{p} is not a run directory (no config.yaml) and holds none: "
+                              "pass directories written by python -m cuer_jax.train")
+        out.extend(inner)
+    return out
+
+
+def load_run(run_dir: Path) -> Run:
+    """Read one run directory's config, metrics rows and replay counters."""
+    from cuer_jax.checkpoint import stored_config
+    from cuer_jax.results import load_metrics
+    from cuer_jax.train import sampler_label
+
+    config = stored_config(run_dir)
+    metrics = load_metrics(run_dir)
+    if not metrics:
+        raise ReportError(f"{run_dir}: no metrics_seed*.jsonl rows yet")
+    seeds = sorted(metrics)
+    steps = sorted({r["env_steps"] for s in seeds for r in metrics[s] if "eval_return_mean" in r})
+    if not steps:
+        raise ReportError(f"{run_dir}: no evaluation rows yet")
+    chunks = sorted({r["env_steps"] for s in seeds for r in metrics[s]})
+    returns = np.full((len(seeds), len(steps)), np.nan)
+    diags = {k: np.full((len(seeds), len(chunks)), np.nan) for k in DIAGNOSTICS}
+    warm = []
+    for i, s in enumerate(seeds):
+        for row in metrics[s]:
+            if "eval_return_mean" in row:
+                returns[i, steps.index(row["env_steps"])] = row["eval_return_mean"]
+            c = chunks.index(row["env_steps"])
+            for k, (_, lifetimes) in DIAGNOSTICS.items():
+                if k in row and (not lifetimes or row.get("replay/lifetime_count", 0) > 0):
+                    diags[k][i, c] = row[k]
+            if (row["env_steps"] <= config.warmup_steps and row.get("episodes", 0) > 0
+                    and math.isfinite(row.get("train_episode_return", math.nan))):
+                warm.append(row["train_episode_return"])
+    return Run(str(run_dir), config.algo.name, config.env.name, sampler_label(config),
+               config.buffer_capacity, config.total_steps, any(run_dir.glob("summary*.txt")),
+               np.asarray(steps), returns, np.asarray(chunks), diags,
+               float(np.mean(warm)) if warm else math.nan, load_counters(run_dir))
+
+
+def load_counters(run_dir: Path) -> dict[str, np.ndarray] | None:
+    """``replay_counters*.npz`` of every process, stacked in seed order; None if absent."""
+    parts = [dict(np.load(p)) for p in sorted(run_dir.glob("replay_counters*.npz"))]
+    if not parts:
+        return None
+    merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    order = np.argsort(merged["seed"])
+    return {k: v[order] for k, v in merged.items()}
+
+
+# ----------------------------------------------------------------------------- figures
+
+def grid_axes(n: int, width: float = 4.2, height: float = 3.2):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, n)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), dpi=110,
+                             squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    return fig, list(axes.flat[:n])
+
+
+def save(fig, path: Path, layout: bool = True) -> None:
+    """Write ``fig``; ``layout=False`` for rliable's figures, which lay themselves out."""
+    import matplotlib.pyplot as plt
+
+    if layout:
+        fig.tight_layout()
+    fig.savefig(path, bbox_inches="tight", dpi=110)
+    plt.close(fig)
+
+
+def plot_curves(path: Path, algo: str, tasks: Sequence[str], order: Sequence[str],
+                cells: dict[tuple[str, str], Run]) -> None:
+    """Panel per task, line per sampler: mean evaluation return and 95% t-interval."""
+    fig, axes = grid_axes(len(tasks))
+    for ax, task in zip(axes, tasks, strict=True):
+        for label in order:
+            run = cells[(task, label)]
+            mean, half = mean_ci(run.returns)
+            c = colour(label, order)
+            ax.plot(run.eval_steps, mean, color=c, lw=1.8,
+                    label=f"{label} ({run.returns.shape[0]} seeds)")
+            ax.fill_between(run.eval_steps, mean - half, mean + half, color=c, alpha=0.2)
+        ax.set_title(f"{algo.upper()} / {task}")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("evaluation return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    save(fig, path)
+
+
+def plot_intervals(path: Path, point: dict, ci: dict, order: Sequence[str], title: str) -> None:
+    """IQM and mean of normalised scores with their bootstrap intervals (rliable's plot)."""
+    from rliable import plot_utils
+
+    fig, _ = plot_utils.plot_interval_estimates(
+        point, ci, metric_names=["IQM", "Mean"], algorithms=list(order),
+        colors={k: colour(k, order) for k in order}, xlabel="normalised score",
+        subfigure_width=4.0, row_height=0.5, xlabel_y_coordinate=-0.1 - 0.5 / len(order))
+    fig.text(0.0, 1.0 + 0.3 / len(order), title, fontsize=12)
+    save(fig, path, layout=False)
+
+
+def plot_improvement(path: Path, point: dict, ci: dict, order: Sequence[str]) -> None:
+    from rliable import plot_utils
+
+    ax = plot_utils.plot_probability_of_improvement(
+        point, ci, figsize=(5, 0.6 + 0.5 * len(point)),
+        colors=[colour(k.split(",")[1], order) for k in point])
+    save(ax.figure, path, layout=False)
+
+
+def plot_profiles(path: Path, profiles: dict, cis: dict, taus: np.ndarray,
+                  order: Sequence[str], title: str) -> None:
+    import matplotlib.pyplot as plt
+    from rliable import plot_utils
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=cis, ax=ax,
+                                         colors={k: colour(k, order) for k in order},
+                                         xlabel=r"normalised score $\tau$")
+    ax.legend([plt.Line2D([], [], color=colour(k, order)) for k in order], order, fontsize=8)
+    ax.set_title(title)
+    save(fig, path)
+
+
+def plot_counts(path: Path, algo: str, tasks: Sequence[str], order: Sequence[str],
+                cells: dict[tuple[str, str], Run]) -> list[str]:
+    """The thesis's figures 3.1/3.14: use count per slot vs insertion time, line per sampler
+    (binned mean over seeds). Returns the tasks drawn."""
+    drawn = [t for t in tasks if any(cells[(t, n)].counters is not None for n in order)]
+    if not drawn:
+        return []
+    fig, axes = grid_axes(len(drawn))
+    for ax, task in zip(axes, drawn, strict=True):
+        for label in order:
+            counters = cells[(task, label)].counters
+            if counters is None:
+                continue
+            x, mean, half = count_profile(counters["use_count"], counters["insert_step"])
+            c = colour(label, order)
+            ax.plot(x, mean, color=c, lw=1.6, label=label)
+            ax.fill_between(x, mean - half, mean + half, color=c, alpha=0.2)
+        ax.set_title(f"{algo.upper()} / {task}: draws per transition")
+        ax.set_xlabel("insertion time (transitions added before it)")
+        ax.set_ylabel("use count at the end of training")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    save(fig, path)
+    return drawn
+
+
+def plot_diagnostics(path: Path, algo: str, tasks: Sequence[str], order: Sequence[str],
+                     cells: dict[tuple[str, str], Run]) -> list[str]:
+    """Rows: the diagnostics with data; columns: tasks; line per sampler. Returns the rows."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in DIAGNOSTICS
+            if any(np.isfinite(cells[(t, n)].diagnostics[k]).any() for t in tasks for n in order)]
+    if not keys:
+        return []
+    fig, axes = plt.subplots(len(keys), len(tasks), figsize=(4.2 * len(tasks), 3 * len(keys)),
+                             dpi=110, squeeze=False)
+    for r, key in enumerate(keys):
+        for c, task in enumerate(tasks):
+            ax = axes[r][c]
+            for label in order:
+                run = cells[(task, label)]
+                values = run.diagnostics[key]
+                keep = np.isfinite(values).any(axis=0)
+                if not keep.any():
+                    continue
+                mean, half = mean_ci(values[:, keep])
+                col = colour(label, order)
+                ax.plot(run.chunk_steps[keep], mean, color=col, lw=1.6, label=label)
+                ax.fill_between(run.chunk_steps[keep], mean - half, mean + half, color=col,
+                                alpha=0.2)
+            ax.set_title(f"{algo.upper()} / {task}", fontsize=9)
+            ax.set_xlabel("env steps")
+            ax.set_ylabel(DIAGNOSTICS[key][0])
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    save(fig, path)
+    return keys
+
+
+# ----------------------------------------------------------------------------- the report
+
+def fmt(point: float, low: float, high: float, digits: int = 2) -> str:
+    return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: int, seed: int,
+                 last: int, csv_rows: list[list]) -> list[str]:
+    """Figures for one algorithm and the Markdown lines that describe them."""
+    tasks, order, scores = score_table(runs, names, last)
+    cells = {(r.task, n): r for r, n in zip(runs, names, strict=True)}
+    md = [f"## {algo.upper()}", ""]
+    for t in tasks:
+        for n in order:
+            for s, v in enumerate(scores[n][:, tasks.index(t)]):
+                csv_rows.append([algo, t, n, s, f"{v:.6g}", cells[(t, n)].path])
+
+    plot_curves(out / f"{algo}_learning_curves.png", algo, tasks, order, cells)
+    md += ["### Learning curves", "",
+           f"![{algo} learning curves]({algo}_learning_curves.png)", "",
+           "Evaluation return (mean over each evaluation's deterministic episodes) against env "
+           "steps; line: mean over seeds, band: 95% Student-t interval over seeds.", ""]
+
+    # Per-task IQM (raw returns) and the aggregate over tasks (normalised).
+    per_task = {t: interval_estimates({n: scores[n][:, [k]] for n in order}, reps, seed)
+                for k, t in enumerate(tasks)}
+    ends = ", ".join(f"{t}: {int(cells[(t, order[0])].eval_steps[-1])}" for t in tasks)
+    md += ["### Final performance", "",
+           f"Final score of a seed: its evaluation return averaged over the last {last} "
+           f"evaluation(s) (final env step {ends}). "
+           f"IQM: interquartile mean over seeds; brackets: 95% stratified-bootstrap interval "
+           f"({reps} resamples, rliable).", "",
+           "| sampler | seeds | " + " | ".join(f"{t} IQM" for t in tasks) + " |",
+           "|---|---|" + "---|" * len(tasks)]
+    for n in order:
+        row = [n, str(scores[n].shape[0])]
+        for t in tasks:
+            p, ci = per_task[t]
+            row.append(fmt(p[n][0], ci[n][0, 0], ci[n][1, 0], 1))
+        md.append("| " + " | ".join(row) + " |")
+    md.append("")
+
+    low = np.array([np.nanmean([cells[(t, n)].random_return for n in order]) for t in tasks])
+    finals = np.concatenate([scores[n] for n in order])
+    low = np.where(np.isfinite(low), low, finals.min(axis=0))
+    high = np.max([scores[n].mean(axis=0) for n in order], axis=0)
+    normed = normalise(scores, low, high)
+    point, ci = interval_estimates(normed, reps, seed)
+    plot_intervals(out / f"{algo}_aggregate.png", point, ci, order,
+                   f"{algo.upper()}: {len(tasks)} task(s)")
+    md += [f"Aggregate over {len(tasks)} task(s) of normalised scores, (score − random) / "
+           "(best − random) per task, with random = the mean training-episode return during the "
+           "uniformly random warm-up and best = the highest sampler mean on that task (so 1 is "
+           "the best sampler's mean; values are only comparable within this report):", "",
+           "| sampler | IQM | mean |", "|---|---|---|"]
+    for n in order:
+        md.append(f"| {n} | {fmt(point[n][0], ci[n][0, 0], ci[n][1, 0])} | "
+                  f"{fmt(point[n][1], ci[n][0, 1], ci[n][1, 1])} |")
+    md += ["", f"![{algo} aggregate]({algo}_aggregate.png)", "",
+           "Normalisation per task: " + ", ".join(
+               f"{t}: random {lo:.1f}, best {hi:.1f}" for t, lo, hi in zip(tasks, low, high,
+                                                                           strict=True)), ""]
+
+    if REFERENCE in scores and len(order) > 1:
+        p_point, p_ci = improvement(scores, REFERENCE, reps, seed)
+        plot_improvement(out / f"{algo}_improvement.png", p_point, p_ci, order)
+        md += ["### Probability of improvement", "",
+               f"P({REFERENCE} > X): the probability that a random seed of {REFERENCE} scores "
+               "higher than a random seed of X on the same task (ties count half), averaged "
+               "over tasks; 95% stratified-bootstrap interval. 0.5 = no difference; an "
+               "interval above 0.5 = a reliable improvement.", "",
+               "| X | P(cuer > X) |", "|---|---|"]
+        for k, v in p_point.items():
+            md.append(f"| {k.split(',')[1]} | {fmt(v, p_ci[k][0], p_ci[k][1])} |")
+        md += ["", f"![{algo} probability of improvement]({algo}_improvement.png)", ""]
+    else:
+        md += [f"(No probability of improvement: no `{REFERENCE}` runs for {algo}.)", ""]
+
+    values = np.concatenate([v.ravel() for v in normed.values()])
+    taus = np.linspace(min(values.min(), 0.0), max(values.max(), 1.0), 101)
+    profiles, pcis = performance_profiles(normed, taus, reps, seed)
+    plot_profiles(out / f"{algo}_profiles.png", profiles, pcis, taus, order,
+                  f"{algo.upper()}: performance profiles")
+    md += ["### Performance profiles", "",
+           f"![{algo} performance profiles]({algo}_profiles.png)", "",
+           "Fraction of (seed, task) runs whose normalised final score exceeds τ; bands: 95% "
+           "bootstrap intervals. A curve above another is better at every threshold.", ""]
+
+    drawn = plot_counts(out / f"{algo}_sample_counts.png", algo, tasks, order, cells)
+    md += ["### Sample counts (thesis figures 3.1 and 3.14)", ""]
+    if drawn:
+        md += [f"![{algo} sample counts]({algo}_sample_counts.png)", "",
+               "How often each transition still in the buffer at the end was drawn, against "
+               "when it was inserted (binned mean over seeds, band 95% t-interval). Uniform "
+               "replay draws old transitions more (figure 3.1); CUER gives every transition "
+               "the same quota, so old ones level off at it (figure 3.14) and the newest have "
+               "used only part of theirs.", "",
+               "Use counts of the older half of each buffer (mean over seeds):", "",
+               "| task | sampler | mean uses | CV | Gini |", "|---|---|---|---|---|"]
+        for t in drawn:
+            for n in order:
+                ctr = cells[(t, n)].counters
+                if ctr is not None:
+                    m, cv, g = count_fairness(ctr["use_count"], ctr["insert_step"], ctr["size"])
+                    md.append(f"| {t} | {n} | {m:.1f} | {cv:.3f} | {g:.3f} |")
+        md.append("")
+    else:
+        md += ["(No `replay_counters.npz` in these runs: they predate the counters.)", ""]
+
+    keys = plot_diagnostics(out / f"{algo}_replay_diagnostics.png", algo, tasks, order, cells)
+    md += ["### Replay diagnostics over training", ""]
+    if keys:
+        md += [f"![{algo} replay diagnostics]({algo}_replay_diagnostics.png)", "",
+               "Logged in every metrics row: mean age (transitions since insertion) of the "
+               "transitions sampled in that chunk"
+               + ("; the coefficient of variation and Gini of the use counts of transitions "
+                  "already overwritten (their completed lifetimes)"
+                  if any(DIAGNOSTICS[k][1] for k in keys) else "") + ".", ""]
+    if not any(DIAGNOSTICS[k][1] for k in keys):
+        md += ["No lifetime fairness (CV/Gini) over training: no transition was overwritten "
+               "in these runs (the buffer never filled); the sample-count table above gives "
+               "the fairness of the final counts instead.", ""]
+    return md
+
+
+def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, last: int = 1
+                 ) -> Path:
+    """Write ``out/report.md``, ``out/final_scores.csv`` and the PNGs; returns report.md."""
+    names = labels(runs)
+    out.mkdir(parents=True, exist_ok=True)
+    md = ["# cuer_jax report", "",
+          "Produced by `python -m cuer_jax.report` from the run directories below.", "",
+          "| algo | task | sampler | buffer | seeds | env steps | finished | run directory |",
+          "|---|---|---|---|---|---|---|---|"]
+    for r, n in sorted(zip(runs, names, strict=True), key=lambda x: (x[0].algo, x[0].task,
+                                                                      sort_key(x[1]))):
+        md.append(f"| {r.algo} | {r.task} | {n} | {human(r.capacity)} | {r.returns.shape[0]} "
+                  f"| {int(r.eval_steps[-1])} / {r.total_steps} | {'yes' if r.finished else 'no'}"
+                  f" | `{r.path}` |")
+    md.append("")
+    csv_rows: list[list] = []
+    for algo in sorted({r.algo for r in runs}):
+        picked = [(r, n) for r, n in zip(runs, names, strict=True) if r.algo == algo]
+        md += algo_section(out, algo, [r for r, _ in picked], [n for _, n in picked], reps,
+                           seed, last, csv_rows)
+    with open(out / "final_scores.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["algo", "task", "sampler", "seed", "final_score", "run_dir"])
+        writer.writerows(csv_rows)
+    path = out / "report.md"
+    path.write_text("\n".join(md) + "\n")
+    return path
+
+
+def main(argv: list[str] | None = None,
+         load: Callable[[Path], Run] = load_run) -> int:
+    """The CLI (exit codes in the module docstring)."""
+    import warnings
+
+    parser = argparse.ArgumentParser(prog="python -m cuer_jax.report", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dirs", nargs="*", help="run directories or experiment directories")
+    parser.add_argument("--out", default="report", help="report directory (default: report)")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    parser.add_argument("--seed", type=int, default=0, help="bootstrap random seed")
+    parser.add_argument("--last", type=int, default=1,
+                        help="evaluations averaged into a seed's final score (default 1)")
+    args = parser.parse_args(argv)
+    warnings.filterwarnings("ignore", module="rliable|arch|seaborn")
+    try:
+        runs = [load(d) for d in run_dirs(args.run_dirs)]
+        path = build_report(runs, Path(args.out), args.reps, args.seed, max(1, args.last))
+    except ConfigError as err:
+        print(f"report error: {err}", file=sys.stderr)
+        return 2
+    print(f"report written to {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
