@@ -1,0 +1,238 @@
+"""The report (cuer_jax/report.py) on synthetic run data with known answers."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from cuer_jax import config as C
+from cuer_jax import report as R
+
+REPS = 300
+
+
+def make_run(task: str, sampler: str, finals: np.ndarray, algo: str = "td3",
+             capacity: int = 1000, steps: int = 3000, counters: dict | None = None) -> R.Run:
+    """A Run whose seeds' evaluations ramp linearly to ``finals`` [S] over 3 evaluations."""
+    finals = np.asarray(finals, np.float64)
+    eval_steps = np.array([steps // 3, 2 * steps // 3, steps])
+    returns = finals[:, None] * np.array([0.2, 0.6, 1.0])[None, :]
+    chunk_steps = np.arange(1, 4) * (steps // 3)
+    diags = {k: np.full((finals.size, 3), np.nan) for k in R.DIAGNOSTICS}
+    diags["replay/mean_sample_age"][:] = 100.0
+    return R.Run(f"/runs/{algo}_{task}_{sampler}_{capacity}", algo, task, sampler, capacity,
+                 steps, True, eval_steps, returns, chunk_steps, diags, 0.0, counters)
+
+
+# ----------------------------------------------------------------------------- statistics
+
+def test_iqm_and_mean_known_answers() -> None:
+    scores = {"a": np.arange(1.0, 9.0)[:, None]}  # 1..8: IQM = mean(3, 4, 5, 6) = 4.5
+    point, ci = R.interval_estimates(scores, REPS, 0)
+    assert point["a"][0] == pytest.approx(4.5)
+    assert point["a"][1] == pytest.approx(4.5)
+    skewed = {"b": np.array([0.0, 0, 1, 1, 1, 1, 100, 100])[:, None]}  # IQM drops 2 each end
+    point, _ = R.interval_estimates(skewed, REPS, 0)
+    assert point["b"][0] == pytest.approx(1.0)
+    assert point["b"][1] == pytest.approx(204 / 8)
+    assert ci["a"].shape == (2, 2) and ci["a"][0, 0] <= 4.5 <= ci["a"][1, 0]
+
+
+def test_interval_is_a_stratified_bootstrap() -> None:
+    """Seeds are resampled within each task: with every task constant over seeds, any
+    resample has the same mean, so the interval collapses; a bootstrap over the pooled
+    (seed, task) scores, or over tasks, would not."""
+    scores = {"a": np.stack([np.zeros(10), np.ones(10)], axis=1)}  # [10 seeds, 2 tasks]
+    point, ci = R.interval_estimates(scores, REPS, 0)
+    assert point["a"][1] == pytest.approx(0.5)
+    np.testing.assert_allclose(ci["a"][:, 1], [0.5, 0.5], atol=1e-12)
+
+
+def test_interval_width_matches_theory() -> None:
+    """The 95% bootstrap interval of a mean of n normal draws is about +-1.96 sigma / sqrt(n)."""
+    x = np.random.default_rng(0).normal(0.0, 1.0, size=(400, 1))
+    point, ci = R.interval_estimates({"a": x}, 2000, 0)
+    half = (ci["a"][1, 1] - ci["a"][0, 1]) / 2
+    assert half == pytest.approx(1.96 * x.std() / 20, rel=0.15)
+    assert ci["a"][0, 1] < point["a"][1] < ci["a"][1, 1]
+
+
+def test_probability_of_improvement_known_answers() -> None:
+    scores = {"cuer": np.array([[1.0], [2.0], [3.0]]), "uniform": np.array([[0.0], [1.5], [5.0]]),
+              "per": np.array([[-3.0], [-2.0], [-1.0]]), "same": np.array([[1.0], [2.0], [3.0]])}
+    point, ci = R.improvement(scores, "cuer", REPS, 0)
+    assert set(point) == {"cuer,uniform", "cuer,per", "cuer,same"}
+    assert point["cuer,uniform"] == pytest.approx(5 / 9)  # 5 of the 9 pairs are wins
+    assert point["cuer,per"] == pytest.approx(1.0)
+    assert point["cuer,same"] == pytest.approx(0.5)  # ties count half
+    np.testing.assert_allclose(ci["cuer,per"], [1.0, 1.0])
+    assert ci["cuer,uniform"][0] <= 5 / 9 <= ci["cuer,uniform"][1]
+
+
+def test_probability_of_improvement_averages_over_tasks() -> None:
+    cuer = np.array([[1.0, 0.0], [1.0, 0.0]])  # wins task 0, loses task 1
+    other = np.array([[0.0, 1.0], [0.0, 1.0]])
+    point, _ = R.improvement({"cuer": cuer, "uniform": other}, "cuer", REPS, 0)
+    assert point["cuer,uniform"] == pytest.approx(0.5)
+
+
+def test_mean_ci_is_the_student_t_interval() -> None:
+    mean, half = R.mean_ci(np.array([[0.0, 10.0], [2.0, 10.0]]))  # [2 seeds, 2 points]
+    np.testing.assert_allclose(mean, [1.0, 10.0])
+    np.testing.assert_allclose(half, [sps.t.ppf(0.975, 1) * 1.0, 0.0])
+
+
+def test_normalise_and_final_scores() -> None:
+    out = R.normalise({"a": np.array([[0.0, 10.0], [5.0, 20.0]])}, np.array([0.0, 10.0]),
+                      np.array([10.0, 20.0]))
+    np.testing.assert_allclose(out["a"], [[0.0, 0.0], [0.5, 1.0]])
+    returns = np.array([[1.0, 2.0, 3.0], [4.0, np.nan, 6.0]])
+    np.testing.assert_allclose(R.final_scores(returns, 1), [3.0, 6.0])
+    np.testing.assert_allclose(R.final_scores(returns, 2), [2.5, 6.0])
+
+
+def test_performance_profile_known_answer() -> None:
+    scores = {"a": np.array([[0.1], [0.4], [0.6], [0.9]])}
+    profiles, _ = R.performance_profiles(scores, np.array([0.0, 0.5, 1.0]), 50, 0)
+    np.testing.assert_allclose(profiles["a"], [1.0, 0.5, 0.0])
+
+
+def test_gini_and_count_fairness() -> None:
+    assert R.gini(np.full(10, 3.0)) == pytest.approx(0.0)
+    assert R.gini(np.array([0.0, 0, 0, 8])) == pytest.approx(3 / 4)  # (N-1)/N
+    assert R.gini(np.array([1.0, 3.0])) == pytest.approx(0.25)  # |1-3| / (2 * 2^2 * 2) * 2^2
+    # Slots 0..5 filled (inserted at 0..5), 6..7 never: the older half is slots 0, 1, 2.
+    use = np.array([[4, 4, 4, 9, 9, 9, 0, 0]])
+    ins = np.array([[0, 1, 2, 3, 4, 5, -1, -1]])
+    mean, cv, g = R.count_fairness(use, ins, np.array([6]))
+    assert (mean, cv, g) == pytest.approx((4.0, 0.0, 0.0))
+    use = np.array([[2, 6, 0, 0]])  # older half of 4 = slots inserted at 0 and 1
+    ins = np.array([[0, 1, 2, 3]])
+    mean, cv, g = R.count_fairness(use, ins, np.array([4]))
+    assert (mean, cv, g) == pytest.approx((4.0, 0.5, 0.25))
+
+
+def test_count_profile_bins_counts_by_insertion_time() -> None:
+    ins = np.tile(np.arange(100), (3, 1))
+    base = np.arange(100) // 10
+    use = np.stack([base, base + 1, base + 2])  # [3 seeds, 100 slots]; seeds differ by 1
+    ins[:, 90:] = -1  # never written: left out
+    x, mean, half = R.count_profile(use, ins, bins=9)
+    np.testing.assert_allclose(x, np.arange(9) * 10 + 5)
+    np.testing.assert_allclose(mean, np.arange(9) + 1)
+    np.testing.assert_allclose(half, np.full(9, sps.t.ppf(0.975, 2) / math.sqrt(3)))
+
+
+# ----------------------------------------------------------------------------- grouping
+
+def test_labels_add_the_buffer_size_only_where_needed() -> None:
+    runs = [make_run("hopper", "uniform", [1.0], capacity=100_000),
+            make_run("hopper", "uniform", [1.0], capacity=250_000),
+            make_run("hopper", "cuer", [1.0], capacity=1_000_000),
+            make_run("ant", "uniform", [1.0], capacity=1_000_000)]
+    assert R.labels(runs) == ["uniform 100k", "uniform 250k", "cuer", "uniform"]
+    with pytest.raises(R.ReportError, match="same buffer size"):
+        R.labels([make_run("ant", "cuer", [1.0]), make_run("ant", "cuer", [2.0])])
+
+
+def test_score_table_refuses_runs_that_cannot_be_compared() -> None:
+    runs = [make_run("ant", "uniform", [1.0]), make_run("ant", "cuer", [1.0]),
+            make_run("hopper", "uniform", [1.0])]
+    with pytest.raises(R.ReportError, match="missing: cuer on hopper"):
+        R.score_table(runs, R.labels(runs), 1)
+    runs = [make_run("ant", "uniform", [1.0]), make_run("ant", "cuer", [1.0], steps=6000)]
+    with pytest.raises(R.ReportError, match="different env steps"):
+        R.score_table(runs, R.labels(runs), 1)
+    runs = [make_run("ant", "cuer", [1.0, 2.0]), make_run("hopper", "cuer", [1.0])]
+    with pytest.raises(R.ReportError, match="different seed counts"):
+        R.score_table(runs, R.labels(runs), 1)
+    runs = [make_run("hopper", "cuer", [3.0, 4.0]), make_run("ant", "uniform", [1.0, 2.0]),
+            make_run("ant", "cuer", [5.0, 6.0]), make_run("hopper", "uniform", [7.0, 8.0])]
+    tasks, order, scores = R.score_table(runs, R.labels(runs), 1)
+    assert tasks == ["ant", "hopper"] and order == ["uniform", "cuer"]
+    np.testing.assert_allclose(scores["cuer"], [[5.0, 3.0], [6.0, 4.0]])
+
+
+# ----------------------------------------------------------------------------- whole report
+
+def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    counters = {"use_count": rng.integers(0, 10, (4, 1000)).astype(np.int32),
+                "insert_step": np.tile(np.arange(1000, dtype=np.int32), (4, 1)),
+                "size": np.full(4, 1000, np.int32), "seed": np.arange(4, dtype=np.int32)}
+    runs = []
+    for task, offset in (("ant", 0.0), ("hopper", 100.0)):
+        runs += [make_run(task, "uniform", offset + np.array([1.0, 2.0, 3.0, 4.0])),
+                 make_run(task, "per", offset + np.array([0.0, 0.5, 1.0, 1.5])),
+                 make_run(task, "cuer", offset + np.array([10.0, 11.0, 12.0, 13.0]),
+                          counters=counters)]
+    path = R.build_report(runs, tmp_path, reps=REPS)
+    text = path.read_text()
+    for name in ("td3_learning_curves.png", "td3_aggregate.png", "td3_improvement.png",
+                 "td3_profiles.png", "td3_sample_counts.png", "td3_replay_diagnostics.png"):
+        assert (tmp_path / name).stat().st_size > 1000, name
+        assert f"({name})" in text, name
+    # CUER beats every seed of both others on both tasks: P = 1 with a collapsed interval.
+    assert "| uniform | 1.00 [1.00, 1.00] |" in text and "| per | 1.00 [1.00, 1.00] |" in text
+    # Per-task IQM of cuer on ant: mean of the middle two of 10..13.
+    assert "| cuer | 4 | 11.5 [" in text
+    assert "No lifetime fairness" in text  # no lifetime rows in the synthetic diagnostics
+    rows = (tmp_path / "final_scores.csv").read_text().splitlines()
+    assert rows[0] == "algo,task,sampler,seed,final_score,run_dir" and len(rows) == 1 + 24
+
+
+def test_load_run_reads_a_run_directory(tmp_path: Path) -> None:
+    cfg = C.load(["env=pointmass", "sampler=cuer", "seeds=2", "total_steps=3000",
+                  "warmup_steps=1000", "log_every=1000", "eval_every=2000", "batch_size=32",
+                  "buffer_capacity=4000"])
+    (tmp_path / "config.yaml").write_text(C.to_yaml(cfg))
+    for seed in range(2):
+        rows = [{"env_steps": 1000, "episodes": 2.0, "train_episode_return": -50.0 - seed},
+                {"env_steps": 2000, "eval_return_mean": 1.0 + seed,
+                 "replay/mean_sample_age": 7.0, "replay/lifetime_count": 0.0,
+                 "replay/lifetime_cv": 0.0},
+                {"env_steps": 3000, "eval_return_mean": 3.0 + seed,
+                 "replay/mean_sample_age": 9.0, "replay/lifetime_count": 5.0,
+                 "replay/lifetime_cv": 0.25}]
+        (tmp_path / f"metrics_seed{seed}.jsonl").write_text(
+            "\n".join(json.dumps(r) for r in rows) + "\n")
+    np.savez(tmp_path / "replay_counters.npz", use_count=np.ones((2, 4000), np.int32),
+             insert_step=np.zeros((2, 4000), np.int32), size=np.full(2, 3000),
+             seed=np.arange(2))
+    run = R.load_run(tmp_path)
+    assert (run.algo, run.task, run.sampler, run.capacity) == ("td3", "pointmass", "cuer", 4000)
+    assert not run.finished  # no summary.txt
+    np.testing.assert_array_equal(run.eval_steps, [2000, 3000])
+    np.testing.assert_allclose(run.returns, [[1.0, 3.0], [2.0, 4.0]])
+    np.testing.assert_allclose(run.diagnostics["replay/mean_sample_age"][:, 1:],
+                               [[7.0, 9.0], [7.0, 9.0]])
+    # Lifetime fairness only counts once some transition was overwritten.
+    np.testing.assert_allclose(run.diagnostics["replay/lifetime_cv"][0], [np.nan, np.nan, 0.25])
+    assert run.random_return == pytest.approx(-50.5)
+    assert run.counters["use_count"].shape == (2, 4000)
+
+
+def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
+    assert R.main([]) == 2
+    assert "no run directories given" in capsys.readouterr().err
+    assert R.main([str(tmp_path / "nope")]) == 2
+    assert "no such directory" in capsys.readouterr().err
+    assert R.main([str(tmp_path)]) == 2
+    assert "is not a run directory" in capsys.readouterr().err
+    runs = {Path("/x/a"): make_run("ant", "uniform", [1.0]),
+            Path("/x/b"): make_run("hopper", "cuer", [1.0])}
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for d in ("a", "b"):
+        (tmp_path / d / "config.yaml").write_text("")
+    code = R.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "out")],
+                  load=lambda d: runs[Path("/x") / d.name])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("report error:") and "missing: uniform on hopper" in err
+    assert "Traceback" not in err
