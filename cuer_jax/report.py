@@ -21,10 +21,12 @@ Exit codes: 0 written; 2 bad input (no or unreadable run dirs, runs that cannot 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import math
 import sys
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -94,8 +96,9 @@ def interval_estimates(scores: dict[str, np.ndarray], reps: int, seed: int
     def iqm_and_mean(x: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
 
-    return rly.get_interval_estimates(scores, iqm_and_mean, reps=reps,
-                                      random_state=np.random.RandomState(seed))
+    with quiet():
+        return rly.get_interval_estimates(scores, iqm_and_mean, reps=reps,
+                                          random_state=np.random.RandomState(seed))
 
 
 def improvement(scores: dict[str, np.ndarray], reference: str, reps: int, seed: int
@@ -109,8 +112,9 @@ def improvement(scores: dict[str, np.ndarray], reference: str, reps: int, seed: 
              for other in scores if other != reference}
     if not pairs:
         return {}, {}
-    point, ci = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
-                                           random_state=np.random.RandomState(seed))
+    with quiet():
+        point, ci = rly.get_interval_estimates(pairs, metrics.probability_of_improvement,
+                                               reps=reps, random_state=np.random.RandomState(seed))
     return ({k: float(v) for k, v in point.items()},
             {k: np.asarray(v, np.float64).reshape(2) for k, v in ci.items()})
 
@@ -121,7 +125,16 @@ def performance_profiles(scores: dict[str, np.ndarray], taus: np.ndarray, reps: 
     from rliable import library as rly
 
     np.random.seed(seed)  # rliable's profile bootstrap draws from the global NumPy state
-    return rly.create_performance_profile(scores, taus, reps=reps)
+    with quiet():
+        return rly.create_performance_profile(scores, taus, reps=reps)
+
+
+@contextlib.contextmanager
+def quiet() -> Iterator[None]:
+    """Silence arch's FutureWarning about rliable passing ``random_state`` (arch 7)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        yield
 
 
 def gini(x: np.ndarray) -> float:
@@ -612,8 +625,6 @@ def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, la
 def main(argv: list[str] | None = None,
          load: Callable[[Path], Run] = load_run) -> int:
     """The CLI (exit codes in the module docstring)."""
-    import warnings
-
     parser = argparse.ArgumentParser(prog="python -m cuer_jax.report", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dirs", nargs="*", help="run directories or experiment directories")
@@ -623,7 +634,12 @@ def main(argv: list[str] | None = None,
     parser.add_argument("--last", type=int, default=1,
                         help="evaluations averaged into a seed's final score (default 1)")
     args = parser.parse_args(argv)
-    warnings.filterwarnings("ignore", module="rliable|arch|seaborn")
+    try:
+        from rliable import library  # noqa: F401
+    except (ImportError, TypeError) as err:  # TypeError: arch 7 under pandas 3
+        print(f"report error: rliable cannot be imported ({type(err).__name__}: {err}): "
+              "pip install -e '.[report]' (rliable 1.2, arch<8, pandas<3)", file=sys.stderr)
+        return 2
     try:
         runs = [load(d) for d in run_dirs(args.run_dirs)]
         path = build_report(runs, Path(args.out), args.reps, args.seed, max(1, args.last))
