@@ -133,3 +133,25 @@ def test_runner_skips_complete_cells_resumes_and_extends(tmp_path: Path, monkeyp
     err = capsys.readouterr().err
     assert "holds a run with another config (batch_size (16 -> 8))" in err
     assert (cuer / "summary.txt").is_file()
+
+
+def test_runner_moves_aside_what_it_cannot_resume(tmp_path: Path, monkeypatch) -> None:
+    """An incomplete Gymnasium run (no resume yet) and a directory without config.yaml are
+    renamed, never deleted, and the cell starts again."""
+    spec = write_spec(tmp_path / "tiny.yaml", {"gym": ["env=pendulum_v1"], "jax": []})
+    root = tmp_path / "runs"
+    gym_dir, jax_dir = root / "tiny" / "pointmass__gym", root / "tiny" / "pointmass__jax"
+    gym_dir.mkdir(parents=True)
+    gym_cfg = C.load([*TINY, "env=pendulum_v1"])
+    (gym_dir / "config.yaml").write_text(C.to_yaml(gym_cfg))
+    (gym_dir / "metrics_seed0.jsonl").write_text('{"env_steps": 500}\n')
+    jax_dir.mkdir()
+    (jax_dir / "stray.txt").write_text("x")
+    started: list[str] = []
+    monkeypatch.setattr(train, "train", lambda cfg: started.append(cfg.run_name))
+    assert X.main([f"experiment={spec}", f"run_root={root}"]) == 0
+    assert started == ["pointmass__gym", "pointmass__jax"]
+    names = sorted(p.name for p in (root / "tiny").iterdir())
+    assert len(names) == 2 and names[0].startswith("pointmass__gym.incomplete-")
+    assert names[1].startswith("pointmass__jax.empty-")
+    assert (root / "tiny" / names[0] / "metrics_seed0.jsonl").is_file()
