@@ -137,6 +137,13 @@ def quiet() -> Iterator[None]:
         yield
 
 
+def random_level(random_returns: Sequence[float], finals: np.ndarray) -> float:
+    """The normalisation's low end for one task: the mean warm-up (random-policy) return of
+    its runs, or the lowest final score where no warm-up episode ended."""
+    finite = [v for v in random_returns if math.isfinite(v)]
+    return float(np.mean(finite)) if finite else float(np.min(finals))
+
+
 def gini(x: np.ndarray) -> float:
     """Gini coefficient of non-negative ``x`` [N] (0: all equal; (N-1)/N: one holds all)."""
     x = np.sort(np.asarray(x, np.float64))
@@ -510,9 +517,9 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
         md.append("| " + " | ".join(row) + " |")
     md.append("")
 
-    low = np.array([np.nanmean([cells[(t, n)].random_return for n in order]) for t in tasks])
     finals = np.concatenate([scores[n] for n in order])
-    low = np.where(np.isfinite(low), low, finals.min(axis=0))
+    low = np.array([random_level([cells[(t, n)].random_return for n in order], finals[:, k])
+                    for k, t in enumerate(tasks)])
     high = np.max([scores[n].mean(axis=0) for n in order], axis=0)
     normed = normalise(scores, low, high)
     point, ci = interval_estimates(normed, reps, seed)

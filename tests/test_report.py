@@ -236,3 +236,8 @@ def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     assert err.startswith("report error:") and "missing: uniform on hopper" in err
     assert "Traceback" not in err
+
+
+def test_random_level_falls_back_to_the_lowest_final_score() -> None:
+    assert R.random_level([-100.0, -200.0, math.nan], np.array([5.0, 1.0])) == -150.0
+    assert R.random_level([math.nan, math.nan], np.array([5.0, 1.0])) == 1.0
