@@ -96,9 +96,8 @@ def interval_estimates(scores: dict[str, np.ndarray], reps: int, seed: int
     def iqm_and_mean(x: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
 
-    with quiet():
-        return rly.get_interval_estimates(scores, iqm_and_mean, reps=reps,
-                                          random_state=np.random.RandomState(seed))
+    with seeded(seed):
+        return rly.get_interval_estimates(scores, iqm_and_mean, reps=reps)
 
 
 def improvement(scores: dict[str, np.ndarray], reference: str, reps: int, seed: int
@@ -112,9 +111,9 @@ def improvement(scores: dict[str, np.ndarray], reference: str, reps: int, seed: 
              for other in scores if other != reference}
     if not pairs:
         return {}, {}
-    with quiet():
+    with seeded(seed):
         point, ci = rly.get_interval_estimates(pairs, metrics.probability_of_improvement,
-                                               reps=reps, random_state=np.random.RandomState(seed))
+                                               reps=reps)
     return ({k: float(v) for k, v in point.items()},
             {k: np.asarray(v, np.float64).reshape(2) for k, v in ci.items()})
 
@@ -124,17 +123,20 @@ def performance_profiles(scores: dict[str, np.ndarray], taus: np.ndarray, reps: 
     """Fraction of runs with score > tau, per label, with bootstrap bands (rliable)."""
     from rliable import library as rly
 
-    np.random.seed(seed)  # rliable's profile bootstrap draws from the global NumPy state
-    with quiet():
+    with seeded(seed):
         return rly.create_performance_profile(scores, taus, reps=reps)
 
 
 @contextlib.contextmanager
-def quiet() -> Iterator[None]:
-    """Silence arch's FutureWarning about rliable passing ``random_state`` (arch 7)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)
+def seeded(seed: int) -> Iterator[None]:
+    """Run with NumPy's global random state seeded, then restore it: rliable 1.2 draws its
+    bootstrap resamples with ``np.random.choice`` whatever ``random_state`` it is given."""
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
         yield
+    finally:
+        np.random.set_state(saved)
 
 
 def random_level(random_returns: Sequence[float], finals: np.ndarray) -> float:
@@ -188,7 +190,9 @@ def count_profile(use_count: np.ndarray, insert_step: np.ndarray, bins: int = 10
         sums = np.bincount(which, use_count[s][filled], minlength=bins)
         hits = np.bincount(which, minlength=bins)
         per_seed[s] = np.where(hits > 0, sums / np.maximum(hits, 1), np.nan)
-    mean, half = mean_ci(per_seed)
+    with warnings.catch_warnings():  # bins no seed filled (a small, wrapped buffer) stay NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean, half = mean_ci(per_seed)
     return (edges[:-1] + edges[1:]) / 2, mean, half
 
 
@@ -395,6 +399,7 @@ def plot_improvement(path: Path, point: dict, ci: dict, order: Sequence[str]) ->
     ax = plot_utils.plot_probability_of_improvement(
         point, ci, figsize=(5, 0.6 + 0.5 * len(point)),
         colors=[colour(k.split(",")[1], order) for k in point])
+    ax.axvline(0.5, ls="--", color="gray", lw=1)  # no difference
     save(ax.figure, path, layout=False)
 
 

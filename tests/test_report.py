@@ -241,3 +241,18 @@ def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
 def test_random_level_falls_back_to_the_lowest_final_score() -> None:
     assert R.random_level([-100.0, -200.0, math.nan], np.array([5.0, 1.0])) == -150.0
     assert R.random_level([math.nan, math.nan], np.array([5.0, 1.0])) == 1.0
+
+
+def test_bootstrap_is_reproducible_and_leaves_numpy_state_alone() -> None:
+    x = {"cuer": np.random.default_rng(0).normal(size=(10, 2)),
+         "uniform": np.random.default_rng(1).normal(size=(10, 2))}
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    a = R.interval_estimates(x, REPS, 7)[1]["cuer"]
+    b = R.interval_estimates(x, REPS, 7)[1]["cuer"]
+    c = R.interval_estimates(x, REPS, 8)[1]["cuer"]
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    np.testing.assert_array_equal(R.improvement(x, "cuer", REPS, 7)[1]["cuer,uniform"],
+                                  R.improvement(x, "cuer", REPS, 7)[1]["cuer,uniform"])
+    np.testing.assert_array_equal(np.random.get_state()[1], before)
