@@ -6,6 +6,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cuer_jax import config as C
@@ -99,6 +100,16 @@ def test_runner_skips_complete_cells_resumes_and_extends(tmp_path: Path, monkeyp
     uniform, cuer = root / "tiny" / "pointmass__uniform", root / "tiny" / "pointmass__cuer"
     assert (cuer / "summary.txt").is_file() and (cuer / "replay_counters.npz").is_file()
     assert not uniform.exists()
+    # The final per-slot counters (train.write_replay_counters): 500 learning steps x B = 16
+    # draws per seed, 1000 transitions written in order into a 2000-slot buffer.
+    counters = np.load(cuer / "replay_counters.npz")
+    assert counters["use_count"].shape == counters["insert_step"].shape == (2, 2000)
+    np.testing.assert_array_equal(counters["use_count"].sum(axis=1), [500 * 16, 500 * 16])
+    np.testing.assert_array_equal(counters["insert_step"][:, :1000], np.tile(np.arange(1000),
+                                                                             (2, 1)))
+    assert (counters["insert_step"][:, 1000:] == -1).all()
+    np.testing.assert_array_equal(counters["size"], [1000, 1000])
+    np.testing.assert_array_equal(counters["seed"], [0, 1])
 
     # The next call trains only the missing cell and skips the complete one.
     calls: list[str] = []
