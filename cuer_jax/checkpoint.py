@@ -269,6 +269,11 @@ def load_latest(run_dir: Path) -> tuple[TrainConfig, Any, Progress]:
 
 # ----------------------------------------------------------------------------- orbax I/O
 
+class _UnretrievedFutureFilter(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Future exception was never retrieved")
+
+
 def quiet_orbax_logging() -> None:
     """The CLI reports checkpoint errors in one line, so silence orbax's own reports of them.
 
@@ -276,8 +281,15 @@ def quiet_orbax_logging() -> None:
     a tensorstore callback may still be scheduled on orbax's already closed asyncio loop, which
     Python prints as "Exception ignored ... RuntimeError: Event loop is closed". Only that
     exception is dropped; every other unraisable exception still reaches the previous hook.
+    Likewise a failed write can leave an orbax asyncio future whose exception we already
+    reported through ``wait``; when it is garbage-collected asyncio logs "Future exception was
+    never retrieved" with the traceback. Only asyncio runs orbax's loop here, so those records
+    are dropped.
     """
     logging.getLogger("absl").setLevel(logging.CRITICAL)
+    asyncio_log = logging.getLogger("asyncio")
+    if not any(isinstance(f, _UnretrievedFutureFilter) for f in asyncio_log.filters):
+        asyncio_log.addFilter(_UnretrievedFutureFilter())
     previous = sys.unraisablehook
     if getattr(previous, "_cuer_jax_filter", False):
         return
@@ -329,8 +341,12 @@ class Checkpoints:
             # Under jax.distributed orbax by default lets process 0 write for all and syncs the
             # others at barriers; here each process saves its own seeds, alone.
             me = jax.process_index()
+            # The prefix scopes orbax's barrier and signal keys in the shared coordination
+            # service per process; without it both processes' managers used the same keys
+            # ("awaitable_signals_contract_<op>/...") and one could wait 5 min for a signal the
+            # other had already deleted (seen in CI).
             multi["multiprocessing_options"] = ocp.options.MultiprocessingOptions(
-                primary_host=me, active_processes={me})
+                primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"process{me}")
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=not read_only, read_only=read_only,
             cleanup_tmp_directories=not read_only, enable_async_checkpointing=True, **multi)
