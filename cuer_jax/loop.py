@@ -190,14 +190,54 @@ class Compiled(NamedTuple):
     evaluate: Callable
 
 
-def compile_trainer(trainer: Trainer, sharding: jax.sharding.Sharding | None = None
+def split_seeds(tree: Any, devices: list) -> list:
+    """A seed-sharded pytree -> one pytree per device (in ``devices`` order) of its block."""
+    def blocks(leaf: Array) -> list[Array]:
+        by_device = {shard.device: shard.data for shard in leaf.addressable_shards}
+        return [by_device[d] for d in devices]
+
+    per_leaf = jax.tree.map(blocks, tree)
+    return [jax.tree.map(lambda b, k=k: b[k], per_leaf, is_leaf=lambda x: isinstance(x, list))
+            for k in range(len(devices))]
+
+
+def merge_seeds(parts: list, sharding: jax.sharding.NamedSharding) -> Any:
+    """Inverse of ``split_seeds``: per-device blocks -> one array per leaf, seed-sharded."""
+    def merge(*blocks: Array) -> Array:
+        shape = (sum(b.shape[0] for b in blocks), *blocks[0].shape[1:])
+        return jax.make_array_from_single_device_arrays(shape, sharding, list(blocks))
+
+    return jax.tree.map(merge, *parts)
+
+
+def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | None = None
                     ) -> Compiled:
     """vmap over the leading seed axis; donate the state; each is traced at most once.
 
     ``sharding`` (from ``cuer_jax.sharding``) places the seed axis of every input and output
-    leaf over devices; None keeps everything on the default device.
+    leaf over devices; None keeps everything on the default device. Sharded, every device
+    runs the single-device program on its own block of seeds, dispatched asynchronously, so
+    the devices run concurrently and a seed's numbers are bit for bit those of a one-device
+    run. (Seeds never communicate, so there is nothing to partition. Compiling one SPMD
+    program instead, by ``in_shardings`` or by ``shard_map``, sends it through XLA's SPMD
+    pipeline, which rewrote the float arithmetic differently, e.g. Adam's (m / c1) / d as
+    m / (c1 * d): those runs agreed with one-device runs only to rounding.)
+    The program is compiled once per device; on GPU jax's persistent compilation cache
+    ignores the device, so with the cache on the later devices load it.
     """
-    placed = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
+    devices = None if sharding is None else list(sharding.mesh.devices.flat)
+
+    def spread(fn: Callable) -> Callable:
+        if sharding is None:
+            return fn
+
+        def on_each_device(*args):
+            args = jax.device_put(args, sharding)  # no-op for already-placed state
+            parts = [fn(*part) for part in split_seeds(args, devices)]
+            return merge_seeds(parts, sharding)
+
+        return on_each_device
+
     def traced_once(chunk, name):
         # chex.assert_max_traces counts per code object (process-wide), which would fire when
         # a second trainer is built; this counts per compiled function instead.
@@ -211,13 +251,13 @@ def compile_trainer(trainer: Trainer, sharding: jax.sharding.Sharding | None = N
                                      "the train state changed between chunks")
             return jax.vmap(chunk)(state)
 
-        return jax.jit(seeds_chunk, donate_argnums=0, **placed)
+        return spread(jax.jit(seeds_chunk, donate_argnums=0))
 
     return Compiled(
-        init=jax.jit(jax.vmap(trainer.init), **placed),
+        init=spread(jax.jit(jax.vmap(trainer.init))),
         warmup_chunk=traced_once(trainer.warmup_chunk, "warmup_chunk"),
         train_chunk=traced_once(trainer.train_chunk, "train_chunk"),
-        evaluate=jax.jit(jax.vmap(trainer.evaluate), **placed),
+        evaluate=spread(jax.jit(jax.vmap(trainer.evaluate))),
     )
 
 
@@ -273,7 +313,8 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
     trainer = make_train(config)
     fns = compile_trainer(trainer, where.sharding)
     keys = seed_keys(config.seed, config.seeds, where.first_seed, where.num_seeds)
-    restored = None if resume_from is None else resume_from(jax.eval_shape(fns.init, keys))
+    restored = None if resume_from is None else resume_from(
+        jax.eval_shape(jax.vmap(trainer.init), keys))
     if restored is None:
         state, steps = fns.init(keys), 0
     else:

@@ -1,10 +1,11 @@
 """Seeds over devices: the vmapped seed axis of the train state, sharded with ``jax.sharding``.
 
-Seeds are independent, so the sharded program is the unsharded one cut along the seed axis:
-XLA's SPMD partitioner inserts no communication, and each device runs ``seeds / devices`` of
-them. Multi-host runs (``jax.distributed``) give each process a contiguous block of the global
-seeds on its own local devices (see ``process_seeds``); keys are always derived from the global
-seed index, so a seed's numbers do not depend on where it runs.
+Seeds are independent, so each device runs the single-device program on its block of
+``seeds / devices`` of them (``loop.compile_trainer``), and the state stays one jax.Array per
+leaf, sharded over a 1-D mesh of the local devices. Multi-host runs (``jax.distributed``)
+give each process a contiguous block of the global seeds on its own local devices (see
+``process_seeds``); keys are always derived from the global seed index, so a seed's numbers
+do not depend on where it runs.
 """
 
 from __future__ import annotations

@@ -18,14 +18,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_sharded_and_split_runs_equal_the_single_device_run(tmp_path: Path) -> None:
-    """Where a seed runs does not change its numbers beyond float rounding, and not at all
-    between programs that XLA compiles alike.
+    """Where a seed runs does not change its numbers.
 
-    Bit for bit: 4 seeds on one device == 2 + 2 seeds on one device (cuer_jax/__init__.py
-    turns off the XLA:CPU fusions whose summation order depends on the number of seeds), and
-    two processes x 2 devices == one process x 4 devices. Sharded (SPMD-partitioned) programs
-    against the unpartitioned one: XLA's partitioned pipeline rewrites float expressions
-    differently (e.g. Adam's (m / c1) / d as m / (c1 * d)), so those agree to rounding only.
+    Bit for bit: 4 seeds on one device == 2 devices x 2 seeds == 2 + 2 seeds on one device
+    (cuer_jax/__init__.py turns off the XLA:CPU fusions whose summation order depends on the
+    number of seeds), and two processes x 2 devices == one process x 4 devices. One seed per
+    device is a batch of one, which XLA compiles differently: rounding-level agreement only.
     """
     out = tmp_path / "runs.npz"
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
@@ -36,14 +34,13 @@ def test_sharded_and_split_runs_equal_the_single_device_run(tmp_path: Path) -> N
     runs = np.load(out)
     keys = [k.removeprefix("d1/") for k in runs.files if k.startswith("d1/")]
     assert any(k.startswith("param") for k in keys) and any(k.endswith("/eval") for k in keys)
-    for a, b in (("pairs", "d1"), ("halves", "d4")):
+    for a, b in (("d2", "d1"), ("pairs", "d1"), ("halves", "d4")):
         for k in keys:
             np.testing.assert_array_equal(runs[f"{a}/{k}"], runs[f"{b}/{k}"],
                                           err_msg=f"{a} vs {b}: {k}")
-    for variant in ("d2", "d4"):
-        for k in keys:
-            np.testing.assert_allclose(runs[f"{variant}/{k}"], runs[f"d1/{k}"], rtol=1e-2,
-                                       atol=1e-3, err_msg=f"{variant} vs d1: {k}")
+    for k in keys:
+        np.testing.assert_allclose(runs[f"d4/{k}"], runs[f"d1/{k}"], rtol=1e-2, atol=1e-3,
+                                   err_msg=f"d4 vs d1: {k}")
     # The seeds really are different runs (the comparisons above are not vacuous).
     assert not np.array_equal(runs["d1/param0"][0], runs["d1/param0"][1])
 
