@@ -31,21 +31,25 @@ except ImportError:  # pragma: no cover - depends on the environment
     FLASHBAX = False
 
 
-def ours(capacity: int, batch: int, arity: int, prefix: str = "auto"):
+def ours(capacity: int, batch: int, arity: int, prefix: str = "auto", given: bool = False):
     def init(key):
         values = jax.random.uniform(key, (capacity,), jnp.float32, 0.1, 1.0)
         return sumtree.from_leaves(values, arity)
 
-    def step(tree, key):
-        k1, k2 = jax.random.split(key)
-        idx = sumtree.sample(tree, k1, batch, stratified=True, prefix=prefix)
-        value = jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
+    def step(tree, x):
+        if given:  # stratified points in [0, 1) and new priorities, drawn beforehand
+            q, value = x
+            idx = sumtree.descend(tree, q * sumtree.total(tree), prefix)
+        else:
+            k1, k2 = jax.random.split(x)
+            idx = sumtree.sample(tree, k1, batch, stratified=True, prefix=prefix)
+            value = jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
         return sumtree.set_leaves(tree, idx, value)
 
     return init, step
 
 
-def flashbax(capacity: int, batch: int):
+def flashbax(capacity: int, batch: int, given: bool = False):
     # flashbax's own choice per platform (prioritised_trajectory_buffer.py): scan on CPU.
     set_batch = (fbx_tree.set_batch_scan if jax.default_backend() == "cpu"
                  else fbx_tree.set_batch_bincount)
@@ -55,34 +59,52 @@ def flashbax(capacity: int, batch: int):
         values = jax.random.uniform(key, (capacity,), jnp.float32, 0.1, 1.0)
         return set_batch(state, jnp.arange(capacity), values)
 
-    def step(state, key):
-        k1, k2 = jax.random.split(key)
-        idx = fbx_tree.stratified_sample(state, batch, k1)
-        value = jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
+    def step(state, x):
+        if given:  # flashbax's stratified_sample without its key splitting: sample(query)
+            q, value = x
+            idx = jax.vmap(fbx_tree.sample, in_axes=(None, None, 0))(state, None, q)
+        else:
+            k1, k2 = jax.random.split(x)
+            idx = fbx_tree.stratified_sample(state, batch, k1)
+            value = jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
         return set_batch(state, idx, value)
 
     return init, step
 
 
-def time_it(init, step, seeds: int, steps: int, repeats: int) -> float:
+def step_inputs(key, steps: int, seeds: int, batch: int, given: bool):
+    """Per-step keys, or (given) stratified points q and priorities v [steps, (seeds,) B]."""
+    keys = jax.random.split(key, steps * seeds).reshape(steps, seeds, -1)
+    if given:
+        def draw(k):
+            k1, k2 = jax.random.split(k)
+            q = (jnp.arange(batch) + jax.random.uniform(k1, (batch,))) / batch
+            return q, jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
+        xs = jax.vmap(jax.vmap(draw))(keys)
+    else:
+        xs = keys
+    return jax.tree.map(lambda a: a[:, 0], xs) if seeds == 1 else xs
+
+
+def time_it(init, step, seeds: int, steps: int, repeats: int, batch: int, given: bool
+            ) -> float:
     """Microseconds per step (per call of ``step`` on all seeds at once)."""
     vstep = step if seeds == 1 else jax.vmap(step)
 
-    def run(state, key):
-        keys = jax.random.split(key, steps * seeds).reshape(steps, seeds, -1)
-        if seeds == 1:
-            keys = keys[:, 0]
-        state, _ = jax.lax.scan(lambda s, k: (vstep(s, k), None), state, keys)
+    def run(state, xs):
+        state, _ = jax.lax.scan(lambda s, x: (vstep(s, x), None), state, xs)
         return state
 
     run = jax.jit(run, donate_argnums=0)
     key = jax.random.PRNGKey(0)
     state = init(key) if seeds == 1 else jax.vmap(init)(jax.random.split(key, seeds))
-    state = jax.block_until_ready(run(state, key))  # compile + warm
+    inputs = [jax.block_until_ready(step_inputs(jax.random.PRNGKey(r), steps, seeds, batch,
+                                                given)) for r in range(repeats + 1)]
+    state = jax.block_until_ready(run(state, inputs[0]))  # compile + warm
     times = []
     for r in range(repeats):
         t0 = time.perf_counter()
-        state = jax.block_until_ready(run(state, jax.random.PRNGKey(r + 1)))
+        state = jax.block_until_ready(run(state, inputs[r + 1]))
         times.append(time.perf_counter() - t0)
     return statistics.median(times) / steps * 1e6
 
@@ -97,6 +119,10 @@ def main() -> None:
                         help="prefix-sum methods to compare (sumtree.PREFIX_METHODS)")
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--randoms", choices=["in-step", "given"], default="in-step",
+                        help="in-step: each step draws its points and priorities (threefry "
+                             "inside the loop, as a trainer does); given: drawn beforehand, "
+                             "so only the trees are timed")
     parser.add_argument("--no-flashbax", action="store_true")
     parser.add_argument("--json", type=str, default=None)
     args = parser.parse_args()
@@ -104,11 +130,14 @@ def main() -> None:
     device = jax.devices()[0]
     print(f"# sum-tree sample+update, {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}, {platform.node()}, {time.strftime('%Y-%m-%d')}")
-    print(f"# {args.steps} steps per scan, median of {args.repeats}; us per step (all seeds)\n")
+    print(f"# {args.steps} steps per scan, median of {args.repeats}; us per step (all seeds); "
+          f"random numbers {args.randoms}\n")
+    given = args.randoms == "given"
     impls = [(f"cuer_jax k={k}" + ("" if p == "auto" else f" {p}"),
-              lambda n, b, k=k, p=p: ours(n, b, k, p)) for k in args.arity for p in args.prefix]
+              lambda n, b, k=k, p=p: ours(n, b, k, p, given))
+             for k in args.arity for p in args.prefix]
     if FLASHBAX and not args.no_flashbax:
-        impls.append(("flashbax 0.1.3", flashbax))
+        impls.append(("flashbax 0.1.3", lambda n, b: flashbax(n, b, given)))
     header = "| B | N | seeds | " + " | ".join(name for name, _ in impls) + " | best vs flashbax |"
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
@@ -118,8 +147,8 @@ def main() -> None:
             for seeds in args.seeds:
                 # Heavier cells take fewer steps so the whole table stays a few minutes.
                 steps = max(10, args.steps * 256 // batch // max(1, seeds // 4))
-                us = {name: time_it(*make(capacity, batch), seeds, steps, args.repeats)
-                      for name, make in impls}
+                us = {name: time_it(*make(capacity, batch), seeds, steps, args.repeats,
+                                    batch, given) for name, make in impls}
                 ours_best = min(v for k, v in us.items() if k.startswith("cuer_jax"))
                 ratio = (f"{us['flashbax 0.1.3'] / ours_best:.1f}x" if "flashbax 0.1.3" in us
                          else "-")
@@ -127,6 +156,7 @@ def main() -> None:
                       + " | ".join(f"{v:.1f}" for v in us.values()) + f" | {ratio} |",
                       flush=True)
                 rows.append({"batch": batch, "capacity": capacity, "seeds": seeds,
+                             "randoms": args.randoms,
                              "us_per_step": us, "device": device.device_kind})
     if args.json:
         with open(args.json, "w") as f:

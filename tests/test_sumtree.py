@@ -73,7 +73,7 @@ def test_zero_weight_leaves_never_drawn_under_extreme_range() -> None:
         assert (values[np.asarray(idx)] > 0).all()
 
 
-@pytest.mark.parametrize("prefix", ["matmul", "masked", "cumsum"])
+@pytest.mark.parametrize("prefix", ["native", "matmul", "masked", "cumsum"])
 def test_prefix_methods_keep_zero_leaves_unreachable(prefix: str) -> None:
     tree = sumtree.from_leaves(jnp.array([1.0, 2.0, 3.0, 0.0, 0.0]), arity=4)
     tot = sumtree.total(tree)
@@ -92,13 +92,77 @@ def test_prefix_methods_agree(dtype) -> None:
     tree = sumtree.from_leaves(jnp.asarray(values, dtype), arity=16)
     key = jax.random.PRNGKey(8)
     picks = {m: np.asarray(jax.jit(lambda t, k, m=m: sumtree.sample(t, k, 8192, False, m))(
-        tree, key)) for m in ("matmul", "masked", "cumsum")}
-    for m in ("masked", "cumsum"):
+        tree, key)) for m in ("native", "matmul", "masked", "cumsum")}
+    for m in ("native", "masked", "cumsum"):
         mismatch = np.mean(picks[m] != picks["matmul"])
         assert mismatch == 0 if dtype == jnp.int32 else mismatch < 1e-3, (m, mismatch)
         assert (values[picks[m]] > 0).all()
     with pytest.raises(ValueError, match="prefix method must be one of"):
         sumtree.descend(tree, jnp.zeros(2), "scan")
+
+
+@pytest.mark.parametrize("dtype", [jnp.int32, jnp.float32])
+@pytest.mark.parametrize("capacity,arity", [(1000, 8), (77, 3), (4096, 16)])
+def test_native_updates_match_pure_jax(dtype, capacity: int, arity: int) -> None:
+    """The XLA:CPU update kernel and the pure-JAX path write the same trees: set with
+    duplicates (max wins), add with duplicates, add then clamp; two vmapped seeds."""
+    rng = np.random.default_rng(capacity)
+    start = rng.integers(0, 9, (2, capacity)) if dtype == jnp.int32 else rng.exponential(
+        1.0, (2, capacity))
+    trees = {m: jax.vmap(lambda v: sumtree.from_leaves(v, arity))(jnp.asarray(start, dtype))
+             for m in ("native", "jax")}
+
+    def apply(tree, op, idx, val, method):
+        if op == "set":
+            return sumtree.set_leaves(tree, idx, val, method)
+        return sumtree.add_to_leaves(tree, idx, val, 0 if op == "clamp" else None, method)
+
+    step = jax.jit(jax.vmap(apply, in_axes=(0, None, 0, 0, None)), static_argnums=(1, 4))
+    for op in ("set", "add", "clamp", "set", "clamp"):
+        idx = jnp.asarray(rng.integers(0, capacity, (2, 64)), jnp.int32)
+        idx = idx.at[:, 1].set(idx[:, 0])  # a duplicate in every update
+        val = (rng.integers(-5, 9, (2, 64)) if dtype == jnp.int32
+               else rng.normal(0.0, 1.0, (2, 64)) ** 2 * (1 if op == "set" else 0.5))
+        val = jnp.asarray(val if op != "set" else np.abs(val), dtype)
+        trees = {m: step(t, op, idx, val, m) for m, t in trees.items()}
+        for a, b in zip(trees["native"].levels, trees["jax"].levels, strict=True):
+            if dtype == jnp.int32:
+                np.testing.assert_array_equal(a, b, err_msg=op)
+            else:  # parents are float sums: the summation order may differ by rounding
+                np.testing.assert_allclose(a, b, rtol=1e-5, err_msg=op)
+        np.testing.assert_array_equal(trees["native"].levels[-1], trees["jax"].levels[-1])
+
+
+def test_native_update_refuses_an_index_outside_the_tree() -> None:
+    tree = sumtree.init(100)
+    bad = jax.jit(lambda t: sumtree.set_leaves(t, jnp.array([5, 1000]), jnp.ones(2), "native"))
+    with pytest.raises(Exception, match=r"leaf index 1000 outside \[0, 104\)"):
+        jax.block_until_ready(bad(tree))
+
+
+def test_without_a_compiler_auto_falls_back_to_pure_jax(tmp_path) -> None:
+    """No C++ compiler: one warning, and "auto" samples with the pure-JAX descent."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import warnings, jax, jax.numpy as jnp\n"
+            "from cuer_jax.replay import sumtree, native\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    t = sumtree.from_leaves(jnp.array([0., 1., 0., 2.]), 2)\n"
+            "    i = jax.jit(lambda t: sumtree.sample(t, jax.random.PRNGKey(0), 64))(t)\n"
+            "    t = sumtree.set_leaves(t, jnp.array([0]), jnp.array([5.]))\n"
+            "assert set(i.tolist()) <= {1, 3}, i\n"
+            "assert float(sumtree.total(t)) == 8.0\n"
+            "msgs = [str(x.message) for x in w if 'native sum-tree' in str(x.message)]\n"
+            "assert len(msgs) == 1 and 'no C++ compiler' in msgs[0], msgs\n"
+            "assert native.available() is False\n")
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"),
+           "CUER_JAX_CACHE": str(tmp_path / "cache"), "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
 
 
 def _chi_square(counts: np.ndarray, expected: np.ndarray) -> float:

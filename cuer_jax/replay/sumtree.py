@@ -27,6 +27,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from cuer_jax.replay import native
+
 Array = jax.Array
 
 
@@ -92,6 +94,15 @@ def get(tree: SumTree, index: Array) -> Array:
     return tree.levels[-1][index]
 
 
+def _use_native(method: str) -> bool:
+    """Whether ``method`` resolves to the XLA:CPU custom calls (``cuer_jax.replay.native``)."""
+    if method not in UPDATE_METHODS:
+        raise ValueError(f"update method must be one of {UPDATE_METHODS}, got {method!r}")
+    if method == "native":
+        return True
+    return method == "auto" and jax.default_backend() == "cpu" and native.available()
+
+
 def _recompute_parents(levels: list[Array], index: Array) -> list[Array]:
     """Rewrite each ancestor of the leaves at ``index`` [B] as the sum of its children."""
     k = levels[1].shape[0] // levels[0].shape[0]
@@ -102,15 +113,18 @@ def _recompute_parents(levels: list[Array], index: Array) -> list[Array]:
     return levels
 
 
-def set_leaves(tree: SumTree, index: Array, value: Array) -> SumTree:
+def set_leaves(tree: SumTree, index: Array, value: Array, method: str = "auto") -> SumTree:
     """Set leaves ``index`` [B] to ``value`` [B] and recompute their ancestors.
 
-    Duplicate indices are well defined: the largest of their values is written.
+    Duplicate indices are well defined: the largest of their values is written. ``method``
+    picks how ancestors are recomputed (see ``UPDATE_METHODS``).
     """
     index = jnp.asarray(index, jnp.int32)
     levels = list(tree.levels)
     leaf = levels[-1]
     value = jnp.asarray(value, leaf.dtype)
+    if _use_native(method):
+        return SumTree(native.update(tree.levels, index, value, native.SET_MAX))
     # Clear, then scatter-max: deterministic whatever the scatter order (max commutes).
     lowest = jnp.iinfo(leaf.dtype).min if leaf.dtype == jnp.int32 else -jnp.inf
     leaf = leaf.at[index].set(lowest, mode="promise_in_bounds")
@@ -119,8 +133,8 @@ def set_leaves(tree: SumTree, index: Array, value: Array) -> SumTree:
     return SumTree(tuple(_recompute_parents(levels, index)))
 
 
-def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int | None = 0
-                  ) -> SumTree:
+def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int | None = 0,
+                  method: str = "auto") -> SumTree:
     """Add ``delta`` [B] to leaves ``index`` [B], then clamp at ``floor`` and recompute ancestors.
 
     Duplicate indices accumulate (a leaf named twice receives both deltas) before the clamp.
@@ -128,6 +142,9 @@ def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int 
     index = jnp.asarray(index, jnp.int32)
     levels = list(tree.levels)
     leaf = levels[-1]
+    if _use_native(method):
+        op = native.ADD if floor is None else native.ADD_CLAMP
+        return SumTree(native.update(tree.levels, index, delta, op, 0 if floor is None else floor))
     leaf = leaf.at[index].add(jnp.asarray(delta, leaf.dtype), mode="promise_in_bounds")
     if floor is not None:
         # Every duplicate writes the same clamped value, so plain `set` is deterministic.
@@ -171,19 +188,27 @@ def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -
     return u * tot
 
 
-# How each level's inclusive prefix sums over the k children are computed (all exact for int32):
-# "matmul" multiplies by an upper-triangular ones matrix (on CPU ~10x faster than a cumsum,
-# which lowers to a reduce-window); "masked" sums a [B, k, k] masked broadcast, one fusible
-# reduction with no library call (for GPUs, where a matmul is a separate cuBLAS launch);
-# "cumsum" is jnp.cumsum. "auto" picks per backend, from BENCHMARKS.md's measurements.
-PREFIX_METHODS = ("auto", "matmul", "masked", "cumsum")
+# How a descent computes each level's inclusive prefix sums over the k children (all exact for
+# int32): "native" does the whole descent in one XLA:CPU custom call (cuer_jax.replay.native;
+# XLA:CPU's per-op cost dominates the op-by-op descent); "matmul" multiplies by an upper-
+# triangular ones matrix (on CPU ~10x faster than a cumsum, which lowers to a reduce-window);
+# "masked" sums a [B, k, k] masked broadcast, one fusible reduction with no library call (for
+# GPUs, where a matmul is a separate cuBLAS launch); "cumsum" is jnp.cumsum. "auto" picks per
+# backend, from BENCHMARKS.md's measurements: native on CPU (matmul if it cannot be built),
+# masked elsewhere.
+PREFIX_METHODS = ("auto", "native", "matmul", "masked", "cumsum")
+# How set_leaves / add_to_leaves recompute ancestors: "native" (one XLA:CPU custom call),
+# "jax" (a gather, sum and scatter per level); "auto": native on CPU when available.
+UPDATE_METHODS = ("auto", "native", "jax")
 
 
 def _prefix_method(method: str) -> str:
     if method not in PREFIX_METHODS:
         raise ValueError(f"prefix method must be one of {PREFIX_METHODS}, got {method!r}")
     if method == "auto":
-        return "matmul" if jax.default_backend() == "cpu" else "masked"
+        if jax.default_backend() != "cpu":
+            return "masked"
+        return "native" if native.available() else "matmul"
     return method
 
 
@@ -210,6 +235,8 @@ def descend(tree: SumTree, u: Array, prefix: str = "auto") -> Array:
     """
     k = arity(tree)
     method = _prefix_method(prefix)
+    if method == "native":
+        return native.descend(tree.levels, u.astype(tree.levels[0].dtype))
     child_ids = jnp.arange(k, dtype=jnp.int32)
     node = jnp.zeros(u.shape, jnp.int32)
     for level in tree.levels[1:]:  # unrolled: the depth is static and small
