@@ -1,8 +1,12 @@
 """Sum-tree sample+update cost: cuer_jax (several arities) against flashbax 0.1.3, same run.
 
 One step = draw B indices (stratified) from a float32 tree of N leaves, then write B new
-priorities there (PER's workload). S steps run jitted inside one ``lax.scan``; the time per
-step is the median of R repeats divided by S. ``--seeds 16`` vmaps 16 independent trees.
+priorities there (PER's workload). The new priorities are a function of the drawn indices,
+as TD errors are a function of the batch in a trainer, so no RNG is spent on them;
+``--randoms in-step`` (default) has the sampler draw its points from a key inside the step
+(as in training), ``--randoms given`` feeds precomputed stratified points, timing the trees
+alone. S steps run jitted inside one ``lax.scan``; the time per step is the median of R
+repeats (interleaved across implementations) divided by S. ``--seeds 16`` vmaps 16 trees.
 
     python benchmarks/sumtree.py                       # the full table (B x N x seeds)
     python benchmarks/sumtree.py --batch 256 --capacity 1048576 --seeds 1 --steps 200
@@ -13,6 +17,7 @@ Prints a markdown table; ``--json PATH`` also writes the rows.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import platform
 import statistics
@@ -31,20 +36,25 @@ except ImportError:  # pragma: no cover - depends on the environment
     FLASHBAX = False
 
 
+def new_priority(idx: jax.Array) -> jax.Array:
+    """Stand-in TD-error priorities [B] in [0.1, 2.0), computed from the batch (no RNG)."""
+    return 0.1 + (idx % 19).astype(jnp.float32) * 0.1
+
+
 def ours(capacity: int, batch: int, arity: int, prefix: str = "auto", given: bool = False):
+    # "native": the XLA:CPU kernels for both halves; another prefix method: pure JAX for both.
+    update = prefix if prefix in ("auto", "native") else "jax"
+
     def init(key):
         values = jax.random.uniform(key, (capacity,), jnp.float32, 0.1, 1.0)
         return sumtree.from_leaves(values, arity)
 
     def step(tree, x):
-        if given:  # stratified points in [0, 1) and new priorities, drawn beforehand
-            q, value = x
-            idx = sumtree.descend(tree, q * sumtree.total(tree), prefix)
+        if given:  # stratified points in [0, 1), drawn beforehand
+            idx = sumtree.descend(tree, x * sumtree.total(tree), prefix)
         else:
-            k1, k2 = jax.random.split(x)
-            idx = sumtree.sample(tree, k1, batch, stratified=True, prefix=prefix)
-            value = jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
-        return sumtree.set_leaves(tree, idx, value)
+            idx = sumtree.sample(tree, x, batch, stratified=True, prefix=prefix)
+        return sumtree.set_leaves(tree, idx, new_priority(idx), update)
 
     return init, step
 
@@ -61,34 +71,25 @@ def flashbax(capacity: int, batch: int, given: bool = False):
 
     def step(state, x):
         if given:  # flashbax's stratified_sample without its key splitting: sample(query)
-            q, value = x
-            idx = jax.vmap(fbx_tree.sample, in_axes=(None, None, 0))(state, None, q)
+            idx = jax.vmap(fbx_tree.sample, in_axes=(None, None, 0))(state, None, x)
         else:
-            k1, k2 = jax.random.split(x)
-            idx = fbx_tree.stratified_sample(state, batch, k1)
-            value = jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
-        return set_batch(state, idx, value)
+            idx = fbx_tree.stratified_sample(state, batch, x)
+        return set_batch(state, idx, new_priority(idx))
 
     return init, step
 
 
 def step_inputs(key, steps: int, seeds: int, batch: int, given: bool):
-    """Per-step keys, or (given) stratified points q and priorities v [steps, (seeds,) B]."""
+    """Per-step keys, or (given) stratified points in [0, 1) [steps, (seeds,) B]."""
     keys = jax.random.split(key, steps * seeds).reshape(steps, seeds, -1)
     if given:
-        def draw(k):
-            k1, k2 = jax.random.split(k)
-            q = (jnp.arange(batch) + jax.random.uniform(k1, (batch,))) / batch
-            return q, jax.random.uniform(k2, (batch,), jnp.float32, 0.1, 2.0)
-        xs = jax.vmap(jax.vmap(draw))(keys)
-    else:
-        xs = keys
-    return jax.tree.map(lambda a: a[:, 0], xs) if seeds == 1 else xs
+        keys = jax.vmap(jax.vmap(
+            lambda k: (jnp.arange(batch) + jax.random.uniform(k, (batch,))) / batch))(keys)
+    return keys[:, 0] if seeds == 1 else keys
 
 
-def time_it(init, step, seeds: int, steps: int, repeats: int, batch: int, given: bool
-            ) -> float:
-    """Microseconds per step (per call of ``step`` on all seeds at once)."""
+def prepare(init, step, seeds: int, steps: int, repeats: int, batch: int, given: bool):
+    """A compiled, warmed runner: each call times one scan of ``steps`` steps (seconds)."""
     vstep = step if seeds == 1 else jax.vmap(step)
 
     def run(state, xs):
@@ -97,16 +98,32 @@ def time_it(init, step, seeds: int, steps: int, repeats: int, batch: int, given:
 
     run = jax.jit(run, donate_argnums=0)
     key = jax.random.PRNGKey(0)
-    state = init(key) if seeds == 1 else jax.vmap(init)(jax.random.split(key, seeds))
+    box = [init(key) if seeds == 1 else jax.vmap(init)(jax.random.split(key, seeds))]
     inputs = [jax.block_until_ready(step_inputs(jax.random.PRNGKey(r), steps, seeds, batch,
                                                 given)) for r in range(repeats + 1)]
-    state = jax.block_until_ready(run(state, inputs[0]))  # compile + warm
-    times = []
-    for r in range(repeats):
+    box[0] = jax.block_until_ready(run(box[0], inputs[0]))  # compile + warm
+    calls = iter(range(1, repeats + 1))
+
+    def timed() -> float:
+        xs = inputs[next(calls)]
         t0 = time.perf_counter()
-        state = jax.block_until_ready(run(state, inputs[r + 1]))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) / steps * 1e6
+        box[0] = jax.block_until_ready(run(box[0], xs))
+        return time.perf_counter() - t0
+
+    return timed
+
+
+def time_all(makers: dict, seeds: int, steps: int, repeats: int, batch: int, given: bool
+             ) -> dict[str, float]:
+    """Microseconds per step for each implementation. Repeats are interleaved round-robin,
+    so load from other processes on a shared machine hits every implementation alike."""
+    runners = {name: prepare(*make(), seeds, steps, repeats, batch, given)
+               for name, make in makers.items()}
+    times: dict[str, list[float]] = {name: [] for name in runners}
+    for _ in range(repeats):
+        for name, timed in runners.items():
+            times[name].append(timed())
+    return {name: statistics.median(t) / steps * 1e6 for name, t in times.items()}
 
 
 def main() -> None:
@@ -147,8 +164,9 @@ def main() -> None:
             for seeds in args.seeds:
                 # Heavier cells take fewer steps so the whole table stays a few minutes.
                 steps = max(10, args.steps * 256 // batch // max(1, seeds // 4))
-                us = {name: time_it(*make(capacity, batch), seeds, steps, args.repeats,
-                                    batch, given) for name, make in impls}
+                makers = {name: functools.partial(make, capacity, batch)
+                          for name, make in impls}
+                us = time_all(makers, seeds, steps, args.repeats, batch, given)
                 ours_best = min(v for k, v in us.items() if k.startswith("cuer_jax"))
                 ratio = (f"{us['flashbax 0.1.3'] / ours_best:.1f}x" if "flashbax 0.1.3" in us
                          else "-")
