@@ -112,6 +112,28 @@ def test_chunks_are_traced_once() -> None:
         state, _ = fns.train_chunk(state)
 
 
+@pytest.mark.parametrize("sampler,envs", [("cuer", 1), ("per", 1), ("uniform_cer", 4)])
+def test_train_chunk_copies_no_capacity_sized_array(sampler: str, envs: int) -> None:
+    """The replay state is updated in place: the compiled chunk holds no copy of any array
+    with a capacity-sized axis (XLA added such copies for one env per seed, ~6 per iteration,
+    until the one-slot writes were made two-element scatters)."""
+    import re
+
+    capacity = 12_345  # no other axis of the program has this size
+    cfg = C.load(["algo.hidden_sizes=[16,16]", f"buffer_capacity={capacity}", "batch_size=32",
+                  f"sampler={sampler}", f"env.num_envs={envs}", "log_every=500",
+                  "eval_every=1000", "warmup_steps=1000", "total_steps=2000"])
+    fns = loop.compile_trainer(loop.make_train(cfg))
+    state = fns.init(loop.seed_keys(0, 1))
+    hlo = fns.train_chunk.lower(state).compile().as_text()
+    padded = {capacity, -(-capacity // 8) * 8}  # the sum-tree pads its leaves to the arity
+    copies = [line.strip()[:160] for line in hlo.splitlines()
+              if re.search(r" copy\(", line) and any(
+                  int(d) in padded for d in re.findall(r"\d+", line.split("copy(")[0]
+                                                       .split("=")[1]))]
+    assert not copies, copies
+
+
 def test_cli_run_writes_the_outputs(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     args = ["total_steps=2000", "warmup_steps=1000", "log_every=500", "eval_every=1000",

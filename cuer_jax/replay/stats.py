@@ -42,19 +42,28 @@ def size(stats: SlotStats) -> Array:
 
 def on_add(stats: SlotStats, slots: Array) -> SlotStats:
     """Record the overwrite of ``slots`` [E] (distinct): close their lifetimes, restart counts."""
+    num_new = slots.shape[0]
+    # A single slot is handled as two (the slot twice, the copy weighted 0): XLA compiles
+    # one-element gathers and scatters as dynamic slices and could then no longer order the
+    # reads before the in-place writes, copying use_count and insert_step ([M] each) twice per
+    # iteration. Two elements keep them gathers/scatters, updated in place.
+    real = jnp.ones((num_new,), jnp.int32)
+    if num_new == 1:
+        slots, real = jnp.concatenate([slots, slots]), jnp.array([1, 0], jnp.int32)
     hist_bins = stats.lifetime_hist.shape[0]
     was_filled = stats.insert_step[slots] >= 0
     closed = jnp.minimum(stats.use_count[slots], hist_bins - 1)  # slots are distinct
-    hist = stats.lifetime_hist.at[closed].add(was_filled.astype(jnp.int32),
+    hist = stats.lifetime_hist.at[closed].add(was_filled.astype(jnp.int32) * real,
                                               mode="promise_in_bounds")
-    step = stats.num_added + jnp.arange(slots.shape[0], dtype=jnp.int32)
+    step = stats.num_added + jnp.arange(slots.shape[0], dtype=jnp.int32) * real
     # Written as deltas from the values just read: the data dependency orders the write after
     # the read, so XLA updates in place instead of copying the [M] arrays every call.
     old_count, old_step = stats.use_count[slots], stats.insert_step[slots]
     return stats._replace(
-        use_count=stats.use_count.at[slots].add(-old_count, mode="promise_in_bounds"),
-        insert_step=stats.insert_step.at[slots].add(step - old_step, mode="promise_in_bounds"),
-        num_added=stats.num_added + slots.shape[0],
+        use_count=stats.use_count.at[slots].add(-old_count * real, mode="promise_in_bounds"),
+        insert_step=stats.insert_step.at[slots].add((step - old_step) * real,
+                                                    mode="promise_in_bounds"),
+        num_added=stats.num_added + num_new,
         lifetime_hist=hist,
     )
 
