@@ -28,9 +28,10 @@ import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from cuer_jax.config import ConfigError
 
@@ -41,6 +42,12 @@ DIAGNOSTICS = {  # metrics-row key -> (axis label, needs completed lifetimes)
     "replay/lifetime_cv": ("lifetime use-count CV", True),
     "replay/lifetime_gini": ("lifetime use-count Gini", True),
 }
+
+
+# Config keys the report states (shared by all runs, or per run where they differ).
+SETTINGS = ("total_steps", "warmup_steps", "batch_size", "grad_steps", "env.num_envs",
+            "algo.hidden_sizes", "algo.actor_lr", "algo.critic_lr", "eval_every",
+            "eval_episodes", "sampler.initial_quota", "seed")
 
 
 class ReportError(ConfigError):
@@ -63,6 +70,7 @@ class Run(NamedTuple):
     diagnostics: dict[str, np.ndarray]  # key -> float [S, C] (NaN where not logged)
     random_return: float  # mean training-episode return during the random warm-up (NaN: none)
     counters: dict[str, np.ndarray] | None  # replay_counters.npz: use_count [S, M], ...
+    settings: dict[str, Any] = {}  # SETTINGS keys of its config.yaml (key -> value)
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -321,7 +329,8 @@ def load_run(run_dir: Path) -> Run:
     return Run(str(run_dir), config.algo.name, config.env.name, sampler_label(config),
                config.buffer_capacity, config.total_steps, any(run_dir.glob("summary*.txt")),
                np.asarray(steps), returns, np.asarray(chunks), diags,
-               float(np.mean(warm)) if warm else math.nan, load_counters(run_dir))
+               float(np.mean(warm)) if warm else math.nan, load_counters(run_dir),
+               {k: OmegaConf.select(OmegaConf.structured(config), k) for k in SETTINGS})
 
 
 def load_counters(run_dir: Path) -> dict[str, np.ndarray] | None:
@@ -605,6 +614,19 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
     return md
 
 
+def settings_line(runs: Sequence[Run]) -> str:
+    """The SETTINGS values every run shares, then those that differ (with their values)."""
+    def show(v: Any) -> str:
+        return "default" if v is None else str(list(v)) if isinstance(v, (list, tuple)) else str(v)
+
+    same, differ = [], []
+    for key in SETTINGS:
+        values = list(dict.fromkeys(show(r.settings.get(key)) for r in runs))
+        (same if len(values) == 1 else differ).append(f"`{key}` {' / '.join(values)}")
+    line = "Settings of every run: " + (", ".join(same) or "none in common") + "."
+    return line + (f" Differing between runs: {'; '.join(differ)}." if differ else "")
+
+
 def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, last: int = 1
                  ) -> Path:
     """Write ``out/report.md``, ``out/final_scores.csv`` and the PNGs; returns report.md."""
@@ -619,7 +641,7 @@ def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, la
         md.append(f"| {r.algo} | {r.task} | {n} | {human(r.capacity)} | {r.returns.shape[0]} "
                   f"| {int(r.eval_steps[-1])} / {r.total_steps} | {'yes' if r.finished else 'no'}"
                   f" | `{r.path}` |")
-    md.append("")
+    md += [settings_line(runs), ""]
     csv_rows: list[list] = []
     for algo in sorted({r.algo for r in runs}):
         picked = [(r, n) for r, n in zip(runs, names, strict=True) if r.algo == algo]

@@ -215,6 +215,7 @@ def test_load_run_reads_a_run_directory(tmp_path: Path) -> None:
     np.testing.assert_allclose(run.diagnostics["replay/lifetime_cv"][0], [np.nan, np.nan, 0.25])
     assert run.random_return == pytest.approx(-50.5)
     assert run.counters["use_count"].shape == (2, 4000)
+    assert run.settings["batch_size"] == 32 and run.settings["algo.hidden_sizes"] == [256, 256]
 
 
 def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
@@ -256,3 +257,13 @@ def test_bootstrap_is_reproducible_and_leaves_numpy_state_alone() -> None:
     np.testing.assert_array_equal(R.improvement(x, "cuer", REPS, 7)[1]["cuer,uniform"],
                                   R.improvement(x, "cuer", REPS, 7)[1]["cuer,uniform"])
     np.testing.assert_array_equal(np.random.get_state()[1], before)
+
+
+def test_settings_line_names_shared_and_differing_keys() -> None:
+    a = make_run("ant", "cuer", [1.0])._replace(settings={"batch_size": 256, "seed": 0,
+                                                          "algo.hidden_sizes": [64, 64]})
+    b = make_run("ant", "uniform", [1.0])._replace(settings={"batch_size": 128, "seed": 0,
+                                                             "algo.hidden_sizes": [64, 64]})
+    line = R.settings_line([a, b])
+    assert "`seed` 0" in line and "`algo.hidden_sizes` [64, 64]" in line
+    assert "Differing between runs: `batch_size` 256 / 128" in line
