@@ -104,6 +104,45 @@ def test_two_coordinated_processes_write_one_run_equal_to_a_single_process(
         assert (run / f"summary_process{p}.txt").exists()
 
 
+def test_independent_processes_resume_into_the_run_of_one_process(tmp_path: Path) -> None:
+    """Two independent processes (no coordinator) run 2 seeds each to 500 steps, then each is
+    resumed to 1000 with its own process id: the metrics equal one process x 4 seeds run
+    straight to 1000, bit for bit (timings aside)."""
+    common = ["warmup_steps=250", "log_every=250", "eval_every=500",
+              "algo.hidden_sizes=[16,16]", "buffer_capacity=3000", "batch_size=32",
+              "eval_episodes=2", "seeds=4", "progress=false", "tensorboard=false",
+              f"run_root={tmp_path}"]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
+    env.pop("XLA_FLAGS", None)
+    train = [sys.executable, "-m", "cuer_jax.train"]
+
+    def run_all(commands: list[list[str]]) -> list[str]:
+        procs = [subprocess.Popen(c, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True) for c in commands]
+        errs = []
+        for proc in procs:
+            _, err = proc.communicate(timeout=900)
+            assert proc.returncode == 0, err[-2000:]
+            errs.append(err)
+        return errs
+
+    run = tmp_path / "split"
+    run_all([[*train, *common, "total_steps=500", "run_name=split",
+              "distributed.num_processes=2", f"distributed.process_id={p}"] for p in (0, 1)]
+            + [[*train, *common, "total_steps=1000", "run_name=single"]])
+    for p in (0, 1):
+        assert (run / "checkpoints" / f"process{p}" / "500").is_dir()
+    errs = run_all([[*train, f"resume={run}", "total_steps=1000",
+                     f"distributed.process_id={p}"] for p in (0, 1)])
+    for err in errs:  # each continued its own checkpoint, not a fresh start
+        assert "from env step 500" in err, err[-2000:]
+    split, alone = results.load_metrics(run), results.load_metrics(tmp_path / "single")
+    assert sorted(split) == sorted(alone) == [0, 1, 2, 3]
+    for seed in alone:
+        assert [r["env_steps"] for r in split[seed]] == [250, 500, 750, 1000]
+        assert results.without_timings(split[seed]) == results.without_timings(alone[seed])
+
+
 def test_multi_process_config_errors() -> None:
     with pytest.raises(C.ConfigError, match="set run_name"):
         C.load(["seeds=4", "distributed.num_processes=2"])
