@@ -192,13 +192,10 @@ class Compiled(NamedTuple):
 
 def split_seeds(tree: Any, devices: list) -> list:
     """A seed-sharded pytree -> one pytree per device (in ``devices`` order) of its block."""
-    def blocks(leaf: Array) -> list[Array]:
-        by_device = {shard.device: shard.data for shard in leaf.addressable_shards}
-        return [by_device[d] for d in devices]
-
-    per_leaf = jax.tree.map(blocks, tree)
-    return [jax.tree.map(lambda b, k=k: b[k], per_leaf, is_leaf=lambda x: isinstance(x, list))
-            for k in range(len(devices))]
+    leaves, treedef = jax.tree.flatten(tree)
+    by_device = [{shard.device: shard.data for shard in leaf.addressable_shards}
+                 for leaf in leaves]
+    return [jax.tree.unflatten(treedef, [blocks[d] for blocks in by_device]) for d in devices]
 
 
 def merge_seeds(parts: list, sharding: jax.sharding.NamedSharding) -> Any:

@@ -40,16 +40,24 @@ def size(stats: SlotStats) -> Array:
     return jnp.minimum(stats.num_added, stats.use_count.shape[0])
 
 
+def scatter_slots(slots: Array) -> tuple[Array, Array]:
+    """(index [E'], real [E']) to read and write ``slots`` [E] with: ``real`` is 1 for a true
+    slot and 0 for padding, and every delta written must be multiplied by it.
+
+    A single slot becomes two (the slot twice, the copy weighted 0): XLA compiles one-element
+    gathers and scatters as dynamic slices and then can no longer order the reads before the
+    in-place writes, so it copied the [M] arrays (use counts, insert steps, CUER's leaves)
+    twice per iteration. Two elements keep them gathers/scatters, updated in place.
+    """
+    if slots.shape[0] == 1:
+        return jnp.concatenate([slots, slots]), jnp.array([1, 0], jnp.int32)
+    return slots, jnp.ones(slots.shape, jnp.int32)
+
+
 def on_add(stats: SlotStats, slots: Array) -> SlotStats:
     """Record the overwrite of ``slots`` [E] (distinct): close their lifetimes, restart counts."""
     num_new = slots.shape[0]
-    # A single slot is handled as two (the slot twice, the copy weighted 0): XLA compiles
-    # one-element gathers and scatters as dynamic slices and could then no longer order the
-    # reads before the in-place writes, copying use_count and insert_step ([M] each) twice per
-    # iteration. Two elements keep them gathers/scatters, updated in place.
-    real = jnp.ones((num_new,), jnp.int32)
-    if num_new == 1:
-        slots, real = jnp.concatenate([slots, slots]), jnp.array([1, 0], jnp.int32)
+    slots, real = scatter_slots(slots)
     hist_bins = stats.lifetime_hist.shape[0]
     was_filled = stats.insert_step[slots] >= 0
     closed = jnp.minimum(stats.use_count[slots], hist_bins - 1)  # slots are distinct

@@ -63,12 +63,7 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
                          slot_stats.init(capacity, hist_bins))
 
     def on_add(state: CUERState, slots: Array) -> CUERState:
-        # One slot is written as the slot twice, the second with a zero delta: a one-element
-        # read becomes a dynamic slice that XLA cannot order before the in-place write, so it
-        # copied the [M] leaves every iteration (see slot_stats.on_add).
-        real = (jnp.ones((slots.shape[0],), jnp.int32) if slots.shape[0] > 1
-                else jnp.array([1, 0], jnp.int32))
-        index = slots if slots.shape[0] > 1 else jnp.concatenate([slots, slots])
+        index, real = slot_stats.scatter_slots(slots)  # in-place leaf update for E = 1
         left = sumtree.get(state.tree, index) * real  # quota still held by the overwritten slots
         # A delta from what was just read (slots are distinct): exact in int32, and the data
         # dependency lets XLA update the leaves in place.
