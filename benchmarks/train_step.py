@@ -10,13 +10,19 @@ gradient steps): what is left of a row's time is learning and sampling.
     python benchmarks/train_step.py algo=sac buffer_capacity=100000 env.num_envs=4 grad_steps=4
     python benchmarks/train_step.py --preset rejax_hopper            # rejax's tuned TD3 config
 
-Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c``, ``--repeats R``.
+Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c``, ``--repeats R``,
+``--profile`` (also trace one timed chunk per sampler and print where its device time goes,
+grouped by named scope: ``profile_step.py``; the compiled HLO is read from an XLA dump, so
+nothing is compiled twice).
 """
 
 from __future__ import annotations
 
 import argparse
+import glob
+import os
 import statistics
+import tempfile
 import time
 
 import jax
@@ -54,7 +60,15 @@ def time_chunk(fns, state, chunk: str, repeats: int):
     return state, statistics.median(times)
 
 
-def time_sampler(sampler: str, overrides: list[str], repeats: int, env_only: bool):
+def dumped_hlo(dump_dir: str) -> str:
+    """The newest optimised HLO text of a train chunk in an XLA dump folder."""
+    files = glob.glob(os.path.join(dump_dir, "*seeds_chunk*after_optimizations.txt"))
+    with open(max(files, key=os.path.getmtime)) as f:
+        return f.read()
+
+
+def time_sampler(sampler: str, overrides: list[str], repeats: int, env_only: bool,
+                 dump_dir: str | None = None):
     cfg = C.load([*BASE, f"sampler={sampler}", *overrides])
     trainer = loop.make_train(cfg)
     fns = loop.compile_trainer(trainer)
@@ -72,7 +86,16 @@ def time_sampler(sampler: str, overrides: list[str], repeats: int, env_only: boo
     compile_s = time.perf_counter() - t0
     state, seconds = time_chunk(fns, state, "train_chunk", repeats)
     n = trainer.iters_per_chunk
-    return seconds / n, (env_seconds / n if env_seconds else None), cfg, compile_s + warm_compile
+    prof = None
+    if dump_dir:
+        import profile_step
+
+        names = profile_step.op_names(dumped_hlo(dump_dir))
+        state, path, wall = profile_step.trace_chunk(fns.train_chunk, state)
+        prof = {"sampler": sampler, "iters": n, "wall_us": wall * 1e6,
+                **profile_step.group(path, names)}
+    return (seconds / n, (env_seconds / n if env_seconds else None), cfg,
+            compile_s + warm_compile, prof)
 
 
 def main() -> None:
@@ -80,17 +103,24 @@ def main() -> None:
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None)
     parser.add_argument("--samplers", default="uniform,per,cuer")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--profile", action="store_true")
     args, overrides = parser.parse_known_args()
+    dump_dir = None
+    if args.profile:  # before the backend starts: XLA reads its flags once
+        dump_dir = tempfile.mkdtemp(prefix="cuer_hlo_")
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_dump_to={dump_dir}"
+                                   " --xla_dump_hlo_as_text --xla_dump_hlo_module_re=.*chunk.*")
     overrides = [*(PRESETS[args.preset] if args.preset else []), *overrides]
     device = jax.devices()[0]
     print(f"# train iteration, {device.platform} ({device.device_kind}), jax {jax.__version__}, "
           f"{time.strftime('%Y-%m-%d')}; overrides: {' '.join(BASE + overrides)}\n")
     print("| sampler | ms / iteration | env-steps/s | grad-steps/s | vs uniform | compile s |")
     print("|---|---|---|---|---|---|")
-    base = None
+    base, profiles = None, []
     for i, sampler in enumerate(args.samplers.split(",")):
-        seconds, env_seconds, cfg, compile_s = time_sampler(sampler, overrides, args.repeats,
-                                                            env_only=i == 0)
+        seconds, env_seconds, cfg, compile_s, prof = time_sampler(
+            sampler, overrides, args.repeats, env_only=i == 0, dump_dir=dump_dir)
+        profiles += [prof] if prof else []
         if env_seconds is not None:
             print(f"| env+storage only | {env_seconds * 1e3:.2f} | "
                   f"{cfg.env.num_envs * cfg.seeds / env_seconds:.0f} | - | - | - |")
@@ -99,6 +129,11 @@ def main() -> None:
         grad_sps = cfg.grad_steps * cfg.seeds / seconds
         print(f"| {sampler} | {seconds * 1e3:.2f} | {env_sps:.0f} | {grad_sps:.0f} | "
               f"{seconds / base:.3f}x | {compile_s:.1f} |", flush=True)
+    if profiles:
+        import profile_step
+
+        print("\n# one traced chunk per sampler, device time by named scope\n")
+        profile_step.print_tables(profiles)
 
 
 if __name__ == "__main__":

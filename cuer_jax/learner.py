@@ -58,19 +58,28 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
 
     def register(state: Any) -> tuple[Any, Array]:
         """Tell the sampler which slots this step's E transitions will occupy."""
-        slots = replay_storage.next_slots(state.storage, e)
-        return state._replace(sampler=sampler.on_add(state.sampler, slots),
-                              env_steps=state.env_steps + e), slots
+        with jax.named_scope("replay_add"):
+            slots = replay_storage.next_slots(state.storage, e)
+            sampler_state = sampler.on_add(state.sampler, slots)
+        return state._replace(sampler=sampler_state, env_steps=state.env_steps + e), slots
 
     def run_grad_steps(agent_state, sampler_state, storage, pending, pending_slots, key):
         """G gradient steps reading the buffer as if ``pending`` were already stored."""
         def grad_step(carry, step_key):
             agent_state, sampler_state = carry
             k_sample, k_update = jax.random.split(step_key)
-            batch = sampler.sample(sampler_state, k_sample)
-            data = replay_storage.gather_pending(storage, batch.indices, pending, pending_slots)
-            agent_state, info = agent.update(agent_state, data, batch.weights, k_update)
-            sampler_state = sampler.on_sampled(sampler_state, batch.indices, info["td_error"])
+            # Named scopes only label the compiled ops (benchmarks/profile_step.py groups
+            # device time by them); they change no computation.
+            with jax.named_scope("replay_sample"):
+                batch = sampler.sample(sampler_state, k_sample)
+            with jax.named_scope("replay_gather"):
+                data = replay_storage.gather_pending(storage, batch.indices, pending,
+                                                     pending_slots)
+            with jax.named_scope("agent_update"):
+                agent_state, info = agent.update(agent_state, data, batch.weights, k_update)
+            with jax.named_scope("replay_update"):
+                sampler_state = sampler.on_sampled(sampler_state, batch.indices,
+                                                   info["td_error"])
             scalars = {k: v for k, v in info.items() if jnp.ndim(v) == 0}
             return (agent_state, sampler_state), (scalars, read_token(data))
 
@@ -113,7 +122,8 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             state.agent, state.sampler, state.storage, transition, slots, key)
         # cursor + token == cursor: the write now depends on every batch read (see read_token).
         storage = state.storage._replace(cursor=state.storage.cursor + token)
-        storage, _ = replay_storage.add(storage, transition)
+        with jax.named_scope("replay_add"):
+            storage, _ = replay_storage.add(storage, transition)
         state = state._replace(agent=agent_state, sampler=sampler_state, storage=storage,
                                grad_steps=state.grad_steps + g)
         return state, jax.tree.map(jnp.mean, infos)

@@ -126,7 +126,8 @@ def make_train(config: TrainConfig) -> Trainer:
     def collect(state: TrainState, action: Array, key: Array):
         """Step the envs; the transition goes to the shared learner (``learner.py``)."""
         obs = state.env.obs
-        env_state, ts = env.step(state.env, action, key)
+        with jax.named_scope("env_step"):
+            env_state, ts = env.step(state.env, action, key)
         transition = Transition(obs=obs, action=action, reward=ts.reward, next_obs=ts.next_obs,
                                 terminal=ts.terminated)
         episodes = episode_stats(ts.reward, jnp.maximum(ts.terminated, ts.truncated),
@@ -141,7 +142,8 @@ def make_train(config: TrainConfig) -> Trainer:
 
     def train_iteration(state: TrainState, _):
         key, k_act, k_env, k_update = jax.random.split(state.key, 4)
-        action = agent.act(state.agent, state.env.obs, k_act, False)
+        with jax.named_scope("agent_act"):
+            action = agent.act(state.agent, state.env.obs, k_act, False)
         state, transition, episodes = collect(state._replace(key=key), action, k_env)
         state, infos = learner.learn(state, transition, k_update)
         return state, {**episodes, **infos}
