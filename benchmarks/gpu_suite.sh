@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU measurements of a session in one device call (see BENCHMARKS.md, "GPU").
-#   bash benchmarks/gpu_suite.sh STAGE...     stages: info sumtree sumtree_table trainstep
+#   bash benchmarks/gpu_suite.sh STAGE...     stages: info gputree sumtree sumtree_table trainstep
 #                                             (trainstep also profiles: train_step.py --profile)
 #                                             trainstep_cmdbuf env e2e e2e_seeds
 # The device machine has jax with CUDA but not this project's other packages: wheels carried
@@ -31,8 +31,9 @@ for stage in "$@"; do
   case $stage in
     info) nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.mem --format=csv
           python3 -c "import jax; print(jax.__version__, jax.devices())" ;;
+    gputree) run gputree 150 python3 benchmarks/gpu_tree_check.py ;;
     sumtree) run sumtree 200 python3 benchmarks/sumtree.py --batch 256 --capacity 1048576 \
-          --seeds 1 16 --arity ${ARITY:-8 16 32} --prefix ${PREFIX:-masked matmul} --steps 200 \
+          --seeds 1 16 --arity ${ARITY:-8 16 32} --prefix ${PREFIX:-masked matmul pallas} --steps 200 \
           --repeats 5 --json "$OUT/sumtree.json" ;;
     sumtree_table) run sumtree_table 240 python3 benchmarks/sumtree.py --arity ${ARITY:-16 32} \
           --prefix ${PREFIX:-auto} --steps 200 --repeats 5 --json "$OUT/sumtree_table.json" ;;

@@ -42,8 +42,9 @@ def new_priority(idx: jax.Array) -> jax.Array:
 
 
 def ours(capacity: int, batch: int, arity: int, prefix: str = "auto", given: bool = False):
-    # "native": the XLA:CPU kernels for both halves; another prefix method: pure JAX for both.
-    update = prefix if prefix in ("auto", "native") else "jax"
+    # "native" / "pallas": the XLA:CPU / GPU kernels for both halves; another prefix method:
+    # pure JAX for both.
+    update = prefix if prefix in ("auto", "native", "pallas") else "jax"
 
     def init(key):
         values = jax.random.uniform(key, (capacity,), jnp.float32, 0.1, 1.0)

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cuer_jax.replay import native
+from cuer_jax.replay import gpu_tree, native
 
 Array = jax.Array
 
@@ -94,13 +94,13 @@ def get(tree: SumTree, index: Array) -> Array:
     return tree.levels[-1][index]
 
 
-def _use_native(method: str) -> bool:
-    """Whether ``method`` resolves to the XLA:CPU custom calls (``cuer_jax.replay.native``)."""
+def _update_method(method: str) -> str:
+    """``method`` resolved: "native" (XLA:CPU custom call), "pallas" (GPU kernel) or "jax"."""
     if method not in UPDATE_METHODS:
         raise ValueError(f"update method must be one of {UPDATE_METHODS}, got {method!r}")
-    if method == "native":
-        return True
-    return method == "auto" and jax.default_backend() == "cpu" and native.available()
+    if method == "auto":
+        return "native" if jax.default_backend() == "cpu" and native.available() else "jax"
+    return method
 
 
 def _recompute_parents(levels: list[Array], index: Array) -> list[Array]:
@@ -123,8 +123,11 @@ def set_leaves(tree: SumTree, index: Array, value: Array, method: str = "auto") 
     levels = list(tree.levels)
     leaf = levels[-1]
     value = jnp.asarray(value, leaf.dtype)
-    if _use_native(method):
+    method = _update_method(method)
+    if method == "native":
         return SumTree(native.update(tree.levels, index, value, native.SET_MAX))
+    if method == "pallas":
+        return SumTree(gpu_tree.update(tree.levels, index, value, gpu_tree.SET_MAX))
     # Clear, then scatter-max: deterministic whatever the scatter order (max commutes).
     lowest = jnp.iinfo(leaf.dtype).min if leaf.dtype == jnp.int32 else -jnp.inf
     leaf = leaf.at[index].set(lowest, mode="promise_in_bounds")
@@ -142,9 +145,14 @@ def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int 
     index = jnp.asarray(index, jnp.int32)
     levels = list(tree.levels)
     leaf = levels[-1]
-    if _use_native(method):
+    method = _update_method(method)
+    if method == "native":
         op = native.ADD if floor is None else native.ADD_CLAMP
         return SumTree(native.update(tree.levels, index, delta, op, 0 if floor is None else floor))
+    if method == "pallas":
+        op = gpu_tree.ADD if floor is None else gpu_tree.ADD_CLAMP
+        return SumTree(gpu_tree.update(tree.levels, index, delta, op,
+                                       0 if floor is None else floor))
     leaf = leaf.at[index].add(jnp.asarray(delta, leaf.dtype), mode="promise_in_bounds")
     if floor is not None:
         # Every duplicate writes the same clamped value, so plain `set` is deterministic.
@@ -193,13 +201,15 @@ def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -
 # XLA:CPU's per-op cost dominates the op-by-op descent); "matmul" multiplies by an upper-
 # triangular ones matrix (on CPU ~10x faster than a cumsum, which lowers to a reduce-window);
 # "masked" sums a [B, k, k] masked broadcast, one fusible reduction with no library call (for
-# GPUs, where a matmul is a separate cuBLAS launch); "cumsum" is jnp.cumsum. "auto" picks per
-# backend, from BENCHMARKS.md's measurements: native on CPU (matmul if it cannot be built),
-# masked elsewhere.
-PREFIX_METHODS = ("auto", "native", "matmul", "masked", "cumsum")
+# GPUs, where a matmul is a separate cuBLAS launch); "cumsum" is jnp.cumsum; "pallas" does the
+# whole descent in one GPU kernel (cuer_jax.replay.gpu_tree; power-of-two arity). "auto" picks
+# per backend, from BENCHMARKS.md's measurements: native on CPU (matmul if it cannot be
+# built), masked elsewhere.
+PREFIX_METHODS = ("auto", "native", "matmul", "masked", "cumsum", "pallas")
 # How set_leaves / add_to_leaves recompute ancestors: "native" (one XLA:CPU custom call),
-# "jax" (a gather, sum and scatter per level); "auto": native on CPU when available.
-UPDATE_METHODS = ("auto", "native", "jax")
+# "pallas" (one GPU kernel), "jax" (a gather, sum and scatter per level); "auto": native on
+# CPU when available, else jax.
+UPDATE_METHODS = ("auto", "native", "pallas", "jax")
 
 
 def _prefix_method(method: str) -> str:
@@ -237,6 +247,8 @@ def descend(tree: SumTree, u: Array, prefix: str = "auto") -> Array:
     method = _prefix_method(prefix)
     if method == "native":
         return native.descend(tree.levels, u.astype(tree.levels[0].dtype))
+    if method == "pallas":
+        return gpu_tree.descend(tree.levels, u)
     child_ids = jnp.arange(k, dtype=jnp.int32)
     node = jnp.zeros(u.shape, jnp.int32)
     for level in tree.levels[1:]:  # unrolled: the depth is static and small

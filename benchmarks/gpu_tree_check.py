@@ -1,0 +1,84 @@
+"""On a GPU: do the Pallas sum-tree kernels (``gpu_tree``) agree with the pure-JAX path?
+
+The CPU test suite runs the same kernels through Pallas's interpreter; this runs them compiled
+by Triton on the device, where atomics and the block barrier are real. Per arity, dtype,
+capacity, batch and seed count: descent (int32 exact; float32 equal but for rare rounding at
+an interval edge, never a zero-weight leaf) and the three updates with duplicate indices
+(int32 exact, float32 to 1e-5). Prints one row per case and exits 1 if any fails.
+
+    python benchmarks/gpu_tree_check.py
+"""
+
+from __future__ import annotations
+
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cuer_jax.replay import sumtree
+
+
+def case(arity: int, dtype, capacity: int, batch: int, seeds: int) -> tuple[bool, str]:
+    keys = jax.random.split(jax.random.PRNGKey(arity * 7 + capacity), 4)
+
+    def leaves(key):
+        v = jax.random.uniform(key, (capacity,), jnp.float32, 0, 3)
+        v = jnp.where(v < 0.6, 0, v)  # a fifth of the leaves weigh nothing
+        return jnp.floor(v).astype(jnp.int32) if dtype == jnp.int32 else v
+
+    values = jax.vmap(leaves)(jax.random.split(keys[0], seeds))
+    tree = jax.vmap(lambda v: sumtree.from_leaves(v, arity))(values)
+    tot = jax.vmap(sumtree.total)(tree)
+    u = jax.random.uniform(keys[1], (seeds, batch)) * tot[:, None]
+    if dtype == jnp.int32:
+        u = jnp.floor(u).astype(jnp.int32)
+    idx = jax.random.randint(keys[2], (seeds, batch), 0, max(capacity // 8, 1))  # duplicates
+    new = (jax.random.uniform(keys[3], (seeds, batch)) * 4 - 1).astype(dtype)
+
+    def run(prefix, update):
+        @jax.jit
+        def f(tree, u, idx, new):
+            d = jax.vmap(lambda t, x: sumtree.descend(t, x, prefix))(tree, u)
+            s = jax.vmap(lambda t, i, v: sumtree.set_leaves(t, i, jnp.abs(v), update))(
+                tree, idx, new)
+            c = jax.vmap(lambda t, i, v: sumtree.add_to_leaves(t, i, v, 0, update))(
+                tree, idx, new)
+            a = jax.vmap(lambda t, i, v: sumtree.add_to_leaves(t, i, v, None, update))(
+                tree, idx, new)
+            return d, s, c, a
+        return jax.device_get(f(tree, u, idx, new))
+
+    ref, got = run("masked", "jax"), run("pallas", "pallas")
+    values = np.asarray(values)
+    hit_zero = bool((np.take_along_axis(values, got[0], 1) == 0).any())
+    same = float((ref[0] == got[0]).mean())
+    ok_descend = (same == 1.0 if dtype == jnp.int32 else same >= 0.999) and not hit_zero
+    tol = dict(rtol=0, atol=0) if dtype == jnp.int32 else dict(rtol=1e-5, atol=1e-5)
+    ok_update = all(np.allclose(x, y, **tol) for r, g in zip(ref[1:], got[1:], strict=True)
+                    for x, y in zip(r.levels, g.levels, strict=True))
+    return ok_descend and ok_update, (f"descend same {same:.4f}, zero-weight hit {hit_zero}, "
+                                      f"updates {'equal' if ok_update else 'DIFFER'}")
+
+
+def main() -> None:
+    device = jax.devices()[0]
+    print(f"# gpu_tree vs pure JAX on {device.platform} ({device.device_kind}), jax "
+          f"{jax.__version__}\n")
+    print("| arity | dtype | capacity | batch | seeds | result | detail |")
+    print("|---|---|---|---|---|---|---|")
+    failed = 0
+    for arity in (8, 16, 32):
+        for dtype in (jnp.float32, jnp.int32):
+            for capacity, batch, seeds in ((1 << 20, 256, 1), (1 << 20, 256, 16),
+                                           (1000, 100, 3), (77, 1, 1)):
+                ok, detail = case(arity, dtype, capacity, batch, seeds)
+                failed += not ok
+                print(f"| {arity} | {jnp.dtype(dtype).name} | {capacity} | {batch} | {seeds} | "
+                      f"{'PASS' if ok else 'FAIL'} | {detail} |", flush=True)
+    sys.exit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()
