@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from cuer_jax.replay import sumtree
+from cuer_jax.replay import gpu_tree, sumtree
 
 
 @pytest.mark.parametrize("capacity,arity", [(1, 2), (5, 2), (17, 4), (1000, 16), (2**10, 2)])
@@ -73,7 +73,7 @@ def test_zero_weight_leaves_never_drawn_under_extreme_range() -> None:
         assert (values[np.asarray(idx)] > 0).all()
 
 
-@pytest.mark.parametrize("prefix", ["native", "matmul", "masked", "cumsum"])
+@pytest.mark.parametrize("prefix", ["native", "matmul", "masked", "cumsum", "pallas"])
 def test_prefix_methods_keep_zero_leaves_unreachable(prefix: str) -> None:
     tree = sumtree.from_leaves(jnp.array([1.0, 2.0, 3.0, 0.0, 0.0]), arity=4)
     tot = sumtree.total(tree)
@@ -92,8 +92,8 @@ def test_prefix_methods_agree(dtype) -> None:
     tree = sumtree.from_leaves(jnp.asarray(values, dtype), arity=16)
     key = jax.random.PRNGKey(8)
     picks = {m: np.asarray(jax.jit(lambda t, k, m=m: sumtree.sample(t, k, 8192, False, m))(
-        tree, key)) for m in ("native", "matmul", "masked", "cumsum")}
-    for m in ("native", "masked", "cumsum"):
+        tree, key)) for m in ("native", "matmul", "masked", "cumsum", "pallas")}
+    for m in ("native", "masked", "cumsum", "pallas"):
         mismatch = np.mean(picks[m] != picks["matmul"])
         assert mismatch == 0 if dtype == jnp.int32 else mismatch < 1e-3, (m, mismatch)
         assert (values[picks[m]] > 0).all()
@@ -103,14 +103,18 @@ def test_prefix_methods_agree(dtype) -> None:
 
 @pytest.mark.parametrize("dtype", [jnp.int32, jnp.float32])
 @pytest.mark.parametrize("capacity,arity", [(1000, 8), (77, 3), (4096, 16)])
-def test_native_updates_match_pure_jax(dtype, capacity: int, arity: int) -> None:
-    """The XLA:CPU update kernel and the pure-JAX path write the same trees: set with
-    duplicates (max wins), add with duplicates, add then clamp; two vmapped seeds."""
+@pytest.mark.parametrize("kernel", ["native", "pallas"])
+def test_kernel_updates_match_pure_jax(kernel: str, dtype, capacity: int, arity: int) -> None:
+    """The update kernels (XLA:CPU custom call; the Pallas GPU kernel, interpreted on CPU)
+    and the pure-JAX path write the same trees: set with duplicates (max wins), add with
+    duplicates, add then clamp; two vmapped seeds."""
+    if kernel == "pallas" and not gpu_tree.supported(arity):
+        pytest.skip("the Pallas kernels need a power-of-two arity")
     rng = np.random.default_rng(capacity)
     start = rng.integers(0, 9, (2, capacity)) if dtype == jnp.int32 else rng.exponential(
         1.0, (2, capacity))
     trees = {m: jax.vmap(lambda v: sumtree.from_leaves(v, arity))(jnp.asarray(start, dtype))
-             for m in ("native", "jax")}
+             for m in (kernel, "jax")}
 
     def apply(tree, op, idx, val, method):
         if op == "set":
@@ -125,12 +129,20 @@ def test_native_updates_match_pure_jax(dtype, capacity: int, arity: int) -> None
                else rng.normal(0.0, 1.0, (2, 64)) ** 2 * (1 if op == "set" else 0.5))
         val = jnp.asarray(val if op != "set" else np.abs(val), dtype)
         trees = {m: step(t, op, idx, val, m) for m, t in trees.items()}
-        for a, b in zip(trees["native"].levels, trees["jax"].levels, strict=True):
+        for a, b in zip(trees[kernel].levels, trees["jax"].levels, strict=True):
             if dtype == jnp.int32:
                 np.testing.assert_array_equal(a, b, err_msg=op)
             else:  # parents are float sums: the summation order may differ by rounding
                 np.testing.assert_allclose(a, b, rtol=1e-5, err_msg=op)
-        np.testing.assert_array_equal(trees["native"].levels[-1], trees["jax"].levels[-1])
+        np.testing.assert_array_equal(trees[kernel].levels[-1], trees["jax"].levels[-1])
+
+
+def test_pallas_kernels_refuse_other_arities() -> None:
+    tree = sumtree.from_leaves(jnp.ones(10), arity=3)
+    with pytest.raises(ValueError, match="power-of-two arity, got 3"):
+        sumtree.descend(tree, jnp.zeros(2), "pallas")
+    with pytest.raises(ValueError, match="power-of-two arity, got 3"):
+        sumtree.set_leaves(tree, jnp.array([1]), jnp.ones(1), "pallas")
 
 
 def test_native_update_refuses_an_index_outside_the_tree() -> None:
