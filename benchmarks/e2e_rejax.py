@@ -30,7 +30,7 @@ def ours(sampler: str, seeds: int, total_steps: int) -> dict:
     from train_step import PRESETS  # benchmarks/ is on sys.path when run as a script
 
     overrides = [*PRESETS["rejax_hopper"], f"sampler={sampler}", f"seeds={seeds}",
-                 f"total_steps={total_steps}", f"eval_every={EVAL_EVERY}",
+                 f"total_steps={total_steps}", f"eval_every={min(EVAL_EVERY, total_steps)}",
                  f"eval_episodes={EVAL_EPISODES}", "progress=false"]
     cfg = C.load(overrides)
     trainer = loop.make_train(cfg)
@@ -64,7 +64,7 @@ def rejax_td3(seeds: int, total_steps: int) -> dict:
            "actor_kwargs": {"activation": "tanh"}, "critic_kwargs": {"activation": "tanh"},
            "num_envs": 128, "buffer_size": 1_048_576, "fill_buffer": 8192, "batch_size": 256,
            "learning_rate": 0.00018789279685460533, "num_epochs": 128,
-           "total_timesteps": total_steps, "eval_freq": EVAL_EVERY, "gamma": 0.995,
+           "total_timesteps": total_steps, "eval_freq": min(EVAL_EVERY, total_steps), "gamma": 0.995,
            "polyak": 0.95, "max_grad_norm": 2, "exploration_noise": 0.5, "target_noise": 0.8,
            "target_noise_clip": 0.5, "policy_delay": 3, "normalize_observations": True,
            "skip_initial_evaluation": True}
