@@ -64,7 +64,8 @@ def rejax_td3(seeds: int, total_steps: int) -> dict:
            "actor_kwargs": {"activation": "tanh"}, "critic_kwargs": {"activation": "tanh"},
            "num_envs": 128, "buffer_size": 1_048_576, "fill_buffer": 8192, "batch_size": 256,
            "learning_rate": 0.00018789279685460533, "num_epochs": 128,
-           "total_timesteps": total_steps, "eval_freq": min(EVAL_EVERY, total_steps), "gamma": 0.995,
+           "total_timesteps": total_steps, "eval_freq": min(EVAL_EVERY, total_steps),
+           "gamma": 0.995,
            "polyak": 0.95, "max_grad_norm": 2, "exploration_noise": 0.5, "target_noise": 0.8,
            "target_noise_clip": 0.5, "policy_delay": 3, "normalize_observations": True,
            "skip_initial_evaluation": True}

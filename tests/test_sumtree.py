@@ -301,3 +301,20 @@ def test_vmap_over_seeds_and_no_retrace() -> None:
     for s in range(4):
         leaves = np.asarray(trees.levels[-1][s], np.float64)
         assert float(trees.levels[0][s, 0]) == pytest.approx(leaves.sum(), rel=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [jnp.int32, jnp.float32])
+def test_pallas_kernels_lower_to_triton_for_gpus(dtype) -> None:
+    """No GPU here: lowering the compiled (not interpreted) kernels for CUDA still runs
+    Pallas's Triton lowering, which is where unsupported kernel code fails (vmapped, as the
+    trainer uses them)."""
+    tree = jax.vmap(lambda v: sumtree.from_leaves(v, 16))(jnp.ones((2, 4096), dtype))
+    u = jnp.zeros((2, 256), dtype)
+    idx = jnp.zeros((2, 256), jnp.int32)
+
+    def step(t, x, i):
+        return (gpu_tree.descend(t.levels, x, interpret=False),
+                gpu_tree.recompute_parents(t.levels, i, interpret=False))
+
+    lowered = jax.jit(jax.vmap(step)).trace(tree, u, idx).lower(lowering_platforms=("cuda",))
+    assert lowered.as_text().count("__gpu$xla.gpu.triton") == 2

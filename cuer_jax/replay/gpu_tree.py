@@ -7,11 +7,12 @@ latency. Here each half is one kernel:
 * ``descend``: every draw walks root to leaf inside the kernel; per level it reads its node's
   k children one by one and keeps a running sum, so the dependent chain is one global load
   per child per level and nothing else leaves registers.
-* ``update``: one program per tree (per seed under vmap) writes the leaves (set: clear, then
-  atomic max, so duplicates keep the largest as in ``sumtree.set_leaves``; add: atomic add,
-  then the clamp), then recomputes every touched ancestor as the sum of its children, level by
-  level with a block barrier in between. Duplicate parents all write the same sum, so the
-  parent writes need no atomics.
+* ``recompute_parents``: after the leaves are written (by ``sumtree``'s own XLA scatters,
+  which define what duplicates mean), one program per tree (per seed under vmap) recomputes
+  every touched ancestor as the sum of its children, level by level with a block barrier in
+  between. Duplicate parents all write the same sum, so no atomics are needed. (Writing the
+  leaves in the kernel too would need integer atomics, which jax 0.10's Triton lowering
+  mis-lowers for vectors.)
 
 Semantics equal ``sumtree``'s pure-JAX path except how ``u`` moves down a level: here ``u``
 minus the sequential running sum before the chosen child (as the CPU kernels do), there
@@ -29,11 +30,9 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 Array = jax.Array
 
-SET_MAX, ADD, ADD_CLAMP = 0, 1, 2
 _MIN_BLOCK = 32  # one warp: smaller Triton blocks gain nothing
 
 
@@ -57,23 +56,13 @@ def _pallas():
     return pl, plgpu
 
 
-def _load(ref, index: Array, interpret: bool) -> Array:
-    """``ref[index]`` (a gather); on the GPU past L1 (``.cg``), so that values written by other
-    threads of the block before a barrier are seen."""
-    if interpret:
+def _load(ref, index: Array, interpret: bool, fresh: bool = False) -> Array:
+    """``ref[index]`` (a gather). ``fresh``: a volatile load (not served from L1), for values
+    other threads of the block wrote before the last barrier."""
+    if interpret or not fresh:
         return ref[index]
     _, plgpu = _pallas()
-    return plgpu.load(ref.at[index], cache_modifier=".cg")
-
-
-def _atomic(kind: str, ref, index: Array, value: Array, interpret: bool) -> None:
-    """``ref[index] = max(ref[index], value)`` / ``+= value``, duplicates combined."""
-    if interpret:  # the interpreter's atomics gather then scatter: duplicates would be lost
-        whole = ref[...]
-        ref[...] = getattr(whole.at[index], kind)(value)
-        return
-    _, plgpu = _pallas()
-    (plgpu.atomic_max if kind == "max" else plgpu.atomic_add)(ref, index, value)
+    return plgpu.load(ref.at[index], volatile=True)
 
 
 def _barrier(interpret: bool) -> None:
@@ -126,58 +115,40 @@ def descend(levels: tuple[Array, ...], u: Array, interpret: bool | None = None) 
     return out[:batch]
 
 
-def _update_kernel(*refs, arity: int, n: int, op: int, floor, interpret: bool):
-    index_ref, value_ref, levels = refs[n], refs[n + 1], refs[n + 2:]
-    index, value = index_ref[...], value_ref[...]
-    leaf = levels[-1]
-    if op == SET_MAX:
-        lowest = (jnp.iinfo(jnp.int32).min if leaf.dtype == jnp.int32 else -jnp.inf)
-        leaf[index] = jnp.full(index.shape, lowest, leaf.dtype)
-        _barrier(interpret)
-        _atomic("max", leaf, index, value, interpret)
-    else:
-        _atomic("add", leaf, index, value, interpret)
-        if op == ADD_CLAMP:
-            _barrier(interpret)
-            # Duplicates read the same sum and write the same clamped value.
-            leaf[index] = jnp.maximum(_load(leaf, index, interpret), floor)
-    node = index
+def _recompute_kernel(*refs, arity: int, n: int, interpret: bool):
+    index_ref, levels = refs[n], refs[n + 1:]
+    node = index_ref[...]
     for d in range(n - 2, -1, -1):
-        _barrier(interpret)
+        if d < n - 2:  # level d + 1 was written by this kernel's threads: wait for all
+            _barrier(interpret)
         node = node // arity
         base = node * arity
-        total = _load(levels[d + 1], base, interpret)
+        total = _load(levels[d + 1], base, interpret, fresh=True)
         for j in range(1, arity):
-            total = total + _load(levels[d + 1], base + j, interpret)
+            total = total + _load(levels[d + 1], base + j, interpret, fresh=True)
+        # Duplicate parents all write the same sum: plain stores, no atomics.
         levels[d][node] = total
 
 
-def update(levels: tuple[Array, ...], index: Array, value: Array, op: int, floor=0,
-           interpret: bool | None = None) -> tuple[Array, ...]:
-    """Write leaves ``index`` [B] (``op``: SET_MAX sets, duplicates keep the largest; ADD adds;
-    ADD_CLAMP adds then clamps at ``floor``) and recompute their ancestors. In place when the
-    levels are donated (every level is aliased to its output)."""
+def recompute_parents(levels: tuple[Array, ...], index: Array,
+                      interpret: bool | None = None) -> tuple[Array, ...]:
+    """Rewrite every ancestor of the leaves ``index`` [B] as the sum of its children, all
+    levels in one kernel (one program per tree). In place when the levels are donated (every
+    level is aliased to its output); the leaves themselves are only read."""
     pl, plgpu = _pallas()
     interpret = _interpret(interpret)
     arity = levels[1].shape[0] // levels[0].shape[0]
     if not supported(arity):
         raise ValueError(f"the GPU sum-tree kernels need a power-of-two arity, got {arity}")
-    dtype = levels[0].dtype
     batch = index.shape[0]
-    pad = _padded(batch) - batch
     index = jnp.asarray(index, jnp.int32)
-    value = jnp.asarray(value, dtype)
-    # Padding repeats the first leaf: with its own value (set) or a zero delta (add) it
-    # changes nothing.
-    index = jnp.concatenate([index, jnp.broadcast_to(index[:1], (pad,))])
-    filler = value[:1] if op == SET_MAX else jnp.zeros((1,), dtype)
-    value = jnp.concatenate([value, jnp.broadcast_to(filler, (pad,))])
+    # Padding repeats the first leaf: recomputing its ancestors twice changes nothing.
+    index = jnp.concatenate([index, jnp.broadcast_to(index[:1], (_padded(batch) - batch,))])
     n = len(levels)
-    kernel = functools.partial(_update_kernel, arity=arity, n=n, op=op,
-                               floor=np.asarray(floor, dtype).item(), interpret=interpret)
+    kernel = functools.partial(_recompute_kernel, arity=arity, n=n, interpret=interpret)
     out = pl.pallas_call(
         kernel, out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in levels],
         input_output_aliases={i: i for i in range(n)}, interpret=interpret,
         compiler_params=None if interpret else plgpu.CompilerParams(num_warps=4),
-        name="cuer_sumtree_update")(*levels, index, value)
+        name="cuer_sumtree_recompute")(*levels, index)
     return tuple(out)
