@@ -1,7 +1,9 @@
 """Env-steps/s of our brax adapter against raw brax with its own training wrappers, same run.
 
 Ours: ``cuer_jax.envs.make_env`` (true final observation, termination vs truncation, fresh
-reset keys, lazy reset). Raw brax: ``brax.envs.training.wrap`` (vmap + episode limit +
+reset keys) as the trainer runs it: under a ``vmap`` over one seed, with ``lazy_reset=False``
+(under vmap a ``lax.cond`` would be a select anyway), so a fresh vmapped reset is computed on
+every step. Raw brax: ``brax.envs.training.wrap`` (vmap + episode limit +
 auto-reset that reuses the first reset state). Both step random actions in a jitted
 ``lax.scan`` of S steps; median of R repeats.
 
@@ -26,6 +28,9 @@ def time_scan(step, carry, steps: int, repeats: int) -> float:
         return jax.lax.scan(step, carry, jax.random.split(key, steps))[0]
 
     run = jax.jit(run, donate_argnums=0)
+    # Reset states share buffers between leaves (brax keeps the first obs twice); donating
+    # one buffer twice is an error, so give every leaf its own first.
+    carry = jax.tree.map(jnp.copy, carry)
     carry = jax.block_until_ready(run(carry, jax.random.PRNGKey(0)))
     times = []
     for r in range(repeats):
@@ -36,13 +41,13 @@ def time_scan(step, carry, steps: int, repeats: int) -> float:
 
 
 def ours(name: str, n: int, backend: str, steps: int, repeats: int) -> float:
-    env = make_env(name, n, backend=backend)
-    state, _ = env.reset(jax.random.PRNGKey(0))
+    env = make_env(name, n, backend=backend, lazy_reset=False)
+    state, _ = jax.vmap(env.reset)(jax.random.PRNGKey(0)[None])  # one seed, as trained
 
     def step(state, key):
         k_act, k_env = jax.random.split(key)
-        action = jax.random.uniform(k_act, (n, env.action_dim), jnp.float32, -1.0, 1.0)
-        state, ts = env.step(state, action, k_env)
+        action = jax.random.uniform(k_act, (1, n, env.action_dim), jnp.float32, -1.0, 1.0)
+        state, ts = jax.vmap(env.step)(state, action, k_env[None])
         return state, None
 
     return time_scan(step, state, steps, repeats)

@@ -57,6 +57,7 @@ def make_env(
     num_envs: int,
     episode_length: int | None = None,
     backend: str | None = None,
+    lazy_reset: bool = True,
 ) -> VecEnv:
     """Build E vectorised envs of task ``name``.
 
@@ -67,6 +68,9 @@ def make_env(
             brax tasks 1000).
         backend: brax physics pipeline (one of :data:`BRAX_BACKENDS`, None for brax's default);
             for the native envs only None or 'jax'.
+        lazy_reset: put the auto-reset in a ``lax.cond`` on "any env done" (see
+            :func:`~cuer_jax.envs.base.build_vec_env`); False computes it every step, which is
+            what a ``vmap`` over seeds does anyway, without the cond's extra select.
 
     Raises:
         ValueError: unknown ``name`` or ``backend`` (the message lists the valid ones).
@@ -78,7 +82,9 @@ def make_env(
                 f"{', '.join(NATIVE_BACKENDS)}"
             )
         maker = make_pendulum if name == "pendulum" else make_pointmass
-        return maker(num_envs) if episode_length is None else maker(num_envs, episode_length)
+        if episode_length is None:
+            return maker(num_envs, lazy_reset=lazy_reset)
+        return maker(num_envs, episode_length, lazy_reset=lazy_reset)
     if name in BRAX_TASKS:
         if backend is not None and backend not in BRAX_BACKENDS:
             raise ValueError(
@@ -88,7 +94,7 @@ def make_env(
         from cuer_jax.envs.brax_env import DEFAULT_EPISODE_LENGTH, make_brax_env
 
         length = DEFAULT_EPISODE_LENGTH if episode_length is None else episode_length
-        return make_brax_env(name, num_envs, length, backend)
+        return make_brax_env(name, num_envs, length, backend, lazy_reset=lazy_reset)
     if uses_host_loop(name, backend):
         raise ValueError(f"{name!r} is a Gymnasium env: it runs in the host loop "
                          "(cuer_jax.host_loop.run), not as a jittable VecEnv")
