@@ -70,6 +70,21 @@ def _barrier(interpret: bool) -> None:
         _pallas()[1].debug_barrier()
 
 
+def _arity(levels: tuple[Array, ...]) -> int:
+    arity = levels[1].shape[0] // levels[0].shape[0]
+    if not supported(arity):
+        raise ValueError(f"the GPU sum-tree kernels need a power-of-two arity, got {arity}")
+    return arity
+
+
+def _call(kernel, out_shape, name: str, interpret: bool, **kwargs):
+    """``pl.pallas_call`` of a whole-array kernel (one program; under vmap one per seed)."""
+    pl, plgpu = _pallas()
+    return pl.pallas_call(
+        kernel, out_shape=out_shape, interpret=interpret, name=name,
+        compiler_params=None if interpret else plgpu.CompilerParams(num_warps=4), **kwargs)
+
+
 def _descend_kernel(*refs, arity: int, depth: int, interpret: bool):
     levels, u_ref, out_ref = refs[:depth], refs[depth], refs[depth + 1]
     u = u_ref[...]
@@ -99,19 +114,14 @@ def _descend_kernel(*refs, arity: int, depth: int, interpret: bool):
 
 def descend(levels: tuple[Array, ...], u: Array, interpret: bool | None = None) -> Array:
     """Leaf index [B] (int32) of each point ``u`` [B] in ``[0, total)``; ``levels`` root first."""
-    pl, plgpu = _pallas()
     interpret = _interpret(interpret)
-    arity = levels[1].shape[0] // levels[0].shape[0]
-    if not supported(arity):
-        raise ValueError(f"the GPU sum-tree kernels need a power-of-two arity, got {arity}")
+    arity = _arity(levels)
     batch = u.shape[0]
     u = jnp.pad(u.astype(levels[0].dtype), (0, _padded(batch) - batch))
     kernel = functools.partial(_descend_kernel, arity=arity, depth=len(levels) - 1,
                                interpret=interpret)
-    out = pl.pallas_call(
-        kernel, out_shape=jax.ShapeDtypeStruct(u.shape, jnp.int32), interpret=interpret,
-        compiler_params=None if interpret else plgpu.CompilerParams(num_warps=4),
-        name="cuer_sumtree_descend")(*levels[1:], u)
+    out = _call(kernel, jax.ShapeDtypeStruct(u.shape, jnp.int32), "cuer_sumtree_descend",
+                interpret)(*levels[1:], u)
     return out[:batch]
 
 
@@ -135,20 +145,15 @@ def recompute_parents(levels: tuple[Array, ...], index: Array,
     """Rewrite every ancestor of the leaves ``index`` [B] as the sum of its children, all
     levels in one kernel (one program per tree). In place when the levels are donated (every
     level is aliased to its output); the leaves themselves are only read."""
-    pl, plgpu = _pallas()
     interpret = _interpret(interpret)
-    arity = levels[1].shape[0] // levels[0].shape[0]
-    if not supported(arity):
-        raise ValueError(f"the GPU sum-tree kernels need a power-of-two arity, got {arity}")
+    arity = _arity(levels)
     batch = index.shape[0]
     index = jnp.asarray(index, jnp.int32)
     # Padding repeats the first leaf: recomputing its ancestors twice changes nothing.
     index = jnp.concatenate([index, jnp.broadcast_to(index[:1], (_padded(batch) - batch,))])
     n = len(levels)
     kernel = functools.partial(_recompute_kernel, arity=arity, n=n, interpret=interpret)
-    out = pl.pallas_call(
-        kernel, out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in levels],
-        input_output_aliases={i: i for i in range(n)}, interpret=interpret,
-        compiler_params=None if interpret else plgpu.CompilerParams(num_warps=4),
-        name="cuer_sumtree_recompute")(*levels, index)
+    out = _call(kernel, [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in levels],
+                "cuer_sumtree_recompute", interpret,
+                input_output_aliases={i: i for i in range(n)})(*levels, index)
     return tuple(out)
