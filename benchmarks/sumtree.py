@@ -21,6 +21,7 @@ import functools
 import json
 import platform
 import statistics
+import sys
 import time
 
 import jax
@@ -118,13 +119,19 @@ def time_all(makers: dict, seeds: int, steps: int, repeats: int, batch: int, giv
              ) -> dict[str, float]:
     """Microseconds per step for each implementation. Repeats are interleaved round-robin,
     so load from other processes on a shared machine hits every implementation alike."""
-    runners = {name: prepare(*make(), seeds, steps, repeats, batch, given)
-               for name, make in makers.items()}
+    runners = {}
+    for name, make in makers.items():
+        try:
+            runners[name] = prepare(*make(), seeds, steps, repeats, batch, given)
+        except Exception as err:  # one implementation failing (e.g. a kernel that does
+            # not compile on this card) must not cost the rest of the table
+            print(f"# {name} failed: {type(err).__name__}: {str(err)[:300]}", file=sys.stderr)
     times: dict[str, list[float]] = {name: [] for name in runners}
     for _ in range(repeats):
         for name, timed in runners.items():
             times[name].append(timed())
-    return {name: statistics.median(t) / steps * 1e6 for name, t in times.items()}
+    return {name: (statistics.median(times[name]) / steps * 1e6 if name in runners
+                   else float("nan")) for name in makers}
 
 
 def main() -> None:
@@ -168,7 +175,8 @@ def main() -> None:
                 makers = {name: functools.partial(make, capacity, batch)
                           for name, make in impls}
                 us = time_all(makers, seeds, steps, args.repeats, batch, given)
-                ours_best = min(v for k, v in us.items() if k.startswith("cuer_jax"))
+                ours_best = min((v for k, v in us.items()
+                                 if k.startswith("cuer_jax") and v == v), default=float("nan"))
                 ratio = (f"{us['flashbax 0.1.3'] / ours_best:.1f}x" if "flashbax 0.1.3" in us
                          else "-")
                 print(f"| {batch} | 2^{capacity.bit_length() - 1} | {seeds} | "
