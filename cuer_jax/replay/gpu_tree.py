@@ -7,12 +7,11 @@ latency. Here each half is one kernel:
 * ``descend``: every draw walks root to leaf inside the kernel; per level it reads its node's
   k children one by one and keeps a running sum, so the dependent chain is one global load
   per child per level and nothing else leaves registers.
-* ``recompute_parents``: after the leaves are written (by ``sumtree``'s own XLA scatters,
-  which define what duplicates mean), one program per tree (per seed under vmap) recomputes
+* ``update``: one program per tree (per seed under vmap) writes the leaves and recomputes
   every touched ancestor as the sum of its children, level by level with a block barrier in
-  between. Duplicate parents all write the same sum, so no atomics are needed. (Writing the
-  leaves in the kernel too would need integer atomics, which jax 0.10's Triton lowering
-  mis-lowers for vectors.)
+  between. Each lane first combines the values of all lanes with the same index (a [B, 32]
+  compare per step), so duplicates write equal values and no atomics are needed (jax 0.10's
+  Triton lowering mis-lowers vector integer atomics anyway).
 
 Semantics equal ``sumtree``'s pure-JAX path except how ``u`` moves down a level: here ``u``
 minus the sequential running sum before the chosen child (as the CPU kernels do), there
@@ -125,12 +124,43 @@ def descend(levels: tuple[Array, ...], u: Array, interpret: bool | None = None) 
     return out[:batch]
 
 
-def _recompute_kernel(*refs, arity: int, n: int, interpret: bool):
-    index_ref, levels = refs[n], refs[n + 1:]
-    node = index_ref[...]
+SET, ADD = "set", "add"  # update ops: write the largest duplicate value / accumulate deltas
+_CHUNK = 32  # batch entries compared per step when combining duplicates
+
+
+def _update_kernel(*refs, arity: int, n: int, op: str, floor, interpret: bool):
+    pl, _ = _pallas()
+    index_ref, value_ref, levels = refs[n], refs[n + 1], refs[n + 2:]
+    leaf = levels[-1]
+    index = index_ref[...]
+    dtype = value_ref.dtype
+    if op == SET:
+        identity = jnp.iinfo(dtype).min if jnp.issubdtype(dtype, jnp.integer) else -jnp.inf
+    else:
+        identity = 0
+    identity = jnp.asarray(identity, dtype)
+
+    # Every lane combines the values of all lanes with its index (its duplicates, itself
+    # included), so duplicates compute equal results and plain stores need no atomics.
+    def combine(c, acc):
+        window = pl.ds(c * _CHUNK, _CHUNK)
+        same = index[:, None] == index_ref[window][None, :]  # [P, CHUNK]
+        vals = jnp.where(same, value_ref[window][None, :], identity)
+        return jnp.maximum(acc, vals.max(axis=1)) if op == SET else acc + vals.sum(axis=1)
+
+    combined = jax.lax.fori_loop(0, index.shape[0] // _CHUNK, combine,
+                                 jnp.full(index.shape, identity, dtype))
+    if op == SET:
+        new = combined
+    else:
+        new = _load(leaf, index, interpret) + combined
+        if floor is not None:
+            new = jnp.maximum(new, jnp.asarray(floor, dtype))
+        _barrier(interpret)  # every lane has read its old leaf before any lane writes
+    leaf[index] = new
+    node = index
     for d in range(n - 2, -1, -1):
-        if d < n - 2:  # level d + 1 was written by this kernel's threads: wait for all
-            _barrier(interpret)
+        _barrier(interpret)  # level d + 1 was written by this kernel's threads: wait for all
         node = node // arity
         base = node * arity
         total = _load(levels[d + 1], base, interpret, fresh=True)
@@ -140,20 +170,29 @@ def _recompute_kernel(*refs, arity: int, n: int, interpret: bool):
         levels[d][node] = total
 
 
-def recompute_parents(levels: tuple[Array, ...], index: Array,
-                      interpret: bool | None = None) -> tuple[Array, ...]:
-    """Rewrite every ancestor of the leaves ``index`` [B] as the sum of its children, all
-    levels in one kernel (one program per tree). In place when the levels are donated (every
-    level is aliased to its output); the leaves themselves are only read."""
+def update(levels: tuple[Array, ...], index: Array, value: Array, op: str, floor=None,
+           interpret: bool | None = None) -> tuple[Array, ...]:
+    """Write leaves ``index`` [B] and recompute every ancestor, all in one kernel (one program
+    per tree). ``op`` SET: each leaf becomes the largest of its duplicates' ``value`` [B]; ADD:
+    each leaf gets the sum of its duplicates' deltas, then is clamped below at ``floor``
+    (None: no clamp). In place when the levels are donated (every level is aliased)."""
+    if op not in (SET, ADD):
+        raise ValueError(f"update op must be {SET!r} or {ADD!r}, got {op!r}")
     interpret = _interpret(interpret)
     arity = _arity(levels)
     batch = index.shape[0]
+    pad = _padded(batch) - batch
     index = jnp.asarray(index, jnp.int32)
-    # Padding repeats the first leaf: recomputing its ancestors twice changes nothing.
-    index = jnp.concatenate([index, jnp.broadcast_to(index[:1], (_padded(batch) - batch,))])
+    value = jnp.asarray(value, levels[-1].dtype)
+    # Padding repeats the first leaf with a value that changes nothing: its own (SET takes the
+    # max) or a zero delta (ADD).
+    index = jnp.concatenate([index, jnp.broadcast_to(index[:1], (pad,))])
+    filler = value[:1] if op == SET else jnp.zeros((1,), value.dtype)
+    value = jnp.concatenate([value, jnp.broadcast_to(filler, (pad,))])
     n = len(levels)
-    kernel = functools.partial(_recompute_kernel, arity=arity, n=n, interpret=interpret)
+    kernel = functools.partial(_update_kernel, arity=arity, n=n, op=op, floor=floor,
+                               interpret=interpret)
     out = _call(kernel, [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in levels],
-                "cuer_sumtree_recompute", interpret,
-                input_output_aliases={i: i for i in range(n)})(*levels, index)
+                "cuer_sumtree_update", interpret,
+                input_output_aliases={i: i for i in range(n)})(*levels, index, value)
     return tuple(out)

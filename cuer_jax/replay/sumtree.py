@@ -113,11 +113,6 @@ def _recompute_parents(levels: list[Array], index: Array) -> list[Array]:
     return levels
 
 
-def _with_parents(levels: list[Array], index: Array, method: str) -> SumTree:
-    """The tree with new leaves ``levels[-1]`` and the ancestors of ``index`` recomputed."""
-    if method == "pallas":
-        return SumTree(gpu_tree.recompute_parents(tuple(levels), index))
-    return SumTree(tuple(_recompute_parents(levels, index)))
 
 
 def set_leaves(tree: SumTree, index: Array, value: Array, method: str = "auto") -> SumTree:
@@ -133,19 +128,22 @@ def set_leaves(tree: SumTree, index: Array, value: Array, method: str = "auto") 
     method = _update_method(method)
     if method == "native":
         return SumTree(native.update(tree.levels, index, value, native.SET_MAX))
+    if method == "pallas":
+        return SumTree(gpu_tree.update(tree.levels, index, value, gpu_tree.SET))
     # Clear, then scatter-max: deterministic whatever the scatter order (max commutes).
     lowest = jnp.iinfo(leaf.dtype).min if leaf.dtype == jnp.int32 else -jnp.inf
     leaf = leaf.at[index].set(lowest, mode="promise_in_bounds")
     leaf = leaf.at[index].max(value, mode="promise_in_bounds")
     levels[-1] = leaf
-    return _with_parents(levels, index, method)
+    return SumTree(tuple(_recompute_parents(levels, index)))
 
 
 def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int | None = 0,
                   method: str = "auto") -> SumTree:
     """Add ``delta`` [B] to leaves ``index`` [B], then clamp at ``floor`` and recompute ancestors.
 
-    Duplicate indices accumulate (a leaf named twice receives both deltas) before the clamp.
+    Duplicate indices accumulate (a leaf named twice receives both deltas) before the clamp;
+    for float trees the order of that sum is the method's (XLA's GPU scatter-add has none).
     """
     index = jnp.asarray(index, jnp.int32)
     levels = list(tree.levels)
@@ -154,13 +152,15 @@ def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int 
     if method == "native":
         op = native.ADD if floor is None else native.ADD_CLAMP
         return SumTree(native.update(tree.levels, index, delta, op, 0 if floor is None else floor))
+    if method == "pallas":
+        return SumTree(gpu_tree.update(tree.levels, index, delta, gpu_tree.ADD, floor))
     leaf = leaf.at[index].add(jnp.asarray(delta, leaf.dtype), mode="promise_in_bounds")
     if floor is not None:
         # Every duplicate writes the same clamped value, so plain `set` is deterministic.
         floor_value = jnp.asarray(floor, leaf.dtype)
         leaf = leaf.at[index].set(jnp.maximum(leaf[index], floor_value), mode="promise_in_bounds")
     levels[-1] = leaf
-    return _with_parents(levels, index, method)
+    return SumTree(tuple(_recompute_parents(levels, index)))
 
 
 def from_leaves(values: Array, arity: int = DEFAULT_ARITY) -> SumTree:
@@ -208,8 +208,8 @@ def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -
 # built), masked elsewhere.
 PREFIX_METHODS = ("auto", "native", "matmul", "masked", "cumsum", "pallas")
 # How set_leaves / add_to_leaves write: "native" (leaves and ancestors in one XLA:CPU custom
-# call), "pallas" (XLA scatters for the leaves, one GPU kernel for all ancestors), "jax" (a
-# gather, sum and scatter per level); "auto": native on CPU when available, else jax.
+# call), "pallas" (leaves and ancestors in one GPU kernel), "jax" (XLA scatters for the
+# leaves, then a gather, sum and scatter per level); "auto": native on CPU when available, else jax.
 UPDATE_METHODS = ("auto", "native", "pallas", "jax")
 
 

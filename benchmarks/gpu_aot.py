@@ -1,0 +1,237 @@
+"""Compile for an H100 on a machine without a GPU and count the kernels a step launches.
+
+XLA:GPU can compile deviceless for a described card (``jax.experimental.topologies`` with a
+``target_config``), so the optimised HLO that an H100 would run, Pallas/Triton kernels built
+through ptxas included, can be read on a CPU-only machine. This script does that for the
+sum-tree's sample+update step and for one jitted train chunk per sampler, and prints how many
+kernels each gradient step launches, by named scope (``profile_step.SCOPES``). On a GPU-bound
+small-network RL step, launches are most of the cost, so this is the static half of "where
+the time goes"; the timed half needs the card (``gpu_suite.sh``).
+
+Needs the CUDA plugin of the installed jax, importable but not active, e.g.
+
+    pip install --target /tmp/cudasite "jax-cuda12-plugin[with-cuda]==$JAXVER" \
+        "jax-cuda12-pjrt==$JAXVER"
+    JAX_PLATFORMS=cpu JAX_SKIP_CUDA_CONSTRAINTS_CHECK=1 PYTHONPATH=/tmp/cudasite:. \
+        python benchmarks/gpu_aot.py --preset rejax_hopper
+
+Our code picks GPU methods (e.g. ``sumtree``'s "auto") from ``jax.default_backend()`` at trace
+time; while tracing for the GPU target, the script makes that answer "gpu".
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import re
+import sys
+import time
+
+import jax
+from jax.experimental import topologies
+
+# An H100 SXM (80 GB HBM3) as XLA's GpuTargetConfig describes it (device info as reported by
+# the CUDA driver; CUDA 12.9 runtime, cuDNN 9.8).
+H100 = """
+gpu_device_info {
+  threads_per_block_limit: 1024 threads_per_warp: 32 shared_memory_per_block: 49152
+  shared_memory_per_core: 233472 threads_per_core_limit: 2048 core_count: 132
+  fpus_per_core: 128 block_dim_limit_x: 2147483647 block_dim_limit_y: 65535
+  block_dim_limit_z: 65535 memory_bandwidth: 3352320000000 l2_cache_size: 52428800
+  clock_rate_ghz: 1.98 device_memory_size: 84929347584 shared_memory_per_block_optin: 232448
+  cuda_compute_capability { major: 9 } registers_per_core_limit: 65536
+  registers_per_block_limit: 65536
+}
+platform_name: "CUDA"
+dnn_version_info { major: 9 minor: 8 }
+runtime_version { major: 12 minor: 9 }
+device_description_str: "NVIDIA H100 80GB HBM3"
+"""
+
+# HLO opcodes that do not launch a kernel on XLA:GPU (views, tuples, constants, control).
+_FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all",
+         "opt-barrier", "partition-id", "replica-id", "add-dependency"}
+_COMP = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*.*?\s([a-z][\w\-]*)\((.*)$")
+
+
+def h100_sharding() -> jax.sharding.NamedSharding:
+    topo = topologies.get_topology_desc(platform="cuda", target_config=H100, topology="1x1x1")
+    mesh = topologies.make_mesh(topo, (1,), ("d",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+
+@contextlib.contextmanager
+def tracing_for_gpu():
+    """``jax.default_backend()`` answers "gpu" inside (our per-backend choices read it)."""
+    real = jax.default_backend
+    jax.default_backend = lambda: "gpu"
+    try:
+        yield
+    finally:
+        jax.default_backend = real
+
+
+def compile_for(fn, args, sharding, donate=(0,)) -> str:
+    """Optimised HLO text of ``jit(fn)`` compiled for the target of ``sharding``."""
+    specs = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding),
+                         args)
+    with tracing_for_gpu():
+        lowered = jax.jit(fn, donate_argnums=donate).lower(*specs)
+    return lowered.compile().as_text()
+
+
+def computations(hlo: str) -> dict[str, list[tuple[str, str, str]]]:
+    """Computation name -> its instructions as (name, opcode, rest of line)."""
+    comps, current = {}, None
+    for line in hlo.splitlines():
+        if current is None:
+            m = _COMP.match(line)
+            if m and "=" not in line.split("(")[0]:
+                current = comps.setdefault(m.group(1), [])
+            continue
+        if line.startswith("}"):
+            current = None
+            continue
+        m = _INSTR.match(line)
+        if m:
+            current.append(m.groups())
+    return comps
+
+
+def _scope(rest: str) -> str:
+    import profile_step
+
+    m = re.search(r'op_name="([^"]*)"', rest)
+    return profile_step.scope_of(m.group(1)) if m else "other"
+
+
+def launches(comps: dict, name: str) -> collections.Counter:
+    """Kernels one execution of computation ``name`` launches, by scope; a while loop with a
+    known trip count counts its body that many times, others once; fusions count once."""
+    counts = collections.Counter()
+    for _, op, rest in comps[name]:
+        if op in _FREE:
+            continue
+        if op == "while":
+            body = re.search(r"body=%?([\w.\-]+)", rest).group(1)
+            trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', rest)
+            inner = launches(comps, body)
+            for k, v in inner.items():
+                counts[k] += v * (int(trips.group(1)) if trips else 1)
+            counts["while (cond)"] += int(trips.group(1)) if trips else 1
+        elif op == "conditional":
+            branches = re.findall(r"%([\w.\-]+)", rest.split("branch_computations=")[-1]
+                                  .split("}")[0]) if "branch_computations" in rest else []
+            for b in branches[:1]:  # one branch runs; count the first
+                counts.update(launches(comps, b))
+            counts[_scope(rest)] += 1
+        elif op == "call":
+            counts.update(launches(comps, re.search(r"to_apply=%?([\w.\-]+)", rest).group(1)))
+        else:
+            counts[_scope(rest)] += 1
+    return counts
+
+
+def grad_step_body(comps: dict, hlo: str, grad_steps: int) -> str | None:
+    """The while body that runs ``grad_steps`` times per iteration (the gradient-step scan)."""
+    for comp in comps.values():
+        for _, op, rest in comp:
+            if op == "while" and f'"known_trip_count":{{"n":"{grad_steps}"}}' in rest:
+                return re.search(r"body=%?([\w.\-]+)", rest).group(1)
+    return None
+
+
+def entry(comps: dict, hlo: str) -> str:
+    return re.search(r"^ENTRY\s+%?([\w.\-]+)", hlo, re.M).group(1)
+
+
+def sumtree_table(sharding, arities, prefixes, batch: int, capacity: int, seeds: int) -> None:
+    import sumtree as bench  # benchmarks/sumtree.py
+
+    print(f"\n## sum-tree sample+update, B={batch}, N=2^{capacity.bit_length() - 1}, "
+          f"{seeds} seed(s): kernels per step on an H100 (compiled without a GPU)\n")
+    print("| arity | method | kernels | of which custom calls | compile s |")
+    print("|---|---|---|---|---|")
+    for k in arities:
+        for p in prefixes:
+            init, step = bench.ours(capacity, batch, k, p)
+            if seeds > 1:
+                init, step = jax.vmap(init), jax.vmap(step)
+            keys = jax.random.split(jax.random.PRNGKey(0), seeds) if seeds > 1 \
+                else jax.random.PRNGKey(0)
+            with tracing_for_gpu():
+                tree = jax.eval_shape(init, keys)
+            t0 = time.perf_counter()
+            try:
+                hlo = compile_for(step, (tree, keys), sharding)
+            except Exception as err:  # report and go on: one failure must not hide the rest
+                print(f"| {k} | {p} | failed: {type(err).__name__}: {str(err)[:200]} | | |")
+                continue
+            comps = computations(hlo)
+            n = sum(launches(comps, entry(comps, hlo)).values())
+            custom = hlo.split("ENTRY")[-1].count("custom-call(")
+            print(f"| {k} | {p} | {n} | {custom} | {time.perf_counter() - t0:.1f} |",
+                  flush=True)
+
+
+def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int) -> None:
+    import profile_step
+
+    from cuer_jax import config as C
+    from cuer_jax import loop
+
+    cols = [*profile_step.SCOPES, "other", "while (cond)"]
+    print(f"\n## one gradient step inside the compiled train chunk, H100 target, {seeds} "
+          f"seed(s): kernels by named scope\n")
+    print("| sampler | kernels / grad step | " + " | ".join(cols) + " | per iteration "
+          "outside the grad steps | compile s |")
+    print("|---|---|" + "---|" * len(cols) + "---|---|")
+    for sampler in samplers:
+        name, _, kernel = sampler.partition(":")
+        extra = [f"sampler.tree_kernel={kernel}"] if kernel else []
+        cfg = C.load([*overrides, f"sampler={name}", f"seeds={seeds}", *extra])
+        with tracing_for_gpu():
+            trainer = loop.make_train(cfg)
+            state = jax.eval_shape(jax.vmap(trainer.init), loop.seed_keys(0, cfg.seeds))
+        t0 = time.perf_counter()
+        hlo = compile_for(jax.vmap(trainer.train_chunk), (state,), sharding)
+        comps = computations(hlo)
+        body = grad_step_body(comps, hlo, cfg.grad_steps)
+        step = launches(comps, body) if body else collections.Counter()
+        total = launches(comps, entry(comps, hlo))
+        iters = trainer.iters_per_chunk
+        per_iter = (sum(total.values()) - cfg.grad_steps * iters * sum(step.values())) / iters
+        print(f"| {sampler} | {sum(step.values())} | " + " | ".join(str(step.get(c, 0))
+                                                                   for c in cols)
+              + f" | {per_iter:.0f} | {time.perf_counter() - t0:.1f} |", flush=True)
+
+
+def main() -> None:
+    from train_step import PRESETS
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="rejax_hopper")
+    parser.add_argument("--samplers", default="uniform,per,cuer",
+                        help="comma list; sampler:kernel sets sampler.tree_kernel")
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--arity", type=int, nargs="+", default=[8, 16, 32])
+    parser.add_argument("--prefix", nargs="+", default=["masked", "pallas"])
+    parser.add_argument("--skip", choices=["sumtree", "train"], default=None)
+    args, overrides = parser.parse_known_args()
+    if jax.default_backend() != "cpu":
+        sys.exit("run this on a machine without a GPU (JAX_PLATFORMS=cpu); on a GPU, time it")
+    sharding = h100_sharding()
+    print(f"# kernels launched on an H100 (deviceless XLA:GPU compile), jax {jax.__version__}, "
+          f"{time.strftime('%Y-%m-%d')}")
+    if args.skip != "sumtree":
+        for seeds in (1, 16):
+            sumtree_table(sharding, args.arity, args.prefix, 256, 2**20, seeds)
+    if args.skip != "train":
+        train_table(sharding, args.samplers.split(","),
+                    [*PRESETS[args.preset], *overrides], args.seeds)
+
+
+if __name__ == "__main__":
+    main()
