@@ -176,7 +176,8 @@ def sumtree_table(sharding, arities, prefixes, batch: int, capacity: int, seeds:
                   flush=True)
 
 
-def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int) -> None:
+def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
+                show: tuple[str, ...] = ()) -> None:
     import profile_step
 
     from cuer_jax import config as C
@@ -188,6 +189,7 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int)
     print("| sampler | kernels / grad step | " + " | ".join(cols) + " | per iteration "
           "outside the grad steps | compile s |")
     print("|---|---|" + "---|" * len(cols) + "---|---|")
+    listings = []
     for sampler in samplers:
         name, _, kernel = sampler.partition(":")
         extra = [f"sampler.tree_kernel={kernel}"] if kernel else []
@@ -206,6 +208,13 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int)
         print(f"| {sampler} | {sum(step.values())} | " + " | ".join(str(step.get(c, 0))
                                                                    for c in cols)
               + f" | {per_iter:.0f} | {time.perf_counter() - t0:.1f} |", flush=True)
+        if show and body:
+            listings.append((sampler, [(n, op, _scope(rest)) for n, op, rest in comps[body]
+                                       if op not in _FREE and _scope(rest) in show]))
+    for sampler, kernels in listings:
+        print(f"\n{sampler}: kernels of one gradient step in scopes {', '.join(show)}")
+        for name, op, scope in kernels:
+            print(f"    {scope:14s} {op:12s} {name}")
 
 
 def main() -> None:
@@ -219,6 +228,8 @@ def main() -> None:
     parser.add_argument("--arity", type=int, nargs="+", default=[8, 16, 32])
     parser.add_argument("--prefix", nargs="+", default=["masked", "pallas"])
     parser.add_argument("--skip", choices=["sumtree", "train"], default=None)
+    parser.add_argument("--show", nargs="*", default=[],
+                        help="list the grad step's kernels in these scopes")
     args, overrides = parser.parse_known_args()
     if jax.default_backend() != "cpu":
         sys.exit("run this on a machine without a GPU (JAX_PLATFORMS=cpu); on a GPU, time it")
@@ -230,7 +241,7 @@ def main() -> None:
             sumtree_table(sharding, args.arity, args.prefix, 256, 2**20, seeds)
     if args.skip != "train":
         train_table(sharding, args.samplers.split(","),
-                    [*PRESETS[args.preset], *overrides], args.seeds)
+                    [*PRESETS[args.preset], *overrides], args.seeds, tuple(args.show))
 
 
 if __name__ == "__main__":

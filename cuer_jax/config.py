@@ -67,6 +67,8 @@ class SamplerConfig:
     # tree sampling (PER, CUER)
     stratified: bool | None = None  # None = PER stratified, CUER plain (as the paper's code)
     arity: int = 8
+    # how the tree is read and written: auto (per backend) | jax | native (CPU) | pallas (GPU)
+    tree_kernel: str = "auto"
 
 
 @dataclass
@@ -251,6 +253,13 @@ def validate(c: TrainConfig) -> None:
              f"multiple of log_every ({c.log_every})")
     need(c.keep_checkpoints >= 1, f"keep_checkpoints must be >= 1, got {c.keep_checkpoints}")
     need(c.sampler.arity >= 2, f"sampler.arity must be >= 2, got {c.sampler.arity}")
+    kernels = ("auto", "jax", "native", "pallas")  # sumtree.KERNELS (config imports no jax)
+    need(c.sampler.tree_kernel in kernels,
+         f"sampler.tree_kernel must be one of {kernels}, got {c.sampler.tree_kernel!r}")
+    if c.sampler.tree_kernel == "pallas":
+        need(c.sampler.arity & (c.sampler.arity - 1) == 0,
+             f"sampler.tree_kernel=pallas needs a power-of-two sampler.arity, got "
+             f"{c.sampler.arity}")
     d = c.distributed
     need(d.num_processes >= 1, f"distributed.num_processes must be >= 1, got {d.num_processes}")
     need(0 <= d.process_id < d.num_processes,

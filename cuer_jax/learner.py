@@ -80,21 +80,34 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             with jax.named_scope("replay_update"):
                 sampler_state = sampler.on_sampled(sampler_state, batch.indices,
                                                    info["td_error"])
-            scalars = {k: v for k, v in info.items() if jnp.ndim(v) == 0}
-            return (agent_state, sampler_state), (scalars, read_token(data))
+            # One float32 vector per step (scalars, then the token): a scan writes each output
+            # once per step, and on GPU every write is a kernel launch.
+            names = sorted(k for k, v in info.items() if jnp.ndim(v) == 0)
+            packed = jnp.stack([*(info[k].astype(jnp.float32) for k in names),
+                                read_token(data).astype(jnp.float32)])
+            return (agent_state, sampler_state), packed, names
 
         keys = jax.random.split(key, g)
         if g > UNROLL_GRAD_STEPS:
-            carry, (infos, tokens) = jax.lax.scan(grad_step, (agent_state, sampler_state), keys)
-            return carry, infos, tokens.sum()
+            names = []
+
+            def scan_step(carry, step_key):
+                carry, packed, step_names = grad_step(carry, step_key)
+                names[:] = step_names
+                return carry, packed
+
+            carry, packed = jax.lax.scan(scan_step, (agent_state, sampler_state), keys)
+            infos = {k: packed[:, i] for i, k in enumerate(names)}
+            return carry, infos, packed[:, -1].sum().astype(jnp.int32)
         # Unrolled: a nested while loop that reads the storage makes XLA copy the whole buffer
         # into it every iteration.
-        carry, infos, tokens = (agent_state, sampler_state), [], []
+        carry, rows = (agent_state, sampler_state), []
         for i in range(g):
-            carry, (info, token) = grad_step(carry, keys[i])
-            infos.append(info)
-            tokens.append(token)
-        return carry, jax.tree.map(lambda *xs: jnp.stack(xs), *infos), sum(tokens)
+            carry, packed, names = grad_step(carry, keys[i])
+            rows.append(packed)
+        packed = jnp.stack(rows)
+        infos = {k: packed[:, i] for i, k in enumerate(names)}
+        return carry, infos, packed[:, -1].sum().astype(jnp.int32)
 
     def check(transition: Transition) -> None:
         chex.assert_shape([transition.obs, transition.next_obs], (e, obs_dim))

@@ -51,6 +51,9 @@ def test_every_paper_config_loads(paper: str) -> None:
     (["total_steps=2000"], "total_steps (2000) must exceed warmup_steps (2000)"),
     (["log_every=300"], "warmup_steps (2000) must be a multiple of log_every (300)"),
     (["seeds=0"], "seeds must be >= 1"),
+    (["sampler.tree_kernel=triton"], "sampler.tree_kernel must be one of"),
+    (["sampler.tree_kernel=pallas", "sampler.arity=6"],
+     "sampler.tree_kernel=pallas needs a power-of-two sampler.arity, got 6"),
 ])
 def test_config_errors_name_the_key(overrides: list[str], message: str) -> None:
     with pytest.raises(C.ConfigError) as info:

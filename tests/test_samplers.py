@@ -92,6 +92,46 @@ def test_per_and_cer_settings_are_checked() -> None:
         replay.cer(replay.uniform(10, 2), num_recent=3)
 
 
+def test_tree_kernel_is_checked() -> None:
+    for make in (replay.per, replay.cuer):
+        with pytest.raises(replay.ReplayConfigError, match="tree_kernel must be one of"):
+            make(10, 2, tree_kernel="triton")
+
+
+@pytest.mark.parametrize("name", ["per", "cuer"])
+def test_tree_kernels_draw_the_same_batches(name: str) -> None:
+    """Every ``tree_kernel`` is the same sampler: 20 add/sample/update rounds (duplicates
+    included) give the same batches and trees. The Pallas kernels run interpreted here;
+    PER's float priorities may differ by one rounding step, so it compares within 1e-6."""
+    make = {"per": replay.per, "cuer": replay.cuer}[name]
+    kernels = ("jax", "native", "pallas")
+    samplers = {k: make(256, 32, arity=8, tree_kernel=k) for k in kernels}
+
+    def round_(sampler, state, key, t):
+        state = sampler.on_add(state, (t * 8 + jnp.arange(8, dtype=jnp.int32)) % 256)
+        batch = sampler.sample(state, key)
+        td = jnp.sin(batch.indices.astype(jnp.float32))  # a function of the batch
+        return sampler.on_sampled(state, batch.indices, td), batch.indices
+
+    steps = {k: jax.jit(lambda st, key, t, s=s: round_(s, st, key, t)) for k, s in
+             samplers.items()}
+    states = {k: s.init() for k, s in samplers.items()}
+    key = jax.random.PRNGKey(3)
+    for t in range(20):
+        key, sub = jax.random.split(key)
+        drawn = {}
+        for k in kernels:
+            states[k], drawn[k] = steps[k](states[k], sub, jnp.int32(t))
+        for k in kernels[1:]:
+            if name == "cuer":
+                np.testing.assert_array_equal(drawn[k], drawn["jax"], err_msg=k)
+            else:  # a rounding step at an interval edge may move a draw; nearly never
+                assert np.mean(np.asarray(drawn[k]) == np.asarray(drawn["jax"])) >= 0.95, k
+    for k in kernels[1:]:
+        for a, b in zip(states[k].tree.levels, states["jax"].tree.levels, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6, err_msg=k)
+
+
 def test_cuer_default_quota_is_bg_over_e() -> None:
     assert replay.default_quota(256) == 256  # the paper: one env, one update per step
     assert replay.default_quota(256, grad_steps=8, num_envs=16) == 128

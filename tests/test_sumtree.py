@@ -107,7 +107,7 @@ def test_prefix_methods_agree(dtype) -> None:
 def test_kernel_updates_match_pure_jax(kernel: str, dtype, capacity: int, arity: int) -> None:
     """The update kernels (XLA:CPU custom call; the Pallas GPU kernel, interpreted on CPU)
     and the pure-JAX path write the same trees: set with duplicates (max wins), add with
-    duplicates, add then clamp; two vmapped seeds."""
+    duplicates, add then clamp (also by one Python number for all); two vmapped seeds."""
     if kernel == "pallas" and not gpu_tree.supported(arity):
         pytest.skip("the Pallas kernels need a power-of-two arity")
     rng = np.random.default_rng(capacity)
@@ -119,10 +119,12 @@ def test_kernel_updates_match_pure_jax(kernel: str, dtype, capacity: int, arity:
     def apply(tree, op, idx, val, method):
         if op == "set":
             return sumtree.set_leaves(tree, idx, val, method)
+        if op == "clamp -1":  # one Python number for every entry (CUER's draw)
+            return sumtree.add_to_leaves(tree, idx, -1, 0, method)
         return sumtree.add_to_leaves(tree, idx, val, 0 if op == "clamp" else None, method)
 
     step = jax.jit(jax.vmap(apply, in_axes=(0, None, 0, 0, None)), static_argnums=(1, 4))
-    for op in ("set", "add", "clamp", "set", "clamp"):
+    for op in ("set", "add", "clamp", "set", "clamp", "clamp -1"):
         idx = jnp.asarray(rng.integers(0, capacity, (2, 64)), jnp.int32)
         idx = idx.at[:, 1].set(idx[:, 0])  # a duplicate in every update
         val = (rng.integers(-5, 9, (2, 64)) if dtype == jnp.int32

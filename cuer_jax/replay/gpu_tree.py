@@ -128,24 +128,31 @@ SET, ADD = "set", "add"  # update ops: write the largest duplicate value / accum
 _CHUNK = 32  # batch entries compared per step when combining duplicates
 
 
-def _update_kernel(*refs, arity: int, n: int, op: str, floor, interpret: bool):
+def _update_kernel(*refs, arity: int, n: int, op: str, floor, const, batch: int,
+                   interpret: bool):
     pl, _ = _pallas()
-    index_ref, value_ref, levels = refs[n], refs[n + 1], refs[n + 2:]
+    index_ref, value_ref = refs[n], (None if const is not None else refs[n + 1])
+    levels = refs[n + 1 + (const is None):]
     leaf = levels[-1]
     index = index_ref[...]
-    dtype = value_ref.dtype
+    dtype = leaf.dtype
     if op == SET:
         identity = jnp.iinfo(dtype).min if jnp.issubdtype(dtype, jnp.integer) else -jnp.inf
     else:
         identity = 0
     identity = jnp.asarray(identity, dtype)
+    lane = jnp.arange(_CHUNK, dtype=jnp.int32)
 
     # Every lane combines the values of all lanes with its index (its duplicates, itself
     # included), so duplicates compute equal results and plain stores need no atomics.
     def combine(c, acc):
         window = pl.ds(c * _CHUNK, _CHUNK)
         same = index[:, None] == index_ref[window][None, :]  # [P, CHUNK]
-        vals = jnp.where(same, value_ref[window][None, :], identity)
+        if const is None:
+            vals = value_ref[window]
+        else:  # one value for every real entry; padding (past ``batch``) adds nothing
+            vals = jnp.where(c * _CHUNK + lane < batch, jnp.asarray(const, dtype), identity)
+        vals = jnp.where(same, vals[None, :], identity)
         return jnp.maximum(acc, vals.max(axis=1)) if op == SET else acc + vals.sum(axis=1)
 
     combined = jax.lax.fori_loop(0, index.shape[0] // _CHUNK, combine,
@@ -170,12 +177,13 @@ def _update_kernel(*refs, arity: int, n: int, op: str, floor, interpret: bool):
         levels[d][node] = total
 
 
-def update(levels: tuple[Array, ...], index: Array, value: Array, op: str, floor=None,
-           interpret: bool | None = None) -> tuple[Array, ...]:
+def update(levels: tuple[Array, ...], index: Array, value: Array | int | float, op: str,
+           floor=None, interpret: bool | None = None) -> tuple[Array, ...]:
     """Write leaves ``index`` [B] and recompute every ancestor, all in one kernel (one program
     per tree). ``op`` SET: each leaf becomes the largest of its duplicates' ``value`` [B]; ADD:
     each leaf gets the sum of its duplicates' deltas, then is clamped below at ``floor``
-    (None: no clamp). In place when the levels are donated (every level is aliased)."""
+    (None: no clamp). A Python number ``value`` is the same for every entry and is compiled
+    into the kernel (no operand to materialise). In place when the levels are donated."""
     if op not in (SET, ADD):
         raise ValueError(f"update op must be {SET!r} or {ADD!r}, got {op!r}")
     interpret = _interpret(interpret)
@@ -183,16 +191,19 @@ def update(levels: tuple[Array, ...], index: Array, value: Array, op: str, floor
     batch = index.shape[0]
     pad = _padded(batch) - batch
     index = jnp.asarray(index, jnp.int32)
-    value = jnp.asarray(value, levels[-1].dtype)
     # Padding repeats the first leaf with a value that changes nothing: its own (SET takes the
     # max) or a zero delta (ADD).
     index = jnp.concatenate([index, jnp.broadcast_to(index[:1], (pad,))])
-    filler = value[:1] if op == SET else jnp.zeros((1,), value.dtype)
-    value = jnp.concatenate([value, jnp.broadcast_to(filler, (pad,))])
+    const = value if isinstance(value, (int, float)) else None
+    operands = [index]
+    if const is None:
+        value = jnp.broadcast_to(jnp.asarray(value, levels[-1].dtype), (batch,))
+        filler = value[:1] if op == SET else jnp.zeros((1,), value.dtype)
+        operands.append(jnp.concatenate([value, jnp.broadcast_to(filler, (pad,))]))
     n = len(levels)
     kernel = functools.partial(_update_kernel, arity=arity, n=n, op=op, floor=floor,
-                               interpret=interpret)
+                               const=const, batch=batch, interpret=interpret)
     out = _call(kernel, [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in levels],
                 "cuer_sumtree_update", interpret,
-                input_output_aliases={i: i for i in range(n)})(*levels, index, value)
+                input_output_aliases={i: i for i in range(n)})(*levels, *operands)
     return tuple(out)

@@ -138,9 +138,10 @@ def set_leaves(tree: SumTree, index: Array, value: Array, method: str = "auto") 
     return SumTree(tuple(_recompute_parents(levels, index)))
 
 
-def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int | None = 0,
-                  method: str = "auto") -> SumTree:
-    """Add ``delta`` [B] to leaves ``index`` [B], then clamp at ``floor`` and recompute ancestors.
+def add_to_leaves(tree: SumTree, index: Array, delta: Array | int | float,
+                  floor: float | int | None = 0, method: str = "auto") -> SumTree:
+    """Add ``delta`` [B] (or one Python number for all) to leaves ``index`` [B], then clamp at
+    ``floor`` and recompute ancestors.
 
     Duplicate indices accumulate (a leaf named twice receives both deltas) before the clamp;
     for float trees the order of that sum is the method's (XLA's GPU scatter-add has none).
@@ -149,12 +150,13 @@ def add_to_leaves(tree: SumTree, index: Array, delta: Array, floor: float | int 
     levels = list(tree.levels)
     leaf = levels[-1]
     method = _update_method(method)
+    if method == "pallas":
+        return SumTree(gpu_tree.update(tree.levels, index, delta, gpu_tree.ADD, floor))
+    delta = jnp.broadcast_to(jnp.asarray(delta, leaf.dtype), index.shape)
     if method == "native":
         op = native.ADD if floor is None else native.ADD_CLAMP
         return SumTree(native.update(tree.levels, index, delta, op, 0 if floor is None else floor))
-    if method == "pallas":
-        return SumTree(gpu_tree.update(tree.levels, index, delta, gpu_tree.ADD, floor))
-    leaf = leaf.at[index].add(jnp.asarray(delta, leaf.dtype), mode="promise_in_bounds")
+    leaf = leaf.at[index].add(delta, mode="promise_in_bounds")
     if floor is not None:
         # Every duplicate writes the same clamped value, so plain `set` is deterministic.
         floor_value = jnp.asarray(floor, leaf.dtype)
@@ -211,6 +213,19 @@ PREFIX_METHODS = ("auto", "native", "matmul", "masked", "cumsum", "pallas")
 # call), "pallas" (leaves and ancestors in one GPU kernel), "jax" (XLA scatters for the
 # leaves, then a gather, sum and scatter per level); "auto": native on CPU when available, else jax.
 UPDATE_METHODS = ("auto", "native", "pallas", "jax")
+# A sampler's one knob for both halves (``tree_kernel``): "jax" is the pure-JAX descent (the
+# backend's prefix-sum choice) and update; the others name the same method for both.
+KERNELS = ("auto", "jax", "native", "pallas")
+
+
+def kernel_methods(kernel: str) -> tuple[str, str]:
+    """``(prefix method, update method)`` for a sampler's ``tree_kernel`` (resolved when
+    traced, since "jax"'s prefix sums depend on the backend)."""
+    if kernel not in KERNELS:
+        raise ValueError(f"tree kernel must be one of {KERNELS}, got {kernel!r}")
+    if kernel == "jax":
+        return ("matmul" if jax.default_backend() == "cpu" else "masked"), "jax"
+    return kernel, kernel
 
 
 def _prefix_method(method: str) -> str:

@@ -41,9 +41,13 @@ def default_quota(batch_size: int, grad_steps: int = 1, num_envs: int = 1) -> in
 
 def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_steps: int = 1,
          num_envs: int = 1, stratified: bool = False, arity: int = sumtree.DEFAULT_ARITY,
-         hist_bins: int = 4096) -> Sampler:
-    """CUER over an int32 sum-tree. ``initial_quota`` None means ``default_quota(B, G, E)``."""
+         hist_bins: int = 4096, tree_kernel: str = "auto") -> Sampler:
+    """CUER over an int32 sum-tree. ``initial_quota`` None means ``default_quota(B, G, E)``;
+    ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``)."""
     validate_sizes(capacity, batch_size)
+    if tree_kernel not in sumtree.KERNELS:
+        raise ReplayConfigError(f"tree_kernel must be one of {sumtree.KERNELS}, got "
+                                f"{tree_kernel!r}")
     if grad_steps < 1 or num_envs < 1:
         raise ReplayConfigError(f"grad_steps and num_envs must be >= 1, got {grad_steps}, "
                                 f"{num_envs}")
@@ -67,7 +71,8 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
         left = sumtree.get(state.tree, index) * real  # quota still held by the overwritten slots
         # A delta from what was just read (slots are distinct): exact in int32, and the data
         # dependency lets XLA update the leaves in place.
-        tree = sumtree.add_to_leaves(state.tree, index, (quota - left) * real, floor=None)
+        tree = sumtree.add_to_leaves(state.tree, index, (quota - left) * real, floor=None,
+                                     method=sumtree.kernel_methods(tree_kernel)[1])
         evicted = left.sum()
         return state._replace(
             tree=tree,
@@ -78,23 +83,27 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
     def sample(state: CUERState, key: Array) -> SampleBatch:
         total = sumtree.total(state.tree)
         size = jnp.maximum(slot_stats.size(state.stats), 1)
+        prefix = sumtree.kernel_methods(tree_kernel)[0]
         if stratified:
             tree_key, uniform_key = jax.random.split(key)
-            drawn = sumtree.sample(state.tree, tree_key, batch_size, stratified=True)
+            drawn = sumtree.sample(state.tree, tree_key, batch_size, stratified=True,
+                                   prefix=prefix)
             fallback = jax.random.randint(uniform_key, (batch_size,), 0, size, jnp.int32)
         else:
             # One exact draw serves both cases (under jit both sides of the `where` run):
             # units of quota while the total is positive, filled slots once it is zero.
             points = jax.random.randint(key, (batch_size,), 0, jnp.where(total > 0, total, size),
                                         jnp.int32)
-            drawn, fallback = sumtree.descend(state.tree, points), points
+            drawn, fallback = sumtree.descend(state.tree, points, prefix), points
         indices = jnp.where(total > 0, drawn, fallback)
         return SampleBatch(indices, jnp.ones((batch_size,), jnp.float32))
 
     def on_sampled(state: CUERState, indices: Array, td_error: Array) -> CUERState:
         del td_error  # CUER's quotas do not depend on the data
         before = sumtree.total(state.tree)
-        tree = sumtree.add_to_leaves(state.tree, indices, -jnp.ones_like(indices), floor=0)
+        # A Python -1: the GPU kernel compiles it in instead of reading a [B] operand.
+        tree = sumtree.add_to_leaves(state.tree, indices, -1, floor=0,
+                                     method=sumtree.kernel_methods(tree_kernel)[1])
         return state._replace(
             tree=tree,
             quota_consumed=state.quota_consumed + (before - sumtree.total(tree)),

@@ -44,9 +44,14 @@ def beta_at(num_batches: Array, beta_start: float, beta_steps: int) -> Array:
 
 def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         beta_start: float = 0.4, beta_steps: int = 1_000_000, stratified: bool = True,
-        arity: int = sumtree.DEFAULT_ARITY, hist_bins: int = 4096) -> Sampler:
-    """PER over a float32 sum-tree. ``beta_steps``: batches over which beta reaches 1."""
+        arity: int = sumtree.DEFAULT_ARITY, hist_bins: int = 4096,
+        tree_kernel: str = "auto") -> Sampler:
+    """PER over a float32 sum-tree. ``beta_steps``: batches over which beta reaches 1.
+    ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``)."""
     validate_sizes(capacity, batch_size)
+    if tree_kernel not in sumtree.KERNELS:
+        raise ReplayConfigError(f"tree_kernel must be one of {sumtree.KERNELS}, got "
+                                f"{tree_kernel!r}")
     if not alpha >= 0:
         raise ReplayConfigError(f"alpha must be >= 0, got {alpha}")
     if not eps > 0:
@@ -63,11 +68,13 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
 
     def on_add(state: PERState, slots: Array) -> PERState:
         value = jnp.broadcast_to(state.max_priority, slots.shape)
-        return state._replace(tree=sumtree.set_leaves(state.tree, slots, value),
+        update = sumtree.kernel_methods(tree_kernel)[1]
+        return state._replace(tree=sumtree.set_leaves(state.tree, slots, value, update),
                               stats=slot_stats.on_add(state.stats, slots))
 
     def sample(state: PERState, key: Array) -> SampleBatch:
-        indices = sumtree.sample(state.tree, key, batch_size, stratified)
+        prefix = sumtree.kernel_methods(tree_kernel)[0]
+        indices = sumtree.sample(state.tree, key, batch_size, stratified, prefix)
         prob = sumtree.get(state.tree, indices) / sumtree.total(state.tree)
         n = slot_stats.size(state.stats).astype(jnp.float32)
         beta = beta_at(state.num_batches, beta_start, beta_steps)
@@ -86,7 +93,8 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         # Non-finite entries rewrite the leaf's current value: the tree never sees NaN.
         priority = jnp.where(finite, priority, sumtree.get(state.tree, indices))
         return state._replace(
-            tree=sumtree.set_leaves(state.tree, indices, priority),
+            tree=sumtree.set_leaves(state.tree, indices, priority,
+                                    sumtree.kernel_methods(tree_kernel)[1]),
             max_priority=jnp.maximum(state.max_priority, priority.max()),
             num_batches=state.num_batches + 1,
             nonfinite=state.nonfinite + jnp.sum(~finite).astype(jnp.int32),
