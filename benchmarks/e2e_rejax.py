@@ -8,6 +8,7 @@ separate columns. Needs the ``rejax`` and ``gymnax`` packages (not a project dep
 
     python benchmarks/e2e_rejax.py                          # 1 seed, ours uniform+CUER, rejax
     python benchmarks/e2e_rejax.py --seeds 16 --which ours-cuer,rejax
+    python benchmarks/e2e_rejax.py --which ours-cuer:pallas     # sampler.tree_kernel=pallas
 """
 
 from __future__ import annotations
@@ -27,9 +28,9 @@ EVAL_EPISODES = 128
 
 
 def ours(sampler: str, seeds: int, total_steps: int) -> dict:
-    from train_step import PRESETS  # benchmarks/ is on sys.path when run as a script
+    from train_step import PRESETS, sampler_overrides  # benchmarks/ is on sys.path
 
-    overrides = [*PRESETS["rejax_hopper"], f"sampler={sampler}", f"seeds={seeds}",
+    overrides = [*PRESETS["rejax_hopper"], *sampler_overrides(sampler), f"seeds={seeds}",
                  f"total_steps={total_steps}", f"eval_every={min(EVAL_EVERY, total_steps)}",
                  f"eval_episodes={EVAL_EPISODES}", "progress=false"]
     cfg = C.load(overrides)

@@ -179,6 +179,7 @@ def sumtree_table(sharding, arities, prefixes, batch: int, capacity: int, seeds:
 def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
                 show: tuple[str, ...] = ()) -> None:
     import profile_step
+    from train_step import sampler_overrides
 
     from cuer_jax import config as C
     from cuer_jax import loop
@@ -191,9 +192,7 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
     print("|---|---|" + "---|" * len(cols) + "---|---|")
     listings = []
     for sampler in samplers:
-        name, _, kernel = sampler.partition(":")
-        extra = [f"sampler.tree_kernel={kernel}"] if kernel else []
-        cfg = C.load([*overrides, f"sampler={name}", f"seeds={seeds}", *extra])
+        cfg = C.load([*overrides, *sampler_overrides(sampler), f"seeds={seeds}"])
         with tracing_for_gpu():
             trainer = loop.make_train(cfg)
             state = jax.eval_shape(jax.vmap(trainer.init), loop.seed_keys(0, cfg.seeds))

@@ -120,10 +120,12 @@ def group(path: str, names: dict[str, str]) -> dict:
 
 
 def profile(sampler: str, overrides: list[str], iters: int, save: str | None) -> dict:
-    base = C.load([*overrides, f"sampler={sampler}"])
+    from train_step import sampler_overrides
+
+    base = C.load([*overrides, *sampler_overrides(sampler)])
     chunk = base.env.num_envs * iters
     warm_chunks = -(-base.batch_size // chunk)  # the first batch needs batch_size transitions
-    cfg = C.load([*overrides, f"sampler={sampler}", f"log_every={chunk}",
+    cfg = C.load([*overrides, *sampler_overrides(sampler), f"log_every={chunk}",
                   f"warmup_steps={warm_chunks * chunk}", f"eval_every={chunk}",
                   f"total_steps={(warm_chunks + 3) * chunk}", "progress=false"])
     trainer = loop.make_train(cfg)

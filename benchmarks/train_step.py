@@ -10,7 +10,8 @@ gradient steps): what is left of a row's time is learning and sampling.
     python benchmarks/train_step.py algo=sac buffer_capacity=100000 env.num_envs=4 grad_steps=4
     python benchmarks/train_step.py --preset rejax_hopper            # rejax's tuned TD3 config
 
-Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c``, ``--repeats R``,
+Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c`` (``cuer:pallas``
+sets ``sampler.tree_kernel``), ``--repeats R``,
 ``--profile`` (also trace one timed chunk per sampler and print where its device time goes,
 grouped by named scope: ``profile_step.py``; the compiled HLO is read from an XLA dump, so
 nothing is compiled twice).
@@ -47,6 +48,12 @@ PRESETS = {
 }
 
 
+def sampler_overrides(spec: str) -> list[str]:
+    """``"cuer"`` or ``"cuer:pallas"`` (sampler, then its ``tree_kernel``) as overrides."""
+    name, _, kernel = spec.partition(":")
+    return [f"sampler={name}", *([f"sampler.tree_kernel={kernel}"] if kernel else [])]
+
+
 def time_chunk(fns, state, chunk: str, repeats: int):
     fn = getattr(fns, chunk)
     state, metrics = fn(state)  # compile + warm
@@ -69,7 +76,7 @@ def dumped_hlo(dump_dir: str) -> str:
 
 def time_sampler(sampler: str, overrides: list[str], repeats: int, env_only: bool,
                  dump_dir: str | None = None):
-    cfg = C.load([*BASE, f"sampler={sampler}", *overrides])
+    cfg = C.load([*BASE, *sampler_overrides(sampler), *overrides])
     trainer = loop.make_train(cfg)
     fns = loop.compile_trainer(trainer)
     state = fns.init(loop.seed_keys(0, cfg.seeds))
