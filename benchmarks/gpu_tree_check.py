@@ -3,7 +3,7 @@
 The CPU test suite runs the same kernels through Pallas's interpreter; this runs them compiled
 by Triton on the device, where atomics and the block barrier are real. Per arity, dtype,
 capacity, batch and seed count: descent (int32 exact; float32 equal but for rare rounding at
-an interval edge, never a zero-weight leaf) and the three updates with duplicate indices
+an interval edge, never a zero-weight leaf) and the four updates with duplicate indices
 (int32 exact, float32 to 1e-5). Prints one row per case and exits 1 if any fails.
 
     python benchmarks/gpu_tree_check.py
@@ -47,7 +47,8 @@ def case(arity: int, dtype, capacity: int, batch: int, seeds: int) -> tuple[bool
                 tree, idx, new)
             a = jax.vmap(lambda t, i, v: sumtree.add_to_leaves(t, i, v, None, update))(
                 tree, idx, new)
-            return d, s, c, a
+            m = jax.vmap(lambda t, i: sumtree.add_to_leaves(t, i, -1, 0, update))(tree, idx)
+            return d, s, c, a, m
         return jax.device_get(f(tree, u, idx, new))
 
     ref, got = run("masked", "jax"), run("pallas", "pallas")
@@ -72,7 +73,7 @@ def main() -> None:
     for arity in (8, 16, 32):
         for dtype in (jnp.float32, jnp.int32):
             for capacity, batch, seeds in ((1 << 20, 256, 1), (1 << 20, 256, 16),
-                                           (1000, 100, 3), (77, 1, 1)):
+                                           (1 << 20, 4096, 1), (1000, 100, 3), (77, 1, 1)):
                 ok, detail = case(arity, dtype, capacity, batch, seeds)
                 failed += not ok
                 print(f"| {arity} | {jnp.dtype(dtype).name} | {capacity} | {batch} | {seeds} | "
