@@ -58,10 +58,9 @@ def ours(sampler: str, seeds: int, total_steps: int) -> dict:
             "train_s": train_s, "env_steps": steps, "final_return": np.nanmean(returns[-1], -1)}
 
 
-def rejax_td3(seeds: int, total_steps: int) -> dict:
-    from rejax import TD3
-
-    cfg = {"env": "brax/hopper", "env_params": {"backend": "positional"},
+def rejax_config(total_steps: int) -> dict:
+    """rejax 0.1.3's tuned TD3 config for brax hopper (its configs/brax/hopper.yaml)."""
+    return {"env": "brax/hopper", "env_params": {"backend": "positional"},
            "actor_kwargs": {"activation": "tanh"}, "critic_kwargs": {"activation": "tanh"},
            "num_envs": 128, "buffer_size": 1_048_576, "fill_buffer": 8192, "batch_size": 256,
            "learning_rate": 0.00018789279685460533, "num_epochs": 128,
@@ -70,7 +69,12 @@ def rejax_td3(seeds: int, total_steps: int) -> dict:
            "polyak": 0.95, "max_grad_norm": 2, "exploration_noise": 0.5, "target_noise": 0.8,
            "target_noise_clip": 0.5, "policy_delay": 3, "normalize_observations": True,
            "skip_initial_evaluation": True}
-    algo = TD3.create(**cfg)
+
+
+def rejax_td3(seeds: int, total_steps: int) -> dict:
+    from rejax import TD3
+
+    algo = TD3.create(**rejax_config(total_steps))
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     t0 = time.perf_counter()
     train = jax.jit(jax.vmap(algo.train)).lower(keys).compile()

@@ -134,13 +134,17 @@ def launches(comps: dict, name: str) -> collections.Counter:
     return counts
 
 
+def loop_bodies(comps: dict, trips: int) -> list[str]:
+    """The bodies of every while loop with a known trip count of ``trips``."""
+    return [re.search(r"body=%?([\w.\-]+)", rest).group(1) for comp in comps.values()
+            for _, op, rest in comp
+            if op == "while" and f'"known_trip_count":{{"n":"{trips}"}}' in rest]
+
+
 def grad_step_body(comps: dict, hlo: str, grad_steps: int) -> str | None:
     """The while body that runs ``grad_steps`` times per iteration (the gradient-step scan)."""
-    for comp in comps.values():
-        for _, op, rest in comp:
-            if op == "while" and f'"known_trip_count":{{"n":"{grad_steps}"}}' in rest:
-                return re.search(r"body=%?([\w.\-]+)", rest).group(1)
-    return None
+    bodies = loop_bodies(comps, grad_steps)
+    return bodies[0] if bodies else None
 
 
 def entry(comps: dict, hlo: str) -> str:
@@ -216,6 +220,25 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
             print(f"    {scope:14s} {op:12s} {name}")
 
 
+def rejax_row(sharding, seeds: int, total_steps: int = 1_048_576) -> None:
+    """The same count for rejax 0.1.3's TD3 (its whole jitted ``train``, vmapped over seeds
+    as ``e2e_rejax.py`` runs it); its gradient-step scan is the loop of ``num_epochs`` trips."""
+    from e2e_rejax import rejax_config
+    from rejax import TD3
+
+    cfg = rejax_config(total_steps)
+    algo = TD3.create(**cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    t0 = time.perf_counter()
+    hlo = compile_for(jax.vmap(algo.train), (keys,), sharding, donate=())
+    comps = computations(hlo)
+    # rejax runs, per env step of its 128 envs, a scan of 128 critic updates, and after
+    # every policy_delay env steps a scan of 128 actor updates: two loops of 128 trips.
+    loops = [sum(launches(comps, b).values()) for b in loop_bodies(comps, cfg["num_epochs"])]
+    print(f"| rejax 0.1.3 td3 | loops of {cfg['num_epochs']} trips: {loops} kernels per trip | "
+          f"compile {time.perf_counter() - t0:.1f} s |", flush=True)
+
+
 def main() -> None:
     from train_step import PRESETS
 
@@ -227,6 +250,8 @@ def main() -> None:
     parser.add_argument("--arity", type=int, nargs="+", default=[8, 16, 32])
     parser.add_argument("--prefix", nargs="+", default=["masked", "pallas"])
     parser.add_argument("--skip", choices=["sumtree", "train"], default=None)
+    parser.add_argument("--rejax", action="store_true",
+                        help="also count rejax 0.1.3's TD3 grad step (needs rejax, gymnax)")
     parser.add_argument("--show", nargs="*", default=[],
                         help="list the grad step's kernels in these scopes")
     args, overrides = parser.parse_known_args()
@@ -241,6 +266,8 @@ def main() -> None:
     if args.skip != "train":
         train_table(sharding, args.samplers.split(","),
                     [*PRESETS[args.preset], *overrides], args.seeds, tuple(args.show))
+    if args.rejax:
+        rejax_row(sharding, args.seeds)
 
 
 if __name__ == "__main__":

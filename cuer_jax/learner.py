@@ -82,14 +82,14 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
                                                    info["td_error"])
             # One float32 vector per step (scalars, then the token): a scan writes each output
             # once per step, and on GPU every write is a kernel launch.
-            names = sorted(k for k, v in info.items() if jnp.ndim(v) == 0)
+            names = [k for k, v in info.items() if jnp.ndim(v) == 0]
             packed = jnp.stack([*(info[k].astype(jnp.float32) for k in names),
                                 read_token(data).astype(jnp.float32)])
             return (agent_state, sampler_state), packed, names
 
         keys = jax.random.split(key, g)
         if g > UNROLL_GRAD_STEPS:
-            names = []
+            names = []  # the info keys, learnt when the scan traces its body
 
             def scan_step(carry, step_key):
                 carry, packed, step_names = grad_step(carry, step_key)

@@ -113,8 +113,6 @@ def _recompute_parents(levels: list[Array], index: Array) -> list[Array]:
     return levels
 
 
-
-
 def set_leaves(tree: SumTree, index: Array, value: Array, method: str = "auto") -> SumTree:
     """Set leaves ``index`` [B] to ``value`` [B] and recompute their ancestors.
 
@@ -211,7 +209,8 @@ def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -
 PREFIX_METHODS = ("auto", "native", "matmul", "masked", "cumsum", "pallas")
 # How set_leaves / add_to_leaves write: "native" (leaves and ancestors in one XLA:CPU custom
 # call), "pallas" (leaves and ancestors in one GPU kernel), "jax" (XLA scatters for the
-# leaves, then a gather, sum and scatter per level); "auto": native on CPU when available, else jax.
+# leaves, then a gather, sum and scatter per level); "auto": native on CPU when available,
+# else jax.
 UPDATE_METHODS = ("auto", "native", "pallas", "jax")
 # A sampler's one knob for both halves (``tree_kernel``): "jax" is the pure-JAX descent (the
 # backend's prefix-sum choice) and update; the others name the same method for both.
