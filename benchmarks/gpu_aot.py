@@ -107,9 +107,11 @@ def _scope(rest: str) -> str:
     return profile_step.scope_of(m.group(1)) if m else "other"
 
 
-def launches(comps: dict, name: str) -> collections.Counter:
+def launches(comps: dict, name: str, branch: str = "min") -> collections.Counter:
     """Kernels one execution of computation ``name`` launches, by scope; a while loop with a
-    known trip count counts its body that many times, others once; fusions count once."""
+    known trip count counts its body that many times, others once; fusions count once; of a
+    conditional's branches the cheapest ("min") or dearest ("max") is counted, plus one for
+    the conditional itself."""
     counts = collections.Counter()
     for _, op, rest in comps[name]:
         if op in _FREE:
@@ -117,18 +119,23 @@ def launches(comps: dict, name: str) -> collections.Counter:
         if op == "while":
             body = re.search(r"body=%?([\w.\-]+)", rest).group(1)
             trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', rest)
-            inner = launches(comps, body)
+            inner = launches(comps, body, branch)
             for k, v in inner.items():
                 counts[k] += v * (int(trips.group(1)) if trips else 1)
             counts["while (cond)"] += int(trips.group(1)) if trips else 1
         elif op == "conditional":
-            branches = re.findall(r"%([\w.\-]+)", rest.split("branch_computations=")[-1]
-                                  .split("}")[0]) if "branch_computations" in rest else []
-            for b in branches[:1]:  # one branch runs; count the first
-                counts.update(launches(comps, b))
+            names = re.findall(r"%([\w.\-]+)", rest.split("branch_computations=")[-1]
+                               .split("}")[0]) if "branch_computations" in rest else []
+            names += [m.group(1) for m in re.finditer(
+                r"(?:true|false)_computation=%?([\w.\-]+)", rest)]
+            options = [launches(comps, b, branch) for b in names]
+            if options:
+                pick = min if branch == "min" else max
+                counts.update(pick(options, key=lambda c: sum(c.values())))
             counts[_scope(rest)] += 1
         elif op == "call":
-            counts.update(launches(comps, re.search(r"to_apply=%?([\w.\-]+)", rest).group(1)))
+            counts.update(launches(comps, re.search(r"to_apply=%?([\w.\-]+)", rest).group(1),
+                                   branch))
         else:
             counts[_scope(rest)] += 1
     return counts
@@ -190,7 +197,8 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
 
     cols = [*profile_step.SCOPES, "other", "while (cond)"]
     print(f"\n## one gradient step inside the compiled train chunk, H100 target, {seeds} "
-          f"seed(s): kernels by named scope\n")
+          f"seed(s): kernels by named scope (a / b: without / with a conditional's dearer "
+          f"branch, e.g. TD3's delayed actor update; the scope columns count b)\n")
     print("| sampler | kernels / grad step | " + " | ".join(cols) + " | per iteration "
           "outside the grad steps | compile s |")
     print("|---|---|" + "---|" * len(cols) + "---|---|")
@@ -204,12 +212,14 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
         hlo = compile_for(jax.vmap(trainer.train_chunk), (state,), sharding)
         comps = computations(hlo)
         body = grad_step_body(comps, hlo, cfg.grad_steps)
-        step = launches(comps, body) if body else collections.Counter()
-        total = launches(comps, entry(comps, hlo))
+        step = launches(comps, body, "max") if body else collections.Counter()
+        light = sum(launches(comps, body, "min").values()) if body else 0
+        total = launches(comps, entry(comps, hlo), "max")
         iters = trainer.iters_per_chunk
         per_iter = (sum(total.values()) - cfg.grad_steps * iters * sum(step.values())) / iters
-        print(f"| {sampler} | {sum(step.values())} | " + " | ".join(str(step.get(c, 0))
-                                                                   for c in cols)
+        both = (f"{sum(step.values())}" if light == sum(step.values())
+                else f"{light} / {sum(step.values())}")
+        print(f"| {sampler} | {both} | " + " | ".join(str(step.get(c, 0)) for c in cols)
               + f" | {per_iter:.0f} | {time.perf_counter() - t0:.1f} |", flush=True)
         if show and body:
             listings.append((sampler, [(n, op, _scope(rest)) for n, op, rest in comps[body]
@@ -234,7 +244,8 @@ def rejax_row(sharding, seeds: int, total_steps: int = 1_048_576) -> None:
     comps = computations(hlo)
     # rejax runs, per env step of its 128 envs, a scan of 128 critic updates, and after
     # every policy_delay env steps a scan of 128 actor updates: two loops of 128 trips.
-    loops = [sum(launches(comps, b).values()) for b in loop_bodies(comps, cfg["num_epochs"])]
+    loops = [sum(launches(comps, b, "max").values())
+             for b in loop_bodies(comps, cfg["num_epochs"])]
     print(f"| rejax 0.1.3 td3 | loops of {cfg['num_epochs']} trips: {loops} kernels per trip | "
           f"compile {time.perf_counter() - t0:.1f} s |", flush=True)
 
