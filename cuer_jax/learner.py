@@ -36,7 +36,7 @@ class Learner(NamedTuple):
 
     init: Callable[[Array], tuple[Any, Any, replay_storage.Storage]]
     store: Callable[[Any, Transition], Any]
-    learn: Callable[..., tuple[Any, dict[str, Array]]]  # (state, transition, key, step=None)
+    learn: Callable[[Any, Transition, Array], tuple[Any, dict[str, Array]]]
     summarise: Callable[[Any, dict[str, Array]], tuple[Any, dict[str, Array]]]
     num_envs: int
     grad_steps: int
@@ -63,11 +63,9 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             sampler_state = sampler.on_add(state.sampler, slots)
         return state._replace(sampler=sampler_state, env_steps=state.env_steps + e), slots
 
-    def run_grad_steps(agent_state, sampler_state, storage, pending, pending_slots, key,
-                       step):
-        """G gradient steps reading the buffer as if ``pending`` were already stored;
-        ``step``: the shared index of the first (see ``Agent.update``) or None."""
-        def grad_step(carry, step_key, i):
+    def run_grad_steps(agent_state, sampler_state, storage, pending, pending_slots, key):
+        """G gradient steps reading the buffer as if ``pending`` were already stored."""
+        def grad_step(carry, step_key):
             agent_state, sampler_state = carry
             k_sample, k_update = jax.random.split(step_key)
             # Named scopes only label the compiled ops (benchmarks/profile_step.py groups
@@ -78,8 +76,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
                 data = replay_storage.gather_pending(storage, batch.indices, pending,
                                                      pending_slots)
             with jax.named_scope("agent_update"):
-                agent_state, info = agent.update(agent_state, data, batch.weights, k_update,
-                                                 step=None if step is None else step + i)
+                agent_state, info = agent.update(agent_state, data, batch.weights, k_update)
             with jax.named_scope("replay_update"):
                 sampler_state = sampler.on_sampled(sampler_state, batch.indices,
                                                    info["td_error"])
@@ -94,21 +91,19 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         if g > UNROLL_GRAD_STEPS:
             names = []  # the info keys, learnt when the scan traces its body
 
-            def scan_step(carry, xs):
-                carry, packed, step_names = grad_step(carry, *xs)
+            def scan_step(carry, step_key):
+                carry, packed, step_names = grad_step(carry, step_key)
                 names[:] = step_names
                 return carry, packed
 
-            # The step offsets are a constant, so unbatched under the seed vmap.
-            carry, packed = jax.lax.scan(scan_step, (agent_state, sampler_state),
-                                         (keys, jnp.arange(g, dtype=jnp.int32)))
+            carry, packed = jax.lax.scan(scan_step, (agent_state, sampler_state), keys)
             infos = {k: packed[:, i] for i, k in enumerate(names)}
             return carry, infos, packed[:, -1].sum().astype(jnp.int32)
         # Unrolled: a nested while loop that reads the storage makes XLA copy the whole buffer
         # into it every iteration.
         carry, rows = (agent_state, sampler_state), []
         for i in range(g):
-            carry, packed, names = grad_step(carry, keys[i], i)
+            carry, packed, names = grad_step(carry, keys[i])
             rows.append(packed)
         packed = jnp.stack(rows)
         infos = {k: packed[:, i] for i, k in enumerate(names)}
@@ -126,10 +121,8 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         storage, _ = replay_storage.add(state.storage, transition)
         return state._replace(storage=storage)
 
-    def learn(state: Any, transition: Transition, key: Array, step: Array | None = None
-              ) -> tuple[Any, dict[str, Array]]:
-        """Register E transitions, take G gradient steps, then write them. ``step``: the
-        grad-step count before them when all seeds share it (unbatched; ``Agent.update``).
+    def learn(state: Any, transition: Transition, key: Array) -> tuple[Any, dict[str, Array]]:
+        """Register E transitions, take G gradient steps, then write them.
 
         Learn first (the batch sees this step's transitions through gather_pending), write
         after: reading the buffer after writing it in the same step made XLA:CPU copy the
@@ -139,7 +132,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         check(transition)
         state, slots = register(state)
         (agent_state, sampler_state), infos, token = run_grad_steps(
-            state.agent, state.sampler, state.storage, transition, slots, key, step)
+            state.agent, state.sampler, state.storage, transition, slots, key)
         # cursor + token == cursor: the write now depends on every batch read (see read_token).
         storage = state.storage._replace(cursor=state.storage.cursor + token)
         with jax.named_scope("replay_add"):

@@ -50,7 +50,7 @@ class Trainer(NamedTuple):
 
     init: Callable[[Array], TrainState]
     warmup_chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
-    train_chunk: Callable[..., tuple[TrainState, dict[str, Array]]]  # (state, grad_steps=None)
+    train_chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
     evaluate: Callable[[Any, Array], Array]  # (agent_state, key) -> returns [eval_episodes]
     agent: Agent
     sampler: replay.Sampler
@@ -145,12 +145,12 @@ def make_train(config: TrainConfig) -> Trainer:
         state, transition, episodes = collect(state._replace(key=key), action, k_env)
         return learner.store(state, transition), episodes
 
-    def train_iteration(state: TrainState, step):
+    def train_iteration(state: TrainState, _):
         key, k_act, k_env, k_update = jax.random.split(state.key, 4)
         with jax.named_scope("agent_act"):
             action = agent.act(state.agent, state.env.obs, k_act, False)
         state, transition, episodes = collect(state._replace(key=key), action, k_env)
-        state, infos = learner.learn(state, transition, k_update, step)
+        state, infos = learner.learn(state, transition, k_update)
         return state, {**episodes, **infos}
 
     summarise = learner.summarise
@@ -160,12 +160,8 @@ def make_train(config: TrainConfig) -> Trainer:
         sampler_state, metrics = summarise(state, per_iter)
         return state._replace(sampler=sampler_state), metrics
 
-    def train_chunk(state: TrainState, grad_steps: Array | None = None):
-        """``grad_steps``: ``state.grad_steps`` when every seed shares it, passed unbatched
-        under the seed vmap (``compile_trainer`` does); see ``Agent.update``."""
-        steps = None if grad_steps is None else (
-            grad_steps + config.grad_steps * jnp.arange(iters, dtype=jnp.int32))
-        state, per_iter = jax.lax.scan(train_iteration, state, steps, length=iters)
+    def train_chunk(state: TrainState):
+        state, per_iter = jax.lax.scan(train_iteration, state, None, length=iters)
         sampler_state, metrics = summarise(state, per_iter)
         return state._replace(sampler=sampler_state), metrics
 
@@ -246,7 +242,7 @@ def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | Non
 
         return on_each_device
 
-    def traced_once(chunk, name, shared_step=False):
+    def traced_once(chunk, name):
         # chex.assert_max_traces counts per code object (process-wide), which would fire when
         # a second trainer is built; this counts per compiled function instead.
         traces = 0
@@ -257,10 +253,6 @@ def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | Non
             if traces > 1:
                 raise AssertionError(f"{name} was traced {traces} times: a shape or dtype of "
                                      "the train state changed between chunks")
-            if shared_step:
-                # Seeds run in lockstep, so seed 0's count is every seed's; unbatched, it
-                # keeps TD3's delayed update a branch rather than a select (Agent.update).
-                return jax.vmap(chunk, in_axes=(0, None))(state, state.grad_steps[0])
             return jax.vmap(chunk)(state)
 
         return spread(jax.jit(seeds_chunk, donate_argnums=0))
@@ -268,7 +260,7 @@ def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | Non
     return Compiled(
         init=spread(jax.jit(jax.vmap(trainer.init))),
         warmup_chunk=traced_once(trainer.warmup_chunk, "warmup_chunk"),
-        train_chunk=traced_once(trainer.train_chunk, "train_chunk", shared_step=True),
+        train_chunk=traced_once(trainer.train_chunk, "train_chunk"),
         evaluate=spread(jax.jit(jax.vmap(trainer.evaluate))),
     )
 

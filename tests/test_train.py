@@ -112,36 +112,6 @@ def test_chunks_are_traced_once() -> None:
         state, _ = fns.train_chunk(state)
 
 
-@pytest.mark.parametrize("grad_steps", [1, 12])  # unrolled, and a scan (> UNROLL_GRAD_STEPS)
-def test_td3_delay_is_a_branch_with_the_same_numbers(grad_steps: int) -> None:
-    """The trainer's chunk passes the seeds' shared grad-step count unbatched, so TD3's
-    delayed actor update compiles to a conditional (a plain vmap of the chunk makes it a
-    select that runs the actor every step). Same schedule, same math: XLA may round the two
-    programs differently (seen: 1e-5 relative after 400 steps unrolled, equal in the scan)."""
-    cfg = C.load(["total_steps=1400", "warmup_steps=1000", "log_every=200", "eval_every=200",
-                  "algo.hidden_sizes=[16,16]", "buffer_capacity=2000", "batch_size=32",
-                  "eval_episodes=1", "seeds=2", f"grad_steps={grad_steps}",
-                  "algo.policy_delay=3"])
-    trainer = loop.make_train(cfg)
-    fns = loop.compile_trainer(trainer)
-    state = fns.init(loop.seed_keys(0, 2))
-    for _ in range(5):
-        state, _ = fns.warmup_chunk(state)
-    plain = jax.jit(jax.vmap(trainer.train_chunk))
-    assert "conditional(" in fns.train_chunk.lower(state).compile().as_text()
-    assert "conditional(" not in plain.lower(state).compile().as_text()
-    a, b = state, jax.tree.map(jnp.copy, state)
-    for _ in range(2):  # the second chunk starts at a count that is not a multiple of 3
-        a, ma = fns.train_chunk(a)
-        b, mb = plain(b)
-        np.testing.assert_array_equal(ma["actor_updated"], mb["actor_updated"])
-        for key in ma:
-            np.testing.assert_allclose(ma[key], mb[key], rtol=1e-4, atol=1e-6, err_msg=key)
-    for x, y in zip(jax.tree.leaves(a.agent), jax.tree.leaves(b.agent), strict=True):
-        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
-    assert int(a.agent.step[0]) == int(a.grad_steps[0]) == 2 * 200 * grad_steps
-
-
 @pytest.mark.parametrize("sampler,envs", [("cuer", 1), ("per", 1), ("uniform_cer", 4)])
 def test_train_chunk_copies_no_capacity_sized_array(sampler: str, envs: int) -> None:
     """The replay state is updated in place: the compiled chunk holds no copy of any array

@@ -98,15 +98,12 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
         return jnp.clip(action + noise, -1.0, 1.0)
 
     def update(
-        state: TD3State, batch: Transition, weights: jax.Array, key: jax.Array,
-        step: jax.Array | None = None,
+        state: TD3State, batch: Transition, weights: jax.Array, key: jax.Array
     ) -> tuple[TD3State, dict[str, jax.Array]]:
         """One TD3 step on a batch of ``B`` transitions with importance ``weights [B]``.
 
         Critic loss: ``mean_b(w_b * sum_i (y_b - Q_i(s_b, a_b))^2)``. Actor loss (unweighted):
-        ``-mean_b Q1(s_b, pi(s_b))`` using the just-updated critic. ``step``: the shared
-        gradient-step index (equal to ``state.step``; see ``Agent.update``), None for
-        ``state.step``.
+        ``-mean_b Q1(s_b, pi(s_b))`` using the just-updated critic.
         """
         weights = jax.lax.stop_gradient(weights.astype(jnp.float32))
 
@@ -151,9 +148,7 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
                 actor_loss_fn(state.actor_params),
             )
 
-        # A predicate from the shared (unbatched) step stays a branch under the seed vmap; one
-        # from state.step becomes a select that runs the actor update every step.
-        is_actor_step = (state.step if step is None else step) % cfg.policy_delay == 0
+        is_actor_step = state.step % cfg.policy_delay == 0
         actor_params, actor_opt_state, target_actor, target_critic, actor_loss = jax.lax.cond(
             is_actor_step, do_actor, skip_actor, None
         )

@@ -81,16 +81,11 @@ class Agent(NamedTuple):
         act: ``(state, obs [..., obs_dim], key, deterministic) -> action [..., act_dim]`` in
             ``[-1, 1]``. ``deterministic`` is a static Python bool (use ``static_argnums=3`` or
             ``functools.partial`` when jitting).
-        update: ``(state, batch, weights [B], key, step=None) -> (new_state, info)``;
-            ``weights`` are importance weights multiplying the per-sample critic loss. ``info``
-            is a dict of float32 arrays, including ``td_error`` ``[B]`` for prioritised replay.
-            ``step`` (int32 ``[]``, optional) is the gradient-step index when every seed shares
-            it: passed unbatched under ``jax.vmap`` over seeds, it keeps step-dependent branches
-            (TD3's delayed actor update) real branches instead of selects that compute both.
-            None: the agent's own counter. Equal values mean the same update (XLA may round
-            a branch and a select differently).
+        update: ``(state, batch, weights [B], key) -> (new_state, info)``; ``weights`` are
+            importance weights multiplying the per-sample critic loss. ``info`` is a dict of
+            float32 arrays, including ``td_error`` ``[B]`` for prioritised replay.
     """
 
     init: Callable[[jax.Array], Any]
     act: Callable[[Any, jax.Array, jax.Array, bool], jax.Array]
-    update: Callable[..., tuple[Any, dict[str, jax.Array]]]
+    update: Callable[[Any, Transition, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]
