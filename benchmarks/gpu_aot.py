@@ -148,13 +148,13 @@ def loop_bodies(comps: dict, trips: int) -> list[str]:
             if op == "while" and f'"known_trip_count":{{"n":"{trips}"}}' in rest]
 
 
-def grad_step_body(comps: dict, hlo: str, grad_steps: int) -> str | None:
+def grad_step_body(comps: dict, grad_steps: int) -> str | None:
     """The while body that runs ``grad_steps`` times per iteration (the gradient-step scan)."""
     bodies = loop_bodies(comps, grad_steps)
     return bodies[0] if bodies else None
 
 
-def entry(comps: dict, hlo: str) -> str:
+def entry(hlo: str) -> str:
     return re.search(r"^ENTRY\s+%?([\w.\-]+)", hlo, re.M).group(1)
 
 
@@ -181,7 +181,7 @@ def sumtree_table(sharding, arities, prefixes, batch: int, capacity: int, seeds:
                 print(f"| {k} | {p} | failed: {type(err).__name__}: {str(err)[:200]} | | |")
                 continue
             comps = computations(hlo)
-            n = sum(launches(comps, entry(comps, hlo)).values())
+            n = sum(launches(comps, entry(hlo)).values())
             custom = hlo.split("ENTRY")[-1].count("custom-call(")
             print(f"| {k} | {p} | {n} | {custom} | {time.perf_counter() - t0:.1f} |",
                   flush=True)
@@ -211,10 +211,10 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
         t0 = time.perf_counter()
         hlo = compile_for(jax.vmap(trainer.train_chunk), (state,), sharding)
         comps = computations(hlo)
-        body = grad_step_body(comps, hlo, cfg.grad_steps)
+        body = grad_step_body(comps, cfg.grad_steps)
         step = launches(comps, body, "max") if body else collections.Counter()
         light = sum(launches(comps, body, "min").values()) if body else 0
-        total = launches(comps, entry(comps, hlo), "max")
+        total = launches(comps, entry(hlo), "max")
         iters = trainer.iters_per_chunk
         per_iter = (sum(total.values()) - cfg.grad_steps * iters * sum(step.values())) / iters
         both = (f"{sum(step.values())}" if light == sum(step.values())
