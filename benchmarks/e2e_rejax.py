@@ -39,7 +39,8 @@ def ours(sampler: str, seeds: int, total_steps: int) -> dict:
     init = jax.jit(jax.vmap(trainer.init))
     state = init(loop.seed_keys(cfg.seed, seeds))
     warm = jax.jit(jax.vmap(trainer.warmup_chunk), donate_argnums=0).lower(state).compile()
-    train = jax.jit(jax.vmap(trainer.train_chunk), donate_argnums=0).lower(state).compile()
+    train = jax.jit(loop.vmap_train_chunk(trainer.train_chunk), donate_argnums=0)
+    train = train.lower(state).compile()
     evaluate = jax.jit(jax.vmap(trainer.evaluate)).lower(
         state.agent, loop.seed_keys(0, seeds)).compile()
     jax.block_until_ready(state)

@@ -209,7 +209,7 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
             trainer = loop.make_train(cfg)
             state = jax.eval_shape(jax.vmap(trainer.init), loop.seed_keys(0, cfg.seeds))
         t0 = time.perf_counter()
-        hlo = compile_for(jax.vmap(trainer.train_chunk), (state,), sharding)
+        hlo = compile_for(loop.vmap_train_chunk(trainer.train_chunk), (state,), sharding)
         comps = computations(hlo)
         body = grad_step_body(comps, cfg.grad_steps)
         step = launches(comps, body, "max") if body else collections.Counter()

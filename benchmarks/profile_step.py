@@ -133,7 +133,8 @@ def profile(sampler: str, overrides: list[str], iters: int, save: str | None) ->
     warm = jax.jit(jax.vmap(trainer.warmup_chunk), donate_argnums=0)
     for _ in range(warm_chunks):
         state, _ = warm(state)
-    train = jax.jit(jax.vmap(trainer.train_chunk), donate_argnums=0).lower(state).compile()
+    train = jax.jit(loop.vmap_train_chunk(trainer.train_chunk), donate_argnums=0)
+    train = train.lower(state).compile()
     names = op_names(train.as_text())
     state, metrics = train(state)  # warm
     jax.block_until_ready(metrics)

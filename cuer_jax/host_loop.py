@@ -70,7 +70,7 @@ class HostTrainer(NamedTuple):
     init: Callable[[Array], TrainState]
     begin: Callable[[TrainState, Array], tuple[TrainState, Array]]  # (state, obs [E, d])
     warmup_step: Callable[[TrainState, Array], tuple[TrainState, Array]]  # (state, packed)
-    train_step: Callable[[TrainState, Array], tuple[TrainState, Array]]
+    train_step: Callable[..., tuple[TrainState, Array]]  # (state, packed, grad_steps=None)
     summarise_warmup: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
     summarise_train: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
     act_eval: Callable[[Any, Array], Array]  # (agent_state, obs [K, d]) -> env action [K, A]
@@ -137,7 +137,8 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         env = state.env._replace(obs=obs.astype(jnp.float32), action=action)
         return state._replace(env=env, key=key), gym_env.rescale_action(action, bounds)
 
-    def step(state: TrainState, packed: Array, learn: bool) -> tuple[TrainState, Array]:
+    def step(state: TrainState, packed: Array, learn: bool, grad_steps: Array | None = None
+             ) -> tuple[TrainState, Array]:
         chex.assert_shape(packed, (e, 2 * d + 3))
         host = unpack(packed, d)
         env = state.env
@@ -149,7 +150,8 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         key, k_act, k_update = jax.random.split(state.key, 3)
         state = state._replace(key=key)
         if learn:
-            state, infos = learner.learn(state, transition, k_update)
+            phase = None if grad_steps is None else grad_steps % agent.update_period
+            state, infos = learner.learn(state, transition, k_update, phase)
             per_iter.update(infos)
         else:
             state = learner.store(state, transition)
@@ -174,7 +176,8 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
 
     return HostTrainer(
         init=init, begin=begin,
-        warmup_step=lambda s, p: step(s, p, False), train_step=lambda s, p: step(s, p, True),
+        warmup_step=lambda s, p: step(s, p, False),
+        train_step=lambda s, p, n=None: step(s, p, True, n),
         summarise_warmup=lambda s: summarise(s, False),
         summarise_train=lambda s: summarise(s, True),
         act_eval=act_eval, agent=agent, learner=learner, spec=spec,
@@ -201,7 +204,10 @@ def compile_host(trainer: HostTrainer) -> CompiledHost:
         init=jax.jit(jax.vmap(trainer.init)),
         begin=donated(trainer.begin),
         warmup_step=donated(trainer.warmup_step),
-        train_step=donated(trainer.train_step),
+        # Seeds run in lockstep: seed 0's grad-step count, unbatched, fixes the agent's update
+        # schedule while tracing (see loop.vmap_train_chunk).
+        train_step=jax.jit(lambda s, p: jax.vmap(trainer.train_step, in_axes=(0, 0, None))(
+            s, p, s.grad_steps[0]), donate_argnums=0),
         summarise_warmup=donated(trainer.summarise_warmup),
         summarise_train=donated(trainer.summarise_train),
         act_eval=jax.jit(jax.vmap(trainer.act_eval)),

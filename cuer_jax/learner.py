@@ -36,7 +36,7 @@ class Learner(NamedTuple):
 
     init: Callable[[Array], tuple[Any, Any, replay_storage.Storage]]
     store: Callable[[Any, Transition], Any]
-    learn: Callable[[Any, Transition, Array], tuple[Any, dict[str, Array]]]
+    learn: Callable[..., tuple[Any, dict[str, Array]]]  # (state, transition, key, phase=None)
     summarise: Callable[[Any, dict[str, Array]], tuple[Any, dict[str, Array]]]
     num_envs: int
     grad_steps: int
@@ -63,49 +63,130 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             sampler_state = sampler.on_add(state.sampler, slots)
         return state._replace(sampler=sampler_state, env_steps=state.env_steps + e), slots
 
-    def run_grad_steps(agent_state, sampler_state, storage, pending, pending_slots, key):
-        """G gradient steps reading the buffer as if ``pending`` were already stored."""
-        def grad_step(carry, step_key):
-            agent_state, sampler_state = carry
-            k_sample, k_update = jax.random.split(step_key)
-            # Named scopes only label the compiled ops (benchmarks/profile_step.py groups
-            # device time by them); they change no computation.
-            with jax.named_scope("replay_sample"):
-                batch = sampler.sample(sampler_state, k_sample)
-            with jax.named_scope("replay_gather"):
-                data = replay_storage.gather_pending(storage, batch.indices, pending,
-                                                     pending_slots)
-            with jax.named_scope("agent_update"):
-                agent_state, info = agent.update(agent_state, data, batch.weights, k_update)
-            with jax.named_scope("replay_update"):
-                sampler_state = sampler.on_sampled(sampler_state, batch.indices,
-                                                   info["td_error"])
-            # One float32 vector per step (scalars, then the token): a scan writes each output
-            # once per step, and on GPU every write is a kernel launch.
-            names = [k for k, v in info.items() if jnp.ndim(v) == 0]
-            packed = jnp.stack([*(info[k].astype(jnp.float32) for k in names),
-                                read_token(data).astype(jnp.float32)])
-            return (agent_state, sampler_state), packed, names
+    period = agent.update_period
+
+    def grad_step(carry, step_key, storage, pending, pending_slots, phase):
+        """One gradient step reading the buffer as if ``pending`` were already stored;
+        ``phase``: the update's static phase (``Agent.update``) or None."""
+        agent_state, sampler_state = carry
+        k_sample, k_update = jax.random.split(step_key)
+        # Named scopes only label the compiled ops (benchmarks/profile_step.py groups device
+        # time by them); they change no computation.
+        with jax.named_scope("replay_sample"):
+            batch = sampler.sample(sampler_state, k_sample)
+        with jax.named_scope("replay_gather"):
+            data = replay_storage.gather_pending(storage, batch.indices, pending, pending_slots)
+        with jax.named_scope("agent_update"):
+            agent_state, info = agent.update(agent_state, data, batch.weights, k_update, phase)
+        with jax.named_scope("replay_update"):
+            sampler_state = sampler.on_sampled(sampler_state, batch.indices, info["td_error"])
+        # One float32 vector per step (scalars, then the token): a scan writes each output
+        # once per step, and on GPU every write is a kernel launch.
+        names = [k for k, v in info.items() if jnp.ndim(v) == 0]
+        packed = jnp.stack([*(info[k].astype(jnp.float32) for k in names),
+                            read_token(data).astype(jnp.float32)])
+        return (agent_state, sampler_state), packed, names
+
+    def static_schedule(carry, keys, step, start_phase):
+        """G steps whose phases are known while tracing (``start_phase`` an int: step i has
+        phase ``(start_phase + i) % period``; None: each update branches at run time).
+        Returns the carry, rows ``[G, k]`` and the row names."""
+        def phase_of(i: int) -> int | None:
+            return None if start_phase is None else (start_phase + i) % period
+
+        def unrolled(carry, step_keys, first: int):
+            rows, names = [], []
+            for j in range(step_keys.shape[0]):
+                carry, packed, names = step(carry, step_keys[j], phase_of(first + j))
+                rows.append(packed)
+            return carry, rows, names
+
+        if g <= UNROLL_GRAD_STEPS:
+            # Unrolled: a nested while loop that reads the storage made XLA copy the whole
+            # buffer into it every iteration.
+            carry, rows, names = unrolled(carry, keys, 0)
+            return carry, jnp.stack(rows), names
+        # A scan whose body is one period of steps, so every step's phase is static; the
+        # steps before the first phase-0 step and after the last whole period unrolled.
+        lead = 0 if start_phase is None else min(g, (period - start_phase) % period)
+        cycle = 1 if start_phase is None else period
+        trips = (g - lead) // cycle
+        tail = lead + trips * cycle
+        carry, rows, names = unrolled(carry, keys[:lead], 0)
+        parts = [jnp.stack(rows)] if rows else []
+        if trips:
+            learnt = []  # the row names, learnt when the scan traces its body
+
+            def scan_body(carry, cycle_keys):
+                carry, cycle_rows, step_names = unrolled(carry, cycle_keys, lead)
+                learnt[:] = step_names
+                return carry, jnp.stack(cycle_rows)
+
+            carry, cycles = jax.lax.scan(
+                scan_body, carry, keys[lead:tail].reshape(trips, cycle, *keys.shape[1:]))
+            names = learnt
+            parts.append(cycles.reshape(trips * cycle, -1))
+        carry, rows, tail_names = unrolled(carry, keys[tail:], tail)
+        parts.extend([jnp.stack(rows)] if rows else [])
+        return carry, parts[0] if len(parts) == 1 else jnp.concatenate(parts), \
+            tail_names or names
+
+    def run_time_schedule(carry, keys, step, start_phase):
+        """G steps from ``start_phase`` (int32 ``[]``, unbatched), every update compiled with a
+        static phase: while loops whose trip counts the phase sets run, in order, the steps
+        before the first phase-0 step (one loop per phase, 0 or 1 trips), whole periods, and
+        the steps after the last whole period. (A ``lax.switch`` over the start phases made
+        XLA copy the sampler's capacity-sized arrays into its branches every iteration.)"""
+        learnt = []
+
+        def probe(carry, step_key):
+            _, packed, names = step(carry, step_key, 0)
+            learnt[:] = names
+            return packed
+
+        width = jax.eval_shape(probe, carry, keys[0]).shape[0]
+
+        def run(state, first, count, phases):
+            """``count`` repetitions of steps with static ``phases``, from step ``first``."""
+            def body(t, state):
+                carry, rows = state
+                for j, phase in enumerate(phases):
+                    i = first + t * len(phases) + j
+                    carry, packed, _ = step(carry, keys[i], phase)
+                    rows = rows.at[i].set(packed)
+                return carry, rows
+
+            return jax.lax.fori_loop(0, count.astype(jnp.int32), body, state)
+
+        lead = (period - start_phase) % period
+        trips, rest = (g - lead) // period, (g - lead) % period
+        state = (carry, jnp.zeros((g, width), jnp.float32))
+        for phase in range(1, period):  # the lead: phases start_phase .. period - 1
+            state = run(state, phase - start_phase, (start_phase > 0) & (phase >= start_phase),
+                        (phase,))
+        state = run(state, lead, trips, tuple(range(period)))
+        for phase in range(period - 1):  # the rest: phases 0 .. rest - 1
+            state = run(state, lead + trips * period + phase, phase < rest, (phase,))
+        carry, rows = state
+        return carry, rows, learnt
+
+    def run_grad_steps(agent_state, sampler_state, storage, pending, pending_slots, key,
+                       phase):
+        """G gradient steps; ``phase`` (``learn``) picks the schedule. Returns the carry, the
+        per-step scalar infos ``[G]`` and the read token (``read_token``)."""
+        def step(carry, step_key, step_phase):
+            return grad_step(carry, step_key, storage, pending, pending_slots, step_phase)
 
         keys = jax.random.split(key, g)
-        if g > UNROLL_GRAD_STEPS:
-            names = []  # the info keys, learnt when the scan traces its body
-
-            def scan_step(carry, step_key):
-                carry, packed, step_names = grad_step(carry, step_key)
-                names[:] = step_names
-                return carry, packed
-
-            carry, packed = jax.lax.scan(scan_step, (agent_state, sampler_state), keys)
-            infos = {k: packed[:, i] for i, k in enumerate(names)}
-            return carry, infos, packed[:, -1].sum().astype(jnp.int32)
-        # Unrolled: a nested while loop that reads the storage makes XLA copy the whole buffer
-        # into it every iteration.
-        carry, rows = (agent_state, sampler_state), []
-        for i in range(g):
-            carry, packed, names = grad_step(carry, keys[i])
-            rows.append(packed)
-        packed = jnp.stack(rows)
+        carry = (agent_state, sampler_state)
+        if period == 1 or (phase is not None and g % period == 0):
+            # Every iteration starts at phase 0: the agent's step advances by G from 0.
+            carry, packed, names = static_schedule(carry, keys, step, 0)
+        elif phase is None:
+            carry, packed, names = static_schedule(carry, keys, step, None)
+        else:
+            with jax.named_scope("update_schedule"):
+                carry, packed, names = run_time_schedule(carry, keys, step, phase)
         infos = {k: packed[:, i] for i, k in enumerate(names)}
         return carry, infos, packed[:, -1].sum().astype(jnp.int32)
 
@@ -121,8 +202,17 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         storage, _ = replay_storage.add(state.storage, transition)
         return state._replace(storage=storage)
 
-    def learn(state: Any, transition: Transition, key: Array) -> tuple[Any, dict[str, Array]]:
+    def learn(state: Any, transition: Transition, key: Array, phase: Array | None = None
+              ) -> tuple[Any, dict[str, Array]]:
         """Register E transitions, take G gradient steps, then write them.
+
+        ``phase``: int32 ``[]``, the agent's step count modulo ``agent.update_period`` before
+        these steps, when every seed shares it (seeds run in lockstep): passed unbatched under
+        the vmap over seeds, it sets the trip counts of loops whose updates all have static
+        phases, so TD3's actor update runs only on its steps (if G is a multiple of the
+        period, every iteration starts at phase 0 and it is not even read). None: each update
+        branches on its own step counter (under the seed vmap a select that computes the
+        actor update at every step).
 
         Learn first (the batch sees this step's transitions through gather_pending), write
         after: reading the buffer after writing it in the same step made XLA:CPU copy the
@@ -132,7 +222,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         check(transition)
         state, slots = register(state)
         (agent_state, sampler_state), infos, token = run_grad_steps(
-            state.agent, state.sampler, state.storage, transition, slots, key)
+            state.agent, state.sampler, state.storage, transition, slots, key, phase)
         # cursor + token == cursor: the write now depends on every batch read (see read_token).
         storage = state.storage._replace(cursor=state.storage.cursor + token)
         with jax.named_scope("replay_add"):

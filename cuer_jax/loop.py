@@ -50,7 +50,7 @@ class Trainer(NamedTuple):
 
     init: Callable[[Array], TrainState]
     warmup_chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
-    train_chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
+    train_chunk: Callable[..., tuple[TrainState, dict[str, Array]]]  # (state, grad_steps=None)
     evaluate: Callable[[Any, Array], Array]  # (agent_state, key) -> returns [eval_episodes]
     agent: Agent
     sampler: replay.Sampler
@@ -145,12 +145,12 @@ def make_train(config: TrainConfig) -> Trainer:
         state, transition, episodes = collect(state._replace(key=key), action, k_env)
         return learner.store(state, transition), episodes
 
-    def train_iteration(state: TrainState, _):
+    def train_iteration(state: TrainState, phase):
         key, k_act, k_env, k_update = jax.random.split(state.key, 4)
         with jax.named_scope("agent_act"):
             action = agent.act(state.agent, state.env.obs, k_act, False)
         state, transition, episodes = collect(state._replace(key=key), action, k_env)
-        state, infos = learner.learn(state, transition, k_update)
+        state, infos = learner.learn(state, transition, k_update, phase)
         return state, {**episodes, **infos}
 
     summarise = learner.summarise
@@ -160,8 +160,14 @@ def make_train(config: TrainConfig) -> Trainer:
         sampler_state, metrics = summarise(state, per_iter)
         return state._replace(sampler=sampler_state), metrics
 
-    def train_chunk(state: TrainState):
-        state, per_iter = jax.lax.scan(train_iteration, state, None, length=iters)
+    def train_chunk(state: TrainState, grad_steps: Array | None = None):
+        """``grad_steps``: ``state.grad_steps`` when every seed shares it, passed unbatched
+        under the seed vmap (``vmap_train_chunk``); it fixes the agent's update schedule
+        while tracing (``Learner.learn``). None: each update branches at run time."""
+        phases = None if grad_steps is None else (
+            (grad_steps + config.grad_steps * jnp.arange(iters, dtype=jnp.int32))
+            % agent.update_period)
+        state, per_iter = jax.lax.scan(train_iteration, state, phases, length=iters)
         sampler_state, metrics = summarise(state, per_iter)
         return state._replace(sampler=sampler_state), metrics
 
@@ -214,6 +220,18 @@ def merge_seeds(parts: list, sharding: jax.sharding.NamedSharding) -> Any:
     return jax.tree.map(merge, *parts)
 
 
+def vmap_train_chunk(train_chunk: Callable) -> Callable:
+    """A single-seed ``train_chunk`` vmapped over the leading seed axis of the state.
+
+    Seeds run in lockstep, so seed 0's gradient-step count is every seed's; it goes in
+    unbatched, which keeps the agent's step schedule (TD3's delayed actor update) static inside
+    the vmap instead of a select that computes the actor update at every step."""
+    def seeds_chunk(state: TrainState):
+        return jax.vmap(train_chunk, in_axes=(0, None))(state, state.grad_steps[0])
+
+    return seeds_chunk
+
+
 def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | None = None
                     ) -> Compiled:
     """vmap over the leading seed axis; donate the state; each is traced at most once.
@@ -253,14 +271,14 @@ def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | Non
             if traces > 1:
                 raise AssertionError(f"{name} was traced {traces} times: a shape or dtype of "
                                      "the train state changed between chunks")
-            return jax.vmap(chunk)(state)
+            return chunk(state)
 
         return spread(jax.jit(seeds_chunk, donate_argnums=0))
 
     return Compiled(
         init=spread(jax.jit(jax.vmap(trainer.init))),
-        warmup_chunk=traced_once(trainer.warmup_chunk, "warmup_chunk"),
-        train_chunk=traced_once(trainer.train_chunk, "train_chunk"),
+        warmup_chunk=traced_once(jax.vmap(trainer.warmup_chunk), "warmup_chunk"),
+        train_chunk=traced_once(vmap_train_chunk(trainer.train_chunk), "train_chunk"),
         evaluate=spread(jax.jit(jax.vmap(trainer.evaluate))),
     )
 

@@ -109,14 +109,17 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
         return action
 
     def update(
-        state: SACState, batch: Transition, weights: jax.Array, key: jax.Array
+        state: SACState, batch: Transition, weights: jax.Array, key: jax.Array,
+        phase: int | None = None,
     ) -> tuple[SACState, dict[str, jax.Array]]:
         """One SAC step on a batch of ``B`` transitions with importance ``weights [B]``.
 
         Critic loss: ``mean_b(w_b * sum_i (y_b - Q_i(s_b, a_b))^2)``. Actor loss (unweighted):
         ``mean_b(alpha * log pi(a~|s) - min_i Q_i(s, a~))``. Alpha loss:
-        ``-log_alpha * mean_b(log pi(a~|s) + target_entropy)``.
+        ``-log_alpha * mean_b(log pi(a~|s) + target_entropy)``. Every step is the same
+        (``update_period`` 1), so ``phase`` is not needed.
         """
+        del phase
         weights = jax.lax.stop_gradient(weights.astype(jnp.float32))
         k_next, k_actor = jax.random.split(key)
         alpha = jnp.exp(state.log_alpha)

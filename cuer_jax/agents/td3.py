@@ -4,8 +4,10 @@ Twin critics with clipped double-Q targets, target policy smoothing, and delayed
 target-network updates. The update called with ``state.step == t`` always trains the critics
 and, when ``t % policy_delay == 0``, also takes one actor step and soft-updates *both* target
 networks (so the very first call, ``t = 0``, updates the actor). Otherwise actor, actor
-optimiser state and targets are left untouched bit for bit. The branch is a ``lax.cond``:
-under ``jax.vmap`` it becomes a select (both branches computed), which is still correct.
+optimiser state and targets are left untouched bit for bit. A caller that knows the step's
+phase while tracing passes it (``phase``) and only that branch is compiled (the learner does);
+otherwise the branch is a ``lax.cond``, which under ``jax.vmap`` becomes a select (both
+branches computed), still correct.
 """
 
 from __future__ import annotations
@@ -98,13 +100,19 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
         return jnp.clip(action + noise, -1.0, 1.0)
 
     def update(
-        state: TD3State, batch: Transition, weights: jax.Array, key: jax.Array
+        state: TD3State, batch: Transition, weights: jax.Array, key: jax.Array,
+        phase: int | None = None,
     ) -> tuple[TD3State, dict[str, jax.Array]]:
         """One TD3 step on a batch of ``B`` transitions with importance ``weights [B]``.
 
         Critic loss: ``mean_b(w_b * sum_i (y_b - Q_i(s_b, a_b))^2)``. Actor loss (unweighted):
-        ``-mean_b Q1(s_b, pi(s_b))`` using the just-updated critic.
+        ``-mean_b Q1(s_b, pi(s_b))`` using the just-updated critic. ``phase``: static
+        ``state.step % policy_delay`` (0: an actor step) or None to branch on ``state.step``
+        at run time (see ``Agent.update``).
         """
+        if phase is not None and not 0 <= phase < cfg.policy_delay:
+            raise ValueError(f"phase must be in [0, policy_delay={cfg.policy_delay}), "
+                             f"got {phase}")
         weights = jax.lax.stop_gradient(weights.astype(jnp.float32))
 
         # --- critic -------------------------------------------------------------------------
@@ -148,10 +156,14 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
                 actor_loss_fn(state.actor_params),
             )
 
-        is_actor_step = state.step % cfg.policy_delay == 0
-        actor_params, actor_opt_state, target_actor, target_critic, actor_loss = jax.lax.cond(
-            is_actor_step, do_actor, skip_actor, None
-        )
+        if phase is None:
+            is_actor_step = state.step % cfg.policy_delay == 0
+            actor_params, actor_opt_state, target_actor, target_critic, actor_loss = (
+                jax.lax.cond(is_actor_step, do_actor, skip_actor, None))
+        else:  # chosen while tracing: only this step's branch is compiled
+            is_actor_step = jnp.asarray(phase == 0)
+            actor_params, actor_opt_state, target_actor, target_critic, actor_loss = (
+                do_actor if phase == 0 else skip_actor)(None)
 
         new_state = TD3State(
             actor_params=actor_params,
@@ -171,4 +183,4 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
         }
         return new_state, info
 
-    return Agent(init=init, act=act, update=update)
+    return Agent(init=init, act=act, update=update, update_period=cfg.policy_delay)

@@ -81,11 +81,19 @@ class Agent(NamedTuple):
         act: ``(state, obs [..., obs_dim], key, deterministic) -> action [..., act_dim]`` in
             ``[-1, 1]``. ``deterministic`` is a static Python bool (use ``static_argnums=3`` or
             ``functools.partial`` when jitting).
-        update: ``(state, batch, weights [B], key) -> (new_state, info)``; ``weights`` are
-            importance weights multiplying the per-sample critic loss. ``info`` is a dict of
-            float32 arrays, including ``td_error`` ``[B]`` for prioritised replay.
+        update: ``(state, batch, weights [B], key, phase=None) -> (new_state, info)``;
+            ``weights`` are importance weights multiplying the per-sample critic loss.
+            ``info`` is a dict of float32 arrays, including ``td_error`` ``[B]`` for
+            prioritised replay. ``phase``: a static Python int, ``state.step %
+            update_period`` when the caller knows it at trace time, so a step-dependent
+            branch (TD3's delayed actor update) is chosen while tracing; None: chosen at run
+            time from ``state.step`` by ``lax.cond``, which under a vmap over seeds is a
+            select that computes both branches. Same phase, same update.
+        update_period: the schedule's period in update calls (TD3: ``policy_delay``; SAC: 1,
+            every update is the same).
     """
 
     init: Callable[[jax.Array], Any]
     act: Callable[[Any, jax.Array, jax.Array, bool], jax.Array]
-    update: Callable[[Any, Transition, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]
+    update: Callable[..., tuple[Any, dict[str, jax.Array]]]
+    update_period: int = 1
