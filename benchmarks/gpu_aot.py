@@ -107,19 +107,22 @@ def _scope(rest: str) -> str:
     return profile_step.scope_of(m.group(1)) if m else "other"
 
 
-def launches(comps: dict, name: str, branch: str = "min") -> collections.Counter:
+def launches(comps: dict, name: str, branch: str = "min", skip: frozenset | set = frozenset()
+             ) -> collections.Counter:
     """Kernels one execution of computation ``name`` launches, by scope; a while loop with a
-    known trip count counts its body that many times, others once; fusions count once; of a
-    conditional's branches the cheapest ("min") or dearest ("max") is counted, plus one for
-    the conditional itself."""
+    known trip count counts its body that many times, others once, loops with a body in
+    ``skip`` not at all; fusions count once; of a conditional's branches the cheapest ("min")
+    or dearest ("max") is counted, plus one for the conditional itself."""
     counts = collections.Counter()
     for _, op, rest in comps[name]:
         if op in _FREE:
             continue
         if op == "while":
             body = re.search(r"body=%?([\w.\-]+)", rest).group(1)
+            if body in skip:
+                continue
             trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', rest)
-            inner = launches(comps, body, branch)
+            inner = launches(comps, body, branch, skip)
             for k, v in inner.items():
                 counts[k] += v * (int(trips.group(1)) if trips else 1)
             counts["while (cond)"] += int(trips.group(1)) if trips else 1
@@ -128,14 +131,14 @@ def launches(comps: dict, name: str, branch: str = "min") -> collections.Counter
                                .split("}")[0]) if "branch_computations" in rest else []
             names += [m.group(1) for m in re.finditer(
                 r"(?:true|false)_computation=%?([\w.\-]+)", rest)]
-            options = [launches(comps, b, branch) for b in names]
+            options = [launches(comps, b, branch, skip) for b in names]
             if options:
                 pick = min if branch == "min" else max
                 counts.update(pick(options, key=lambda c: sum(c.values())))
             counts[_scope(rest)] += 1
         elif op == "call":
             counts.update(launches(comps, re.search(r"to_apply=%?([\w.\-]+)", rest).group(1),
-                                   branch))
+                                   branch, skip))
         else:
             counts[_scope(rest)] += 1
     return counts
@@ -148,11 +151,36 @@ def loop_bodies(comps: dict, trips: int) -> list[str]:
             if op == "while" and f'"known_trip_count":{{"n":"{trips}"}}' in rest]
 
 
-def grad_step_body(comps: dict, grad_steps: int) -> str | None:
-    """The while body that runs ``grad_steps`` times per iteration (the gradient-step scan)."""
-    bodies = loop_bodies(comps, grad_steps)
-    return bodies[0] if bodies else None
+def innermost_loops(comps: dict) -> dict[str, int]:
+    """Body name -> kernels per trip, for every while loop whose body runs no other loop."""
+    def has_loop(name: str, seen=()) -> bool:
+        for _, op, rest in comps[name]:
+            if op == "while":
+                return True
+            for callee in re.findall(r"(?:to_apply|branch_computations|true_computation|"
+                                     r"false_computation)=\{?%?([\w.\-]+)", rest):
+                if callee in comps and callee not in seen and has_loop(callee, (*seen, name)):
+                    return True
+        return False
 
+    bodies = {re.search(r"body=%?([\w.\-]+)", rest).group(1)
+              for comp in comps.values() for _, op, rest in comp if op == "while"}
+    return {b: sum(launches(comps, b, "max").values()) for b in bodies if not has_loop(b)}
+
+
+def grad_step_loops(comps: dict) -> tuple[str | None, list[str]]:
+    """The gradient-step loops: (the period loop's body, the single-step loops' bodies).
+
+    With G > 8 steps the learner runs a loop whose body is one period of the agent's update
+    schedule (TD3: ``policy_delay`` steps, SAC: 1); G not a multiple of the period adds loops
+    of 0 or 1 trips around it, one step each. Both are innermost loops with agent_update
+    kernels; the period loop has the most kernels."""
+    inner = {b: n for b, n in innermost_loops(comps).items()
+             if any(_scope(rest) == "agent_update" for _, _, rest in comps[b])}
+    if not inner:
+        return None, []
+    body = max(inner, key=inner.get)
+    return body, sorted((b for b in inner if b != body), key=inner.get)
 
 def entry(hlo: str) -> str:
     return re.search(r"^ENTRY\s+%?([\w.\-]+)", hlo, re.M).group(1)
@@ -197,11 +225,12 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
 
     cols = [*profile_step.SCOPES, "other", "while (cond)"]
     print(f"\n## one gradient step inside the compiled train chunk, H100 target, {seeds} "
-          f"seed(s): kernels by named scope (a / b: without / with a conditional's dearer "
-          f"branch, e.g. TD3's delayed actor update; the scope columns count b)\n")
-    print("| sampler | kernels / grad step | " + " | ".join(cols) + " | per iteration "
-          "outside the grad steps | compile s |")
-    print("|---|---|" + "---|" * len(cols) + "---|---|")
+          f"seed(s): kernels by named scope (the mean over one period of the agent's update "
+          f"schedule, e.g. TD3's delayed actor update; single: the steps run outside whole "
+          f"periods)\n")
+    print("| sampler | kernels / grad step | " + " | ".join(cols) + " | single steps | "
+          "per iteration outside the grad steps | compile s |")
+    print("|---|---|" + "---|" * len(cols) + "---|---|---|")
     listings = []
     for sampler in samplers:
         cfg = C.load([*overrides, *sampler_overrides(sampler), f"seeds={seeds}"])
@@ -211,16 +240,17 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
         t0 = time.perf_counter()
         hlo = compile_for(loop.vmap_train_chunk(trainer.train_chunk), (state,), sharding)
         comps = computations(hlo)
-        body = grad_step_body(comps, cfg.grad_steps)
+        per_trip = trainer.agent.update_period  # steps per trip of the period loop
+        body, singles = grad_step_loops(comps)
         step = launches(comps, body, "max") if body else collections.Counter()
-        light = sum(launches(comps, body, "min").values()) if body else 0
-        total = launches(comps, entry(hlo), "max")
-        iters = trainer.iters_per_chunk
-        per_iter = (sum(total.values()) - cfg.grad_steps * iters * sum(step.values())) / iters
-        both = (f"{sum(step.values())}" if light == sum(step.values())
-                else f"{light} / {sum(step.values())}")
-        print(f"| {sampler} | {both} | " + " | ".join(str(step.get(c, 0)) for c in cols)
-              + f" | {per_iter:.0f} | {time.perf_counter() - t0:.1f} |", flush=True)
+        single = [sum(launches(comps, b, "max").values()) for b in singles]
+        chunk = loop_bodies(comps, trainer.iters_per_chunk)
+        outside = (sum(launches(comps, chunk[0], "max", skip={body, *singles}).values())
+                   if chunk and body else "?")
+        print(f"| {sampler} | {sum(step.values()) / per_trip:.1f} | " + " | ".join(
+            f"{step.get(c, 0) / per_trip:.1f}" for c in cols)
+            + f" | {', '.join(map(str, single)) or '-'} | {outside} | "
+            f"{time.perf_counter() - t0:.1f} |", flush=True)
         if show and body:
             listings.append((sampler, [(n, op, _scope(rest)) for n, op, rest in comps[body]
                                        if op not in _FREE and _scope(rest) in show]))

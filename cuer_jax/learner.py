@@ -158,11 +158,12 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
 
             return jax.lax.fori_loop(0, count.astype(jnp.int32), body, state)
 
-        lead = (period - start_phase) % period
+        lead = jnp.minimum((period - start_phase) % period, g)
         trips, rest = (g - lead) // period, (g - lead) % period
         state = (carry, jnp.zeros((g, width), jnp.float32))
-        for phase in range(1, period):  # the lead: phases start_phase .. period - 1
-            state = run(state, phase - start_phase, (start_phase > 0) & (phase >= start_phase),
+        for phase in range(1, period):  # the lead: phases start_phase .. period - 1, < G steps
+            state = run(state, phase - start_phase,
+                        (start_phase > 0) & (phase >= start_phase) & (phase - start_phase < g),
                         (phase,))
         state = run(state, lead, trips, tuple(range(period)))
         for phase in range(period - 1):  # the rest: phases 0 .. rest - 1

@@ -175,14 +175,25 @@ def test_update_shapes_and_dtypes(algo: str) -> None:
 
 
 @pytest.mark.parametrize("delay", [2, 3])
-def test_td3_delayed_actor_and_polyak(delay: int) -> None:
+@pytest.mark.parametrize("static_phase", [False, True])
+def test_td3_delayed_actor_and_polyak(delay: int, static_phase: bool) -> None:
+    """Both ways to pick the branch (run time from state.step; a static phase, as the learner
+    passes it) follow the schedule, and critic-only steps report the last actor loss."""
     cfg = SMALL_TD3 if delay == 2 else TD3Config(hidden_sizes=(32, 32), policy_delay=delay)
     tau = cfg.tau
-    _, init, update, _ = _agent("td3", cfg)
+    agent, init, update, _ = _agent("td3", cfg)
+    assert agent.update_period == delay
+    if static_phase:
+        update = jax.jit(agent.update, static_argnums=4)
     state = init(jax.random.PRNGKey(0))
+    last_actor_loss = None
     for t in range(2 * delay):
-        new, info = update(state, _batch(10 + t), jnp.ones(B), jax.random.PRNGKey(100 + t))
+        args = (state, _batch(10 + t), jnp.ones(B), jax.random.PRNGKey(100 + t))
+        new, info = update(*args, t % delay) if static_phase else update(*args)
         assert int(new.step) == t + 1
+        if t % delay == 0:
+            last_actor_loss = float(info["actor_loss"])
+        assert float(info["actor_loss"]) == last_actor_loss
         assert _max_abs_diff(state.critic_params, new.critic_params) > 0  # critic every step
         if t % delay == 0:
             assert float(info["actor_updated"]) == 1.0
@@ -203,6 +214,13 @@ def test_td3_delayed_actor_and_polyak(delay: int) -> None:
             _assert_tree_equal(new.target_actor_params, state.target_actor_params)
             _assert_tree_equal(new.target_critic_params, state.target_critic_params)
         state = new
+
+
+def test_td3_phase_must_be_in_the_period() -> None:
+    agent, init, _, _ = _agent("td3")
+    with pytest.raises(ValueError, match=r"phase must be in \[0, policy_delay=2\), got 2"):
+        agent.update(init(jax.random.PRNGKey(0)), _batch(0), jnp.ones(B),
+                     jax.random.PRNGKey(1), 2)
 
 
 def test_sac_polyak_every_step() -> None:

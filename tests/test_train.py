@@ -112,6 +112,35 @@ def test_chunks_are_traced_once() -> None:
         state, _ = fns.train_chunk(state)
 
 
+@pytest.mark.parametrize("grad_steps", [1, 4, 10, 12])
+def test_static_update_schedule_matches_the_run_time_branch(grad_steps: int) -> None:
+    """The trainer hands TD3 each update's phase at trace time (loop.vmap_train_chunk): the
+    same actor steps (delay 3; G = 12 a multiple of it, the others not, 1 and 4 unrolled, 10
+    and 12 in a scan) and the same agent, to rounding, as branching on each seed's counter."""
+    cfg = C.load(["algo.hidden_sizes=[16,16]", "buffer_capacity=5000", "batch_size=32",
+                  f"grad_steps={grad_steps}", "algo.policy_delay=3", "env.num_envs=4",
+                  "log_every=20", "eval_every=1000", "warmup_steps=100", "total_steps=1000",
+                  "seeds=2", "sampler=cuer"])
+    trainer = loop.make_train(cfg)
+    state = jax.jit(jax.vmap(trainer.init))(loop.seed_keys(0, 2))
+    state, _ = jax.jit(jax.vmap(trainer.warmup_chunk))(state)
+    run_time = jax.jit(jax.vmap(trainer.train_chunk))
+    static = jax.jit(loop.vmap_train_chunk(trainer.train_chunk))
+    a = b = state
+    for _ in range(3):  # 3 chunks of 5 iterations: every start phase when 3 does not divide G
+        a, metrics_a = run_time(a)
+        b, metrics_b = static(b)
+        np.testing.assert_array_equal(metrics_a["actor_updated"], metrics_b["actor_updated"])
+    steps = 15 * grad_steps
+    assert int(b.agent.step[0]) == steps
+    np.testing.assert_allclose(np.asarray(metrics_b["actor_updated"]),
+                               sum(t % 3 == 0 for t in range(10 * grad_steps, steps))
+                               / (5 * grad_steps),
+                               rtol=1e-6)
+    for x, y in zip(jax.tree.leaves(a.agent), jax.tree.leaves(b.agent), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4)
+
+
 @pytest.mark.parametrize("sampler,envs", [("cuer", 1), ("per", 1), ("uniform_cer", 4)])
 def test_train_chunk_copies_no_capacity_sized_array(sampler: str, envs: int) -> None:
     """The replay state is updated in place: the compiled chunk holds no copy of any array

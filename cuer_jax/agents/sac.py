@@ -72,8 +72,9 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
     target_entropy = -float(action_dim) if cfg.target_entropy is None else float(cfg.target_entropy)
     actor = GaussianActor(action_dim, cfg.hidden_sizes)
     critic = DoubleCritic(cfg.hidden_sizes)
-    actor_opt = optax.adam(cfg.actor_lr)
-    critic_opt = optax.adam(cfg.critic_lr)
+    # Flattened: one vector per network, so one Adam kernel each on a GPU (see td3.py).
+    actor_opt = optax.flatten(optax.adam(cfg.actor_lr))
+    critic_opt = optax.flatten(optax.adam(cfg.critic_lr))
     alpha_opt = optax.adam(cfg.alpha_lr)
 
     def init(key: jax.Array) -> SACState:

@@ -4,7 +4,9 @@ Twin critics with clipped double-Q targets, target policy smoothing, and delayed
 target-network updates. The update called with ``state.step == t`` always trains the critics
 and, when ``t % policy_delay == 0``, also takes one actor step and soft-updates *both* target
 networks (so the very first call, ``t = 0``, updates the actor). Otherwise actor, actor
-optimiser state and targets are left untouched bit for bit. A caller that knows the step's
+optimiser state and targets are left untouched bit for bit. Adam runs on the flattened
+parameters (``optax.flatten``: one vector, so one kernel per moment update on a GPU instead of
+one per weight matrix; the arithmetic is elementwise, unchanged). A caller that knows the step's
 phase while tracing passes it (``phase``) and only that branch is compiled (the learner does);
 otherwise the branch is a ``lax.cond``, which under ``jax.vmap`` becomes a select (both
 branches computed), still correct.
@@ -66,8 +68,8 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
     cfg = TD3Config() if config is None else config
     actor = DeterministicActor(action_dim, cfg.hidden_sizes)
     critic = DoubleCritic(cfg.hidden_sizes)
-    actor_opt = optax.adam(cfg.actor_lr)
-    critic_opt = optax.adam(cfg.critic_lr)
+    actor_opt = optax.flatten(optax.adam(cfg.actor_lr))
+    critic_opt = optax.flatten(optax.adam(cfg.critic_lr))
 
     def init(key: jax.Array) -> TD3State:
         """``key -> TD3State`` (targets start as copies of the online networks)."""
@@ -84,6 +86,7 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
             actor_opt_state=actor_opt.init(actor_params),
             critic_opt_state=critic_opt.init(critic_params),
             step=jnp.zeros((), jnp.int32),
+            actor_loss=jnp.zeros((), jnp.float32),  # step 0 updates the actor
         )
 
     def act(
@@ -106,7 +109,8 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
         """One TD3 step on a batch of ``B`` transitions with importance ``weights [B]``.
 
         Critic loss: ``mean_b(w_b * sum_i (y_b - Q_i(s_b, a_b))^2)``. Actor loss (unweighted):
-        ``-mean_b Q1(s_b, pi(s_b))`` using the just-updated critic. ``phase``: static
+        ``-mean_b Q1(s_b, pi(s_b))`` using the just-updated critic, on an actor step; other
+        steps report the last actor step's (``state.actor_loss``). ``phase``: static
         ``state.step % policy_delay`` (0: an actor step) or None to branch on ``state.step``
         at run time (see ``Agent.update``).
         """
@@ -144,7 +148,7 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
                 a_opt_state,
                 polyak(a_params, state.target_actor_params, cfg.tau),
                 polyak(critic_params, state.target_critic_params, cfg.tau),
-                loss,
+                loss.astype(jnp.float32),
             )
 
         def skip_actor(_: None) -> tuple[Any, Any, Any, Any, jax.Array]:
@@ -153,7 +157,7 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
                 state.actor_opt_state,
                 state.target_actor_params,
                 state.target_critic_params,
-                actor_loss_fn(state.actor_params),
+                state.actor_loss,  # not recomputed: that costs two forward passes a step
             )
 
         if phase is None:
@@ -173,6 +177,7 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
             actor_opt_state=actor_opt_state,
             critic_opt_state=critic_opt_state,
             step=state.step + 1,
+            actor_loss=actor_loss.astype(jnp.float32),
         )
         info = {
             "td_error": td_error.astype(jnp.float32),

@@ -40,7 +40,8 @@ class TD3State(NamedTuple):
 
     ``critic_params`` holds *both* critics stacked on a leading ensemble axis of size 2
     (see :class:`cuer_jax.agents.networks.DoubleCritic`). ``step`` is the number of completed
-    ``update`` calls (int32 scalar).
+    ``update`` calls (int32 scalar). ``actor_loss`` (float32 scalar) is the loss of the last
+    actor update, reported again by the critic-only steps between actor updates.
     """
 
     actor_params: Params
@@ -50,6 +51,7 @@ class TD3State(NamedTuple):
     actor_opt_state: optax.OptState
     critic_opt_state: optax.OptState
     step: jax.Array
+    actor_loss: jax.Array
 
 
 class SACState(NamedTuple):
