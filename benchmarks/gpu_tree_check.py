@@ -2,9 +2,9 @@
 
 The CPU test suite runs the same kernels through Pallas's interpreter; this runs them compiled
 by Triton on the device, where atomics and the block barrier are real. Per arity, dtype,
-capacity, batch and seed count: descent (int32 exact; float32 equal but for rare rounding at
-an interval edge, never a zero-weight leaf) and the four updates with duplicate indices
-(int32 exact, float32 to 1e-5). Prints one row per case and exits 1 if any fails.
+capacity, batch and seed count: descent (int32 exact; float32: every draw inside its leaf's
+float64 interval up to float32 rounding, never a zero-weight leaf) and the four updates with
+duplicate indices (int32 exact, float32 to 1e-5). Prints one row per case and exits 1 if any fails.
 
     python benchmarks/gpu_tree_check.py
 """
@@ -55,12 +55,31 @@ def case(arity: int, dtype, capacity: int, batch: int, seeds: int) -> tuple[bool
     values = np.asarray(values)
     hit_zero = bool((np.take_along_axis(values, got[0], 1) == 0).any())
     same = float((ref[0] == got[0]).mean())
-    ok_descend = (same == 1.0 if dtype == jnp.int32 else same >= 0.999) and not hit_zero
+    if dtype == jnp.int32:
+        ok_descend = same == 1.0 and not hit_zero
+        where = ""
+    else:
+        # float32 prefix sums over 2^20 leaves round at ~total * 2^-24 per addition, which is
+        # a few percent of one leaf's mass: the two methods sum in different orders, so a few
+        # percent of draws near an interval edge go to a neighbour. Judge each method against
+        # the float64 CDF instead: the chosen leaf's interval must hold u up to that rounding.
+        cdf = np.cumsum(values.astype(np.float64), axis=1)
+        tol = 8 * (len(tree.levels) + 1) * 2.0**-24 * cdf[:, -1:]
+
+        def off(chosen):
+            hi = np.take_along_axis(cdf, chosen, 1)
+            lo = hi - np.take_along_axis(values.astype(np.float64), chosen, 1)
+            u64 = np.asarray(u, np.float64)
+            return float(((u64 < lo - tol) | (u64 > hi + tol)).mean())
+
+        bad_ref, bad_got = off(ref[0]), off(got[0])
+        ok_descend = bad_got == 0 and not hit_zero
+        where = f", outside the float64 interval: jax {bad_ref:.4f}, pallas {bad_got:.4f}"
     tol = dict(rtol=0, atol=0) if dtype == jnp.int32 else dict(rtol=1e-5, atol=1e-5)
     ok_update = all(np.allclose(x, y, **tol) for r, g in zip(ref[1:], got[1:], strict=True)
                     for x, y in zip(r.levels, g.levels, strict=True))
-    return ok_descend and ok_update, (f"descend same {same:.4f}, zero-weight hit {hit_zero}, "
-                                      f"updates {'equal' if ok_update else 'DIFFER'}")
+    return ok_descend and ok_update, (f"descend same {same:.4f}{where}, zero-weight hit "
+                                      f"{hit_zero}, updates {'equal' if ok_update else 'DIFFER'}")
 
 
 def main() -> None:

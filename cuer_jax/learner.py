@@ -81,10 +81,13 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         with jax.named_scope("replay_update"):
             sampler_state = sampler.on_sampled(sampler_state, batch.indices, info["td_error"])
         # One float32 vector per step (scalars, then the token): a scan writes each output
-        # once per step, and on GPU every write is a kernel launch.
+        # once per step, and on GPU every write is a kernel launch. The token is for XLA:CPU
+        # (see read_token); the H100 program has no buffer copy without it, and one kernel
+        # fewer per step.
         names = [k for k, v in info.items() if jnp.ndim(v) == 0]
+        token = read_token(data) if jax.default_backend() == "cpu" else jnp.zeros((), jnp.int32)
         packed = jnp.stack([*(info[k].astype(jnp.float32) for k in names),
-                            read_token(data).astype(jnp.float32)])
+                            token.astype(jnp.float32)])
         return (agent_state, sampler_state), packed, names
 
     def static_schedule(carry, keys, step, start_phase):

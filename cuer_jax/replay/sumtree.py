@@ -94,11 +94,21 @@ def get(tree: SumTree, index: Array) -> Array:
     return tree.levels[-1][index]
 
 
-def _update_method(method: str) -> str:
-    """``method`` resolved: "native" (XLA:CPU custom call), "pallas" (GPU kernel) or "jax"."""
+def _pallas_by_default(k: int) -> bool:
+    """"auto" on a GPU: the Pallas kernels (power-of-two arity only). In rejax's hopper TD3
+    on an H100 they made a CUER iteration 12.45 ms against 14.85 with pure JAX (PER: 14.27
+    against 15.98; BENCHMARKS.md): fewer, fused launches beat XLA's per-level kernels."""
+    return jax.default_backend() == "gpu" and k & (k - 1) == 0
+
+
+def _update_method(method: str, k: int) -> str:
+    """``method`` resolved for arity ``k``: "native" (XLA:CPU custom call), "pallas" (GPU
+    kernel) or "jax"."""
     if method not in UPDATE_METHODS:
         raise ValueError(f"update method must be one of {UPDATE_METHODS}, got {method!r}")
     if method == "auto":
+        if _pallas_by_default(k):
+            return "pallas"
         return "native" if jax.default_backend() == "cpu" and native.available() else "jax"
     return method
 
@@ -123,7 +133,7 @@ def set_leaves(tree: SumTree, index: Array, value: Array, method: str = "auto") 
     levels = list(tree.levels)
     leaf = levels[-1]
     value = jnp.asarray(value, leaf.dtype)
-    method = _update_method(method)
+    method = _update_method(method, arity(tree))
     if method == "native":
         return SumTree(native.update(tree.levels, index, value, native.SET_MAX))
     if method == "pallas":
@@ -147,7 +157,7 @@ def add_to_leaves(tree: SumTree, index: Array, delta: Array | int | float,
     index = jnp.asarray(index, jnp.int32)
     levels = list(tree.levels)
     leaf = levels[-1]
-    method = _update_method(method)
+    method = _update_method(method, arity(tree))
     if method == "pallas":
         return SumTree(gpu_tree.update(tree.levels, index, delta, gpu_tree.ADD, floor))
     delta = jnp.broadcast_to(jnp.asarray(delta, leaf.dtype), index.shape)
@@ -205,12 +215,12 @@ def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -
 # GPUs, where a matmul is a separate cuBLAS launch); "cumsum" is jnp.cumsum; "pallas" does the
 # whole descent in one GPU kernel (cuer_jax.replay.gpu_tree; power-of-two arity). "auto" picks
 # per backend, from BENCHMARKS.md's measurements: native on CPU (matmul if it cannot be
-# built), masked elsewhere.
+# built), pallas on a GPU for a power-of-two arity, masked otherwise.
 PREFIX_METHODS = ("auto", "native", "matmul", "masked", "cumsum", "pallas")
 # How set_leaves / add_to_leaves write: "native" (leaves and ancestors in one XLA:CPU custom
 # call), "pallas" (leaves and ancestors in one GPU kernel), "jax" (XLA scatters for the
 # leaves, then a gather, sum and scatter per level); "auto": native on CPU when available,
-# else jax.
+# pallas on a GPU for a power-of-two arity, else jax.
 UPDATE_METHODS = ("auto", "native", "pallas", "jax")
 # A sampler's one knob for both halves (``tree_kernel``): "jax" is the pure-JAX descent (the
 # backend's prefix-sum choice) and update; the others name the same method for both.
@@ -227,12 +237,12 @@ def kernel_methods(kernel: str) -> tuple[str, str]:
     return kernel, kernel
 
 
-def _prefix_method(method: str) -> str:
+def _prefix_method(method: str, k: int) -> str:
     if method not in PREFIX_METHODS:
         raise ValueError(f"prefix method must be one of {PREFIX_METHODS}, got {method!r}")
     if method == "auto":
         if jax.default_backend() != "cpu":
-            return "masked"
+            return "pallas" if _pallas_by_default(k) else "masked"
         return "native" if native.available() else "matmul"
     return method
 
@@ -259,7 +269,7 @@ def descend(tree: SumTree, u: Array, prefix: str = "auto") -> Array:
     is taken. ``prefix`` picks how prefix sums are computed (see ``PREFIX_METHODS``).
     """
     k = arity(tree)
-    method = _prefix_method(prefix)
+    method = _prefix_method(prefix, k)
     if method == "native":
         return native.descend(tree.levels, u.astype(tree.levels[0].dtype))
     if method == "pallas":
