@@ -38,9 +38,9 @@ for stage in "$@"; do
     sumtree_table) run sumtree_table 240 python3 benchmarks/sumtree.py --arity ${ARITY:-16 32} \
           --prefix ${PREFIX:-auto} --steps 200 --repeats 5 --json "$OUT/sumtree_table.json" ;;
     trainstep) run trainstep 560 python3 benchmarks/train_step.py --preset rejax_hopper --profile \
-          --samplers ${SAMPLERS:-uniform,cuer,cuer:pallas,per,per:pallas} ;;
+          --samplers ${SAMPLERS:-uniform,cuer,cuer:jax,per,per:jax} ;;
     trainstep_cmdbuf) XLA_FLAGS="$CMDBUF" run trainstep_cmdbuf 300 python3 \
-          benchmarks/train_step.py --preset rejax_hopper --samplers ${SAMPLERS:-uniform,cuer,cuer:pallas} ;;
+          benchmarks/train_step.py --preset rejax_hopper --samplers ${SAMPLERS:-uniform,cuer,cuer:jax} ;;
     env) run env 400 python3 benchmarks/env_throughput.py --envs ant hopper \
           --num-envs 128 4096 --backend mjx ;;
     e2e) run e2e 590 python3 benchmarks/e2e_rejax.py --which ${WHICH:-ours-uniform,ours-cuer,rejax} \

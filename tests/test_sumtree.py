@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from cuer_jax.replay import gpu_tree, sumtree
+from cuer_jax.replay import gpu_tree, native, sumtree
 
 
 @pytest.mark.parametrize("capacity,arity", [(1, 2), (5, 2), (17, 4), (1000, 16), (2**10, 2)])
@@ -80,6 +80,19 @@ def test_prefix_methods_keep_zero_leaves_unreachable(prefix: str) -> None:
     u = jnp.array([0.0, 0.999, 1.0, 2.999, 3.0, tot, tot * 1.0001])
     idx = jax.jit(lambda t, x: sumtree.descend(t, x, prefix))(tree, u)
     np.testing.assert_array_equal(idx, [0, 0, 1, 1, 2, 2, 2])
+
+
+@pytest.mark.parametrize("backend,arity,expected", [
+    ("gpu", 8, ("pallas", "pallas")), ("gpu", 6, ("masked", "jax")),
+    ("cpu", 8, ("native", "native"))])
+def test_auto_methods_per_backend(monkeypatch, backend: str, arity: int, expected) -> None:
+    """"auto" resolves when traced: Pallas kernels on a GPU for a power-of-two arity (they won
+    in the H100 train step, BENCHMARKS.md), pure JAX for other arities, native on CPU."""
+    if backend == "cpu" and not native.available():
+        pytest.skip("no C++ compiler: auto falls back to pure JAX on CPU")
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    assert (sumtree._prefix_method("auto", arity), sumtree._update_method("auto", arity)) \
+        == expected
 
 
 @pytest.mark.parametrize("dtype", [jnp.int32, jnp.float32])
