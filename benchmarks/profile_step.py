@@ -32,6 +32,7 @@ from cuer_jax import loop
 SCOPES = ("env_step", "agent_act", "replay_add", "replay_sample", "replay_gather",
           "agent_update", "replay_update")
 REPLAY = ("replay_add", "replay_sample", "replay_gather", "replay_update")
+_CONTAINER = re.compile(r"\s(?:while|conditional|call)\(")  # the opcode, not custom-call
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?op_name=\"([^\"]*)\"")
 
 
@@ -43,6 +44,8 @@ def op_names(hlo_text: str) -> dict[str, str]:
         m = _INSTR.match(line)
         if m:
             name, op = m.groups()
+            if _CONTAINER.search(line):
+                op = ""  # a loop or branch: XLA:CPU traces it around its body's own events
             names[name] = op
             names.setdefault(re.sub(r"[.\-]", "_", name), op)
     return names
@@ -103,20 +106,27 @@ def trace_chunk(fn, state, save: str | None = None, tag: str = "") -> tuple:
 def group(path: str, names: dict[str, str]) -> dict:
     """Device time (µs) and launches of a trace, by scope and by (scope, kernel)."""
     by_scope, by_kernel, launches = (collections.Counter() for _ in range(3))
+    unmatched_args = collections.Counter()  # the event fields of unmatched kernels, to debug
     for e in device_events(path):
         name = e.get("args", {}).get("hlo_op") or e["name"]
-        op = names.get(name) or names.get(re.sub(r"[.\-]", "_", name))
+        op = names.get(name)
+        op = names.get(re.sub(r"[.\-]", "_", name)) if op is None else op
+        if op == "":
+            continue  # a container: its body's events are counted themselves
         if op is None:
             # XLA:CPU's thunk executor and host bookkeeping lines are not kernels.
             if "::" in name or name.startswith(("$", "Pjit", "Thunk")):
                 continue
             scope = "unmatched"
+            if len(unmatched_args) < 5:
+                unmatched_args[repr(sorted(e.get("args", {}).items()))[:300]] += 1
         else:
             scope = scope_of(op)
         by_scope[scope] += e.get("dur", 0.0)
         by_kernel[(scope, name)] += e.get("dur", 0.0)
         launches[scope] += 1
-    return {"by_scope": by_scope, "by_kernel": by_kernel, "launches": launches}
+    return {"by_scope": by_scope, "by_kernel": by_kernel, "launches": launches,
+            "unmatched_args": list(unmatched_args), "hlo_names": len(names)}
 
 
 def profile(sampler: str, overrides: list[str], iters: int, save: str | None) -> dict:
@@ -162,6 +172,15 @@ def print_tables(results: list[dict], top: int = 8) -> None:
         for (scope, name), v in ranked:
             print(f"| {scope}: {name} | {v / r['iters']:.1f} | {v / busy:.1%} |")
         print()
+        if r["launches"]["unmatched"]:
+            # Kernels whose name is no HLO instruction of the program: show what the trace
+            # calls them, so the matching in ``group`` can be mended.
+            top_unmatched = [(n, v) for (sc, n), v in r["by_kernel"].most_common()
+                             if sc == "unmatched"][:top]
+            print(f"# {r['sampler']}: unmatched kernels (of {r['hlo_names']} HLO names): "
+                  + "; ".join(f"{n} {v / r['iters']:.1f} µs/iter" for n, v in top_unmatched))
+            for args in r["unmatched_args"]:
+                print(f"#   event args: {args}")
 
 
 def main() -> None:
