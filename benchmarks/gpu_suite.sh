@@ -2,7 +2,7 @@
 # The GPU measurements of a session in one device call (see BENCHMARKS.md, "GPU").
 #   bash benchmarks/gpu_suite.sh STAGE...     stages: info gputree sumtree sumtree_table trainstep
 #                                             (trainstep also profiles: train_step.py --profile)
-#                                             trainstep_cmdbuf env e2e e2e_seeds
+#                                             trainstep_cmdbuf env e2e e2e_cmdbuf e2e_seeds
 # The device machine has jax with CUDA but not this project's other packages: wheels carried
 # in .whl/ (see BENCHMARKS.md for the list) are installed into /tmp/site first. gymnax imports
 # seaborn at module level only for rendering; an empty module stands in for it.
@@ -45,6 +45,8 @@ for stage in "$@"; do
           --num-envs 128 4096 --backend mjx ;;
     e2e) run e2e 590 python3 benchmarks/e2e_rejax.py --which ${WHICH:-ours-uniform,ours-cuer,rejax} \
           --json "$OUT/e2e.json" ;;
+    e2e_cmdbuf) XLA_FLAGS="$CMDBUF" run e2e_cmdbuf 590 python3 benchmarks/e2e_rejax.py \
+          --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_cmdbuf.json" ;;  # both sides
     e2e_seeds) run e2e_seeds 590 python3 benchmarks/e2e_rejax.py --seeds 16 \
           --total-steps ${STEPS:-262144} --which ${WHICH:-ours-cuer,rejax} --json "$OUT/e2e_seeds.json" ;;
     *) echo "unknown stage $stage"; exit 2 ;;
