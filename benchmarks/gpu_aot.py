@@ -107,6 +107,13 @@ def _scope(rest: str) -> str:
     return profile_step.scope_of(m.group(1)) if m else "other"
 
 
+def _branches(rest: str) -> list[str]:
+    """The branch computations a conditional instruction's text names."""
+    names = re.findall(r"%([\w.\-]+)", rest.split("branch_computations=")[-1]
+                       .split("}")[0]) if "branch_computations" in rest else []
+    return names + re.findall(r"(?:true|false)_computation=%?([\w.\-]+)", rest)
+
+
 def launches(comps: dict, name: str, branch: str = "min", skip: frozenset | set = frozenset()
              ) -> collections.Counter:
     """Kernels one execution of computation ``name`` launches, by scope; a while loop with a
@@ -127,11 +134,7 @@ def launches(comps: dict, name: str, branch: str = "min", skip: frozenset | set 
                 counts[k] += v * (int(trips.group(1)) if trips else 1)
             counts["while (cond)"] += int(trips.group(1)) if trips else 1
         elif op == "conditional":
-            names = re.findall(r"%([\w.\-]+)", rest.split("branch_computations=")[-1]
-                               .split("}")[0]) if "branch_computations" in rest else []
-            names += [m.group(1) for m in re.finditer(
-                r"(?:true|false)_computation=%?([\w.\-]+)", rest)]
-            options = [launches(comps, b, branch, skip) for b in names]
+            options = [launches(comps, b, branch, skip) for b in _branches(rest)]
             if options:
                 pick = min if branch == "min" else max
                 counts.update(pick(options, key=lambda c: sum(c.values())))
@@ -157,8 +160,9 @@ def innermost_loops(comps: dict) -> dict[str, int]:
         for _, op, rest in comps[name]:
             if op == "while":
                 return True
-            for callee in re.findall(r"(?:to_apply|branch_computations|true_computation|"
-                                     r"false_computation)=\{?%?([\w.\-]+)", rest):
+            callees = (_branches(rest) if op == "conditional"
+                       else re.findall(r"to_apply=%?([\w.\-]+)", rest))
+            for callee in callees:
                 if callee in comps and callee not in seen and has_loop(callee, (*seen, name)):
                     return True
         return False
