@@ -28,13 +28,13 @@ EVAL_EPISODES = 128
 
 
 def ours(sampler: str, seeds: int, total_steps: int) -> dict:
-    from train_step import PRESETS, sampler_overrides  # benchmarks/ is on sys.path
+    from train_step import PRESETS, make_train, sampler_overrides  # benchmarks/ is on sys.path
 
     overrides = [*PRESETS["rejax_hopper"], *sampler_overrides(sampler), f"seeds={seeds}",
                  f"total_steps={total_steps}", f"eval_every={min(EVAL_EVERY, total_steps)}",
                  f"eval_episodes={EVAL_EPISODES}", "progress=false"]
     cfg = C.load(overrides)
-    trainer = loop.make_train(cfg)
+    trainer = make_train(cfg, sampler)
     t0 = time.perf_counter()
     init = jax.jit(jax.vmap(trainer.init))
     state = init(loop.seed_keys(cfg.seed, seeds))

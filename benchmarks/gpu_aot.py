@@ -222,7 +222,7 @@ def sumtree_table(sharding, arities, prefixes, batch: int, capacity: int, seeds:
 def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
                 show: tuple[str, ...] = ()) -> None:
     import profile_step
-    from train_step import sampler_overrides
+    from train_step import make_train, sampler_overrides
 
     from cuer_jax import config as C
     from cuer_jax import loop
@@ -239,7 +239,7 @@ def train_table(sharding, samplers: list[str], overrides: list[str], seeds: int,
     for sampler in samplers:
         cfg = C.load([*overrides, *sampler_overrides(sampler), f"seeds={seeds}"])
         with tracing_for_gpu():
-            trainer = loop.make_train(cfg)
+            trainer = make_train(cfg, sampler)
             state = jax.eval_shape(jax.vmap(trainer.init), loop.seed_keys(0, cfg.seeds))
         t0 = time.perf_counter()
         hlo = compile_for(loop.vmap_train_chunk(trainer.train_chunk), (state,), sharding)

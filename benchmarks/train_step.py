@@ -10,8 +10,10 @@ gradient steps): what is left of a row's time is learning and sampling.
     python benchmarks/train_step.py algo=sac buffer_capacity=100000 env.num_envs=4 grad_steps=4
     python benchmarks/train_step.py --preset rejax_hopper            # rejax's tuned TD3 config
 
-Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c`` (``cuer:pallas``
-sets ``sampler.tree_kernel``), ``--repeats R``,
+Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c`` (each
+``name[:kernel][/arity][@interleaved]``: ``cuer:pallas`` sets ``sampler.tree_kernel``,
+``cuer/32`` ``sampler.arity``, and ``@interleaved`` drops the sampler's ``sample_ahead`` so
+each gradient step samples and updates the sampler in the update loop), ``--repeats R``,
 ``--profile`` (also trace one timed chunk per sampler and print where its device time goes,
 grouped by named scope: ``profile_step.py``; the compiled HLO is read from an XLA dump, so
 nothing is compiled twice).
@@ -49,9 +51,29 @@ PRESETS = {
 
 
 def sampler_overrides(spec: str) -> list[str]:
-    """``"cuer"`` or ``"cuer:pallas"`` (sampler, then its ``tree_kernel``) as overrides."""
+    """``"cuer"``, ``"cuer:pallas"``, ``"cuer/16"`` (sampler, its ``tree_kernel``, its arity;
+    any ``@mode`` suffix ignored) as overrides."""
+    spec = spec.partition("@")[0]
+    spec, _, arity = spec.partition("/")
     name, _, kernel = spec.partition(":")
-    return [f"sampler={name}", *([f"sampler.tree_kernel={kernel}"] if kernel else [])]
+    return [f"sampler={name}", *([f"sampler.tree_kernel={kernel}"] if kernel else []),
+            *([f"sampler.arity={arity}"] if arity else [])]
+
+
+def make_train(cfg, spec: str):
+    """``loop.make_train``; a ``@interleaved`` spec builds the sampler without
+    ``sample_ahead`` (the update loop then samples and updates it every gradient step)."""
+    mode = spec.partition("@")[2]
+    if mode not in ("", "interleaved"):
+        raise SystemExit(f"unknown sampler mode @{mode} in {spec!r}: only @interleaved")
+    if not mode:
+        return loop.make_train(cfg)
+    build = loop.build_sampler
+    loop.build_sampler = lambda config: build(config)._replace(sample_ahead=None)
+    try:
+        return loop.make_train(cfg)
+    finally:
+        loop.build_sampler = build
 
 
 def time_chunk(fns, state, chunk: str, repeats: int):
@@ -77,7 +99,7 @@ def dumped_hlo(dump_dir: str) -> str:
 def time_sampler(sampler: str, overrides: list[str], repeats: int, env_only: bool,
                  dump_dir: str | None = None):
     cfg = C.load([*BASE, *sampler_overrides(sampler), *overrides])
-    trainer = loop.make_train(cfg)
+    trainer = make_train(cfg, sampler)
     fns = loop.compile_trainer(trainer)
     state = fns.init(loop.seed_keys(0, cfg.seeds))
     t0 = time.perf_counter()

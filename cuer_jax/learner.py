@@ -64,22 +64,30 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         return state._replace(sampler=sampler_state, env_steps=state.env_steps + e), slots
 
     period = agent.update_period
+    ahead = sampler.sample_ahead is not None
 
-    def grad_step(carry, step_key, storage, pending, pending_slots, phase):
+    def grad_step(carry, step_input, storage, pending, pending_slots, phase):
         """One gradient step reading the buffer as if ``pending`` were already stored;
+        ``step_input``: the step's key, or (update key, batch) when the batches were drawn
+        ahead (``Sampler.sample_ahead``: the carry then holds no sampler state);
         ``phase``: the update's static phase (``Agent.update``) or None."""
         agent_state, sampler_state = carry
-        k_sample, k_update = jax.random.split(step_key)
         # Named scopes only label the compiled ops (benchmarks/profile_step.py groups device
         # time by them); they change no computation.
-        with jax.named_scope("replay_sample"):
-            batch = sampler.sample(sampler_state, k_sample)
+        if ahead:
+            k_update, batch = step_input
+        else:
+            k_sample, k_update = jax.random.split(step_input)
+            with jax.named_scope("replay_sample"):
+                batch = sampler.sample(sampler_state, k_sample)
         with jax.named_scope("replay_gather"):
             data = replay_storage.gather_pending(storage, batch.indices, pending, pending_slots)
         with jax.named_scope("agent_update"):
             agent_state, info = agent.update(agent_state, data, batch.weights, k_update, phase)
-        with jax.named_scope("replay_update"):
-            sampler_state = sampler.on_sampled(sampler_state, batch.indices, info["td_error"])
+        if not ahead:
+            with jax.named_scope("replay_update"):
+                sampler_state = sampler.on_sampled(sampler_state, batch.indices,
+                                                   info["td_error"])
         # One float32 vector per step (scalars, then the token): a scan writes each output
         # once per step, and on GPU every write is a kernel launch. The token is for XLA:CPU
         # (see read_token); the H100 program has no buffer copy without it, and one kernel
@@ -90,24 +98,25 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
                             token.astype(jnp.float32)])
         return (agent_state, sampler_state), packed, names
 
-    def static_schedule(carry, keys, step, start_phase):
+    def static_schedule(carry, inputs, step, start_phase):
         """G steps whose phases are known while tracing (``start_phase`` an int: step i has
         phase ``(start_phase + i) % period``; None: each update branches at run time).
-        Returns the carry, rows ``[G, k]`` and the row names."""
+        ``inputs``: the steps' inputs, leading axis G. Returns the carry, rows ``[G, k]`` and
+        the row names."""
         def phase_of(i: int) -> int | None:
             return None if start_phase is None else (start_phase + i) % period
 
-        def unrolled(carry, step_keys, first: int):
+        def unrolled(carry, step_inputs, first: int):
             rows, names = [], []
-            for j in range(step_keys.shape[0]):
-                carry, packed, names = step(carry, step_keys[j], phase_of(first + j))
+            for j in range(_length(step_inputs)):
+                carry, packed, names = step(carry, _row(step_inputs, j), phase_of(first + j))
                 rows.append(packed)
             return carry, rows, names
 
         if g <= UNROLL_GRAD_STEPS:
             # Unrolled: a nested while loop that reads the storage made XLA copy the whole
             # buffer into it every iteration.
-            carry, rows, names = unrolled(carry, keys, 0)
+            carry, rows, names = unrolled(carry, inputs, 0)
             return carry, jnp.stack(rows), names
         # A scan whose body is one period of steps, so every step's phase is static; the
         # steps before the first phase-0 step and after the last whole period unrolled.
@@ -115,26 +124,26 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         cycle = 1 if start_phase is None else period
         trips = (g - lead) // cycle
         tail = lead + trips * cycle
-        carry, rows, names = unrolled(carry, keys[:lead], 0)
+        carry, rows, names = unrolled(carry, _rows(inputs, 0, lead), 0)
         parts = [jnp.stack(rows)] if rows else []
         if trips:
             learnt = []  # the row names, learnt when the scan traces its body
 
-            def scan_body(carry, cycle_keys):
-                carry, cycle_rows, step_names = unrolled(carry, cycle_keys, lead)
+            def scan_body(carry, cycle_inputs):
+                carry, cycle_rows, step_names = unrolled(carry, cycle_inputs, lead)
                 learnt[:] = step_names
                 return carry, jnp.stack(cycle_rows)
 
-            carry, cycles = jax.lax.scan(
-                scan_body, carry, keys[lead:tail].reshape(trips, cycle, *keys.shape[1:]))
+            carry, cycles = jax.lax.scan(scan_body, carry, jax.tree.map(
+                lambda x: x.reshape(trips, cycle, *x.shape[1:]), _rows(inputs, lead, tail)))
             names = learnt
             parts.append(cycles.reshape(trips * cycle, -1))
-        carry, rows, tail_names = unrolled(carry, keys[tail:], tail)
+        carry, rows, tail_names = unrolled(carry, _rows(inputs, tail, g), tail)
         parts.extend([jnp.stack(rows)] if rows else [])
         return carry, parts[0] if len(parts) == 1 else jnp.concatenate(parts), \
             tail_names or names
 
-    def run_time_schedule(carry, keys, step, start_phase):
+    def run_time_schedule(carry, inputs, step, start_phase):
         """G steps from ``start_phase`` (int32 ``[]``, unbatched), every update compiled with a
         static phase: while loops whose trip counts the phase sets run, in order, the steps
         before the first phase-0 step (one loop per phase, 0 or 1 trips), whole periods, and
@@ -142,12 +151,12 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         XLA copy the sampler's capacity-sized arrays into its branches every iteration.)"""
         learnt = []
 
-        def probe(carry, step_key):
-            _, packed, names = step(carry, step_key, 0)
+        def probe(carry, step_input):
+            _, packed, names = step(carry, step_input, 0)
             learnt[:] = names
             return packed
 
-        width = jax.eval_shape(probe, carry, keys[0]).shape[0]
+        width = jax.eval_shape(probe, carry, _row(inputs, 0)).shape[0]
 
         def run(state, first, count, phases):
             """``count`` repetitions of steps with static ``phases``, from step ``first``."""
@@ -155,7 +164,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
                 carry, rows = state
                 for j, phase in enumerate(phases):
                     i = first + t * len(phases) + j
-                    carry, packed, _ = step(carry, keys[i], phase)
+                    carry, packed, _ = step(carry, _row(inputs, i), phase)
                     rows = rows.at[i].set(packed)
                 return carry, rows
 
@@ -176,23 +185,33 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
 
     def run_grad_steps(agent_state, sampler_state, storage, pending, pending_slots, key,
                        phase):
-        """G gradient steps; ``phase`` (``learn``) picks the schedule. Returns the carry, the
-        per-step scalar infos ``[G]`` and the read token (``read_token``)."""
-        def step(carry, step_key, step_phase):
-            return grad_step(carry, step_key, storage, pending, pending_slots, step_phase)
+        """G gradient steps; ``phase`` (``learn``) picks the schedule. Returns the agent and
+        sampler states, the per-step scalar infos ``[G]`` and the read token (``read_token``)."""
+        def step(carry, step_input, step_phase):
+            return grad_step(carry, step_input, storage, pending, pending_slots, step_phase)
 
         keys = jax.random.split(key, g)
-        carry = (agent_state, sampler_state)
+        if ahead:
+            # The keys each step would split for itself; all G batches first, so the update
+            # loop carries no sampler state (on a GPU, CUER's G draws are one kernel).
+            sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
+            with jax.named_scope("replay_sample"):
+                sampler_state, batches = sampler.sample_ahead(sampler_state, sample_keys)
+            inputs, carry = (update_keys, batches), (agent_state, None)
+        else:
+            inputs, carry = keys, (agent_state, sampler_state)
         if period == 1 or (phase is not None and g % period == 0):
             # Every iteration starts at phase 0: the agent's step advances by G from 0.
-            carry, packed, names = static_schedule(carry, keys, step, 0)
+            carry, packed, names = static_schedule(carry, inputs, step, 0)
         elif phase is None:
-            carry, packed, names = static_schedule(carry, keys, step, None)
+            carry, packed, names = static_schedule(carry, inputs, step, None)
         else:
             with jax.named_scope("update_schedule"):
-                carry, packed, names = run_time_schedule(carry, keys, step, phase)
+                carry, packed, names = run_time_schedule(carry, inputs, step, phase)
+        agent_state = carry[0]
+        sampler_state = sampler_state if ahead else carry[1]
         infos = {k: packed[:, i] for i, k in enumerate(names)}
-        return carry, infos, packed[:, -1].sum().astype(jnp.int32)
+        return agent_state, sampler_state, infos, packed[:, -1].sum().astype(jnp.int32)
 
     def check(transition: Transition) -> None:
         chex.assert_shape([transition.obs, transition.next_obs], (e, obs_dim))
@@ -225,7 +244,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         """
         check(transition)
         state, slots = register(state)
-        (agent_state, sampler_state), infos, token = run_grad_steps(
+        agent_state, sampler_state, infos, token = run_grad_steps(
             state.agent, state.sampler, state.storage, transition, slots, key, phase)
         # cursor + token == cursor: the write now depends on every batch read (see read_token).
         storage = state.storage._replace(cursor=state.storage.cursor + token)
@@ -249,6 +268,19 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         return replay.reset_window(state.sampler), metrics
 
     return Learner(init, store, learn, summarise, e, g)
+
+
+def _length(inputs: Any) -> int:
+    return jax.tree.leaves(inputs)[0].shape[0]
+
+
+def _row(inputs: Any, i: int | Array) -> Any:
+    """Step ``i``'s input (each leaf's row ``i``)."""
+    return jax.tree.map(lambda x: x[i], inputs)
+
+
+def _rows(inputs: Any, start: int, stop: int) -> Any:
+    return jax.tree.map(lambda x: x[start:stop], inputs)
 
 
 def read_token(data: Any) -> Array:

@@ -428,3 +428,50 @@ def test_no_retracing_and_vmapped_seeds_differ(name: str) -> None:
         key, sub = jax.random.split(key)
         state2, idx = step(state2, jax.random.split(sub, seeds), jnp.int32(t))
         np.testing.assert_array_equal(idx, all_idx[t])
+
+
+@pytest.mark.parametrize("name", ["uniform", "cuer", "cuer_stratified", "cuer_pallas",
+                                  "uniform+cer", "cuer+cer"])
+def test_sample_ahead_equals_sample_then_on_sampled(name: str) -> None:
+    """``sample_ahead`` (the trainer's path for samplers that ignore TD errors) gives the
+    batches and state of G calls of ``sample`` then ``on_sampled`` with the same keys: while
+    filling, once full (overwrites), and after the quota total ran dry (CUER's uniform
+    fallback; the Pallas draw kernel interpreted). PER has none."""
+    base, _, extra = name.partition("+")
+    kernel = "pallas" if base == "cuer_pallas" else "auto"
+    sampler = (replay.uniform(64, 8) if base == "uniform" else
+               replay.cuer(64, 8, initial_quota=3, stratified=base == "cuer_stratified",
+                           tree_kernel=kernel))
+    if extra:
+        sampler = replay.cer(sampler, 2)
+    assert replay.per(64, 8).sample_ahead is None
+
+    sample, on_sampled = jax.jit(sampler.sample), jax.jit(sampler.on_sampled)
+
+    def one_by_one(state, keys):
+        batches = []
+        for key in keys:
+            batch = sample(state, key)
+            state = on_sampled(state, batch.indices, jnp.ones(8))
+            batches.append(batch)
+        return state, jax.tree.map(lambda *x: jnp.stack(x), *batches)
+
+    ahead = jax.jit(sampler.sample_ahead)
+    state = sampler.init()
+    on_add = jax.jit(sampler.on_add)
+    for t in range(8):  # 8 x 16 adds: fills, then overwrites the 64 slots
+        state = on_add(state, (t * 16 + jnp.arange(16, dtype=jnp.int32)) % 64)
+        keys = jax.random.split(jax.random.PRNGKey(t), 5 if t % 2 else 16)
+        a_state, a = one_by_one(state, keys)
+        b_state, b = ahead(state, keys)
+        np.testing.assert_array_equal(a.indices, b.indices, err_msg=f"round {t}")
+        np.testing.assert_array_equal(a.weights, b.weights)
+        for path, x in jax.tree_util.tree_flatten_with_path(a_state)[0]:
+            y = dict(jax.tree_util.tree_flatten_with_path(b_state)[0])[path]
+            if jnp.issubdtype(x.dtype, jnp.floating):  # the age window's sum of batch means
+                np.testing.assert_allclose(x, y, rtol=1e-6, err_msg=str(path))
+            else:
+                np.testing.assert_array_equal(x, y, err_msg=str(path))
+        state = b_state
+    if base.startswith("cuer"):  # 16 draws of 8 per 16 x 3 quota added: it ran dry
+        assert int(state.fallback_batches) > 0

@@ -334,9 +334,65 @@ def test_pallas_kernels_lower_to_triton_for_gpus(dtype) -> None:
     idx = jnp.zeros((2, 256), jnp.int32)
 
     def step(t, x, i):
-        return (gpu_tree.descend(t.levels, x, interpret=False),
-                gpu_tree.update(t.levels, i, x, gpu_tree.SET, interpret=False),
-                gpu_tree.update(t.levels, i, x, gpu_tree.ADD, 0, interpret=False))
+        out = (gpu_tree.descend(t.levels, x, interpret=False),
+               gpu_tree.update(t.levels, i, x, gpu_tree.SET, interpret=False),
+               gpu_tree.update(t.levels, i, x, gpu_tree.ADD, 0, interpret=False))
+        if dtype == jnp.int32:  # CUER's G-batch draw kernel
+            words = jnp.zeros((8, 2, 256), jnp.uint32)
+            out += (gpu_tree.draw_and_consume(t.levels, words, jnp.int32(9), interpret=False),)
+        return out
 
     lowered = jax.jit(jax.vmap(step)).trace(tree, u, idx).lower(lowering_platforms=("cuda",))
-    assert lowered.as_text().count("__gpu$xla.gpu.triton") == 3
+    assert lowered.as_text().count("__gpu$xla.gpu.triton") == (4 if dtype == jnp.int32 else 3)
+
+
+@pytest.mark.parametrize("capacity,arity,batch", [(1000, 8, 64), (77, 4, 20), (4096, 16, 256)])
+def test_draw_kernel_matches_the_scan(capacity: int, arity: int, batch: int) -> None:
+    """CUER's G-batch draw kernel (Pallas, interpreted here) and the scan of descend then
+    add -1 (floor 0) give the same indices, totals and trees, two vmapped seeds with small
+    quotas (so leaves hit zero and duplicates clamp), and a zero total draws uniformly."""
+    rng = np.random.default_rng(capacity)
+    trees = jax.vmap(lambda v: sumtree.from_leaves(v, arity))(
+        jnp.asarray(rng.integers(0, 3, (2, capacity)), jnp.int32))
+    words = jnp.asarray(rng.integers(0, 2**32, (2, 6, 2, batch), dtype=np.uint64), jnp.uint32)
+    size = jnp.array([capacity, capacity // 2], jnp.int32)
+    methods = sumtree.kernel_methods("jax")
+    scan = jax.jit(jax.vmap(lambda t, w, s: sumtree.draw_and_consume(t, w, s, *methods)))
+    kernel = jax.jit(jax.vmap(lambda t, w, s: gpu_tree.draw_and_consume(
+        t.levels, w, s, interpret=True)))
+    (tree_a, idx_a, before_a), (levels_b, idx_b, before_b) = scan(trees, words, size), \
+        kernel(trees, words, size)
+    for x, y in zip(tree_a.levels, levels_b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(idx_a, idx_b)
+    np.testing.assert_array_equal(before_a, before_b)
+    # Each step lowers the total by the draws that found quota; the leaves stay the sums.
+    assert (np.diff(np.asarray(before_a), axis=1) < 0).all()
+    np.testing.assert_array_equal(tree_a.levels[0][:, 0], tree_a.levels[-1].sum(axis=1))
+    empty = sumtree.init(100, jnp.int32, 8)
+    for draw in (lambda w: sumtree.draw_and_consume(empty, w, jnp.int32(10), *methods),
+                 lambda w: (None, *gpu_tree.draw_and_consume(empty.levels, w, jnp.int32(10),
+                                                             interpret=True)[1:])):
+        _, idx, before = draw(words[0, :2, :, :32])
+        assert set(np.asarray(idx).ravel()) <= set(range(10)) and (np.asarray(before) == 0).all()
+    with pytest.raises(ValueError, match="needs an int32 tree"):
+        sumtree.draw_and_consume(sumtree.init(10), words[0], jnp.int32(1))
+
+
+def test_points_below_is_floor_of_the_64_bit_product() -> None:
+    """``points.below`` = floor((hi * 2**32 + lo) * span / 2**64), checked against Python
+    integers at the edges (all-ones words, spans 1, 2**16 +- 1, 2**31 - 1)."""
+    from cuer_jax.replay import points
+
+    rng = np.random.default_rng(0)
+    hi = rng.integers(0, 2**32, 2000, dtype=np.uint64)
+    lo = rng.integers(0, 2**32, 2000, dtype=np.uint64)
+    hi[:2], lo[:2], hi[2], lo[2] = 2**32 - 1, 2**32 - 1, 0, 0
+    for span in (1, 2, 3, 2**16 - 1, 2**16, 2**16 + 1, 123_456_789, 2**31 - 1):
+        got = np.asarray(points.below(jnp.asarray(hi, jnp.uint32), jnp.asarray(lo, jnp.uint32),
+                                      jnp.int32(span)))
+        want = [((int(h) << 32 | int(low)) * span) >> 64 for h, low in zip(hi, lo, strict=True)]
+        np.testing.assert_array_equal(got, want, err_msg=str(span))
+    words = points.draw_words(jax.random.PRNGKey(0), (60_000,))
+    counts = np.bincount(np.asarray(points.below(words[0], words[1], jnp.int32(6))), minlength=6)
+    assert _chi_square(counts, np.full(6, 10_000.0)) > 1e-3

@@ -141,6 +141,42 @@ def test_static_update_schedule_matches_the_run_time_branch(grad_steps: int) -> 
         np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4)
 
 
+@pytest.mark.parametrize("sampler,grad_steps", [("cuer", 4), ("cuer_cer", 3)])
+def test_drawing_ahead_trains_like_sampling_in_the_update_loop(monkeypatch, sampler: str,
+                                                              grad_steps: int) -> None:
+    """Samplers that ignore TD errors draw an iteration's G batches before its G updates
+    (``Sampler.sample_ahead``): the same batches, so the same agent (to rounding) and the
+    same sampler state as sampling and updating the sampler inside the update loop (G = 4:
+    TD3's run-time phase schedule; 3: unrolled, CER's scan over CUER's sample)."""
+    cfg = C.load(["algo.hidden_sizes=[16,16]", "buffer_capacity=200", "batch_size=32",
+                  f"grad_steps={grad_steps}", "algo.policy_delay=3", "env.num_envs=4",
+                  "log_every=40", "eval_every=1000", "warmup_steps=120", "total_steps=1000",
+                  "seeds=2", f"sampler={sampler}"])
+    ahead = loop.make_train(cfg)
+    build = loop.build_sampler
+    monkeypatch.setattr(loop, "build_sampler",
+                        lambda config: build(config)._replace(sample_ahead=None))
+    interleaved = loop.make_train(cfg)
+    results = []
+    for trainer in (ahead, interleaved):
+        state = jax.jit(jax.vmap(trainer.init))(loop.seed_keys(0, 2))
+        state, _ = jax.jit(jax.vmap(trainer.warmup_chunk))(state)
+        chunk = jax.jit(loop.vmap_train_chunk(trainer.train_chunk))
+        for _ in range(3):  # 30 iterations of 4 adds after 120: the 200 slots wrap
+            state, metrics = chunk(state)
+        results.append((state, metrics))
+    (a, metrics_a), (b, metrics_b) = results
+    for x, y in zip(jax.tree.leaves(a.sampler), jax.tree.leaves(b.sampler), strict=True):
+        if jnp.issubdtype(x.dtype, jnp.floating):  # the age window's sum of batch means
+            np.testing.assert_allclose(x, y, rtol=1e-5)
+        else:
+            np.testing.assert_array_equal(x, y)
+    for x, y in zip(jax.tree.leaves(a.agent), jax.tree.leaves(b.agent), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(metrics_a["critic_loss"], metrics_b["critic_loss"], rtol=1e-4)
+    assert int(a.sampler.stats.use_count.sum()) > 0
+
+
 @pytest.mark.parametrize("sampler,envs", [("cuer", 1), ("per", 1), ("uniform_cer", 4)])
 def test_train_chunk_copies_no_capacity_sized_array(sampler: str, envs: int) -> None:
     """The replay state is updated in place: the compiled chunk holds no copy of any array

@@ -10,6 +10,10 @@ Data flow per gradient step::
     batch = sampler.sample(state, key)  -> data = storage.gather(batch.indices)
     td_error = agent.update(data, batch.weights)
     state = sampler.on_sampled(state, batch.indices, td_error)
+
+A sampler whose ``on_sampled`` ignores the TD errors (uniform, CUER) also has
+``sample_ahead``: the G batches of an iteration drawn (and consumed) before the G agent
+updates, with the same results; the trainer then leaves the sampler out of the update loop.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 Array = jax.Array
@@ -40,6 +45,24 @@ class Sampler(NamedTuple):
     batch_size: int
     capacity: int
     name: str
+    # (state, keys [G]) -> (state, SampleBatch [G, B]): G x (sample(keys[t]), on_sampled) in
+    # one call. None when the draws depend on the agent's TD errors (PER).
+    sample_ahead: Callable[[SamplerState, Array], tuple[SamplerState, SampleBatch]] | None = None
+
+
+def scan_ahead(sample: Callable[[SamplerState, Array], SampleBatch],
+               on_sampled: Callable[[SamplerState, Array, Array], SamplerState]
+               ) -> Callable[[SamplerState, Array], tuple[SamplerState, SampleBatch]]:
+    """``sample_ahead`` as a scan of ``sample`` then ``on_sampled`` (TD errors of zero) for a
+    sampler that ignores them; batches ``[G, B]``."""
+    def sample_ahead(state: SamplerState, keys: Array) -> tuple[SamplerState, SampleBatch]:
+        def step(state, key):
+            batch = sample(state, key)
+            return on_sampled(state, batch.indices, jnp.zeros(batch.weights.shape)), batch
+
+        return jax.lax.scan(step, state, keys)
+
+    return sample_ahead
 
 
 class ReplayConfigError(ValueError):

@@ -30,6 +30,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from cuer_jax.replay import points
+
 Array = jax.Array
 
 _MIN_BLOCK = 32  # one warp: smaller Triton blocks gain nothing
@@ -84,9 +86,9 @@ def _call(kernel, out_shape, name: str, interpret: bool, **kwargs):
         compiler_params=None if interpret else plgpu.CompilerParams(num_warps=4), **kwargs)
 
 
-def _descend_kernel(*refs, arity: int, depth: int, interpret: bool):
-    levels, u_ref, out_ref = refs[:depth], refs[depth], refs[depth + 1]
-    u = u_ref[...]
+def _walk_down(levels, u: Array, arity: int, interpret: bool, fresh: bool = False) -> Array:
+    """Leaf index of each point ``u`` [P]; ``levels``: the refs below the root, root side
+    first. ``fresh``: read nodes this kernel wrote (volatile loads)."""
     zero = jnp.zeros_like(u)
     node = jnp.zeros(u.shape, jnp.int32)
     for level in levels:
@@ -95,7 +97,7 @@ def _descend_kernel(*refs, arity: int, depth: int, interpret: bool):
         first = jnp.full(u.shape, arity, jnp.int32)
         last_positive = jnp.zeros(u.shape, jnp.int32)
         for j in range(arity):
-            child = _load(level, base + j, interpret)
+            child = _load(level, base + j, interpret, fresh)
             after = run + child
             positive = child > 0
             hit = positive & (after > u) & (first == arity)
@@ -108,7 +110,12 @@ def _descend_kernel(*refs, arity: int, depth: int, interpret: bool):
         # Past the right edge stays past the right edge (u = the child's mass), as in sumtree.
         u = jnp.where(found, jnp.maximum(u - left, 0), last_mass)
         node = base + jnp.where(found, first, last_positive)
-    out_ref[...] = node
+    return node
+
+
+def _descend_kernel(*refs, arity: int, depth: int, interpret: bool):
+    levels, u_ref, out_ref = refs[:depth], refs[depth], refs[depth + 1]
+    out_ref[...] = _walk_down(levels, u_ref[...], arity, interpret)
 
 
 def descend(levels: tuple[Array, ...], u: Array, interpret: bool | None = None) -> Array:
@@ -128,6 +135,42 @@ SET, ADD = "set", "add"  # update ops: write the largest duplicate value / accum
 _CHUNK = 32  # batch entries compared per step when combining duplicates
 
 
+def _identity(op: str, dtype) -> Array:
+    if op == SET:
+        return jnp.asarray(jnp.iinfo(dtype).min if jnp.issubdtype(dtype, jnp.integer)
+                           else -jnp.inf, dtype)
+    return jnp.asarray(0, dtype)
+
+
+def _combined(index: Array, window, chunks: int, op: str, dtype) -> Array:
+    """For each lane, the max (SET) or sum (ADD) of the values of every lane with its index
+    (its duplicates, itself included), so duplicates compute equal results and plain stores
+    need no atomics. ``window(c)``: (indices, values) [CHUNK] of lanes c * CHUNK onwards."""
+    identity = _identity(op, dtype)
+
+    def combine(c, acc):
+        other, vals = window(c)
+        vals = jnp.where(index[:, None] == other[None, :], vals[None, :], identity)  # [P, CHUNK]
+        return jnp.maximum(acc, vals.max(axis=1)) if op == SET else acc + vals.sum(axis=1)
+
+    return jax.lax.fori_loop(0, chunks, combine, jnp.full(index.shape, identity, dtype))
+
+
+def _write_up(levels, index: Array, new: Array, arity: int, interpret: bool) -> None:
+    """Write leaves ``index`` = ``new`` and recompute their ancestors, level by level.
+    Duplicate leaves and parents all write equal values: plain stores, no atomics."""
+    levels[-1][index] = new
+    node = index
+    for d in range(len(levels) - 2, -1, -1):
+        _barrier(interpret)  # level d + 1 was written by this kernel's threads: wait for all
+        node = node // arity
+        base = node * arity
+        total = _load(levels[d + 1], base, interpret, fresh=True)
+        for j in range(1, arity):
+            total = total + _load(levels[d + 1], base + j, interpret, fresh=True)
+        levels[d][node] = total
+
+
 def _update_kernel(*refs, arity: int, n: int, op: str, floor, const, batch: int,
                    interpret: bool):
     pl, _ = _pallas()
@@ -136,27 +179,17 @@ def _update_kernel(*refs, arity: int, n: int, op: str, floor, const, batch: int,
     leaf = levels[-1]
     index = index_ref[...]
     dtype = leaf.dtype
-    if op == SET:
-        identity = jnp.iinfo(dtype).min if jnp.issubdtype(dtype, jnp.integer) else -jnp.inf
-    else:
-        identity = 0
-    identity = jnp.asarray(identity, dtype)
     lane = jnp.arange(_CHUNK, dtype=jnp.int32)
 
-    # Every lane combines the values of all lanes with its index (its duplicates, itself
-    # included), so duplicates compute equal results and plain stores need no atomics.
-    def combine(c, acc):
-        window = pl.ds(c * _CHUNK, _CHUNK)
-        same = index[:, None] == index_ref[window][None, :]  # [P, CHUNK]
+    def window(c):
+        span = pl.ds(c * _CHUNK, _CHUNK)
         if const is None:
-            vals = value_ref[window]
-        else:  # one value for every real entry; padding (past ``batch``) adds nothing
-            vals = jnp.where(c * _CHUNK + lane < batch, jnp.asarray(const, dtype), identity)
-        vals = jnp.where(same, vals[None, :], identity)
-        return jnp.maximum(acc, vals.max(axis=1)) if op == SET else acc + vals.sum(axis=1)
+            return index_ref[span], value_ref[span]
+        # One value for every real entry; padding (past ``batch``) adds nothing.
+        return index_ref[span], jnp.where(c * _CHUNK + lane < batch, jnp.asarray(const, dtype),
+                                          _identity(op, dtype))
 
-    combined = jax.lax.fori_loop(0, index.shape[0] // _CHUNK, combine,
-                                 jnp.full(index.shape, identity, dtype))
+    combined = _combined(index, window, index.shape[0] // _CHUNK, op, dtype)
     if op == SET:
         new = combined
     else:
@@ -164,17 +197,7 @@ def _update_kernel(*refs, arity: int, n: int, op: str, floor, const, batch: int,
         if floor is not None:
             new = jnp.maximum(new, jnp.asarray(floor, dtype))
         _barrier(interpret)  # every lane has read its old leaf before any lane writes
-    leaf[index] = new
-    node = index
-    for d in range(n - 2, -1, -1):
-        _barrier(interpret)  # level d + 1 was written by this kernel's threads: wait for all
-        node = node // arity
-        base = node * arity
-        total = _load(levels[d + 1], base, interpret, fresh=True)
-        for j in range(1, arity):
-            total = total + _load(levels[d + 1], base + j, interpret, fresh=True)
-        # Duplicate parents all write the same sum: plain stores, no atomics.
-        levels[d][node] = total
+    _write_up(levels, index, new, arity, interpret)
 
 
 def update(levels: tuple[Array, ...], index: Array, value: Array | int | float, op: str,
@@ -207,3 +230,69 @@ def update(levels: tuple[Array, ...], index: Array, value: Array | int | float, 
                 "cuer_sumtree_update", interpret,
                 input_output_aliases={i: i for i in range(n)})(*levels, *operands)
     return tuple(out)
+
+
+def _draw_kernel(*refs, arity: int, n: int, steps: int, batch: int, interpret: bool):
+    words_ref, size_ref = refs[n], refs[n + 1]
+    levels = refs[n + 2:2 * n + 2]
+    index_ref, before_ref = refs[2 * n + 2], refs[2 * n + 3]
+    width = index_ref.shape[0] // steps
+    lane = jnp.arange(width, dtype=jnp.int32)
+    chunk_lane = jnp.arange(_CHUNK, dtype=jnp.int32)
+    zeros = jnp.zeros((width,), jnp.int32)
+    dtype = levels[-1].dtype
+    size = _load(size_ref, zeros, interpret)
+
+    def step(t, carry):
+        _barrier(interpret)  # the previous step's writes are done
+        total = _load(levels[0], zeros, interpret, fresh=True)
+        span = jnp.where(total > 0, total, size)
+        point = points.below(_load(words_ref, 2 * t * width + lane, interpret),
+                             _load(words_ref, (2 * t + 1) * width + lane, interpret), span)
+        leaf = _walk_down(levels[1:], point.astype(dtype), arity, interpret, fresh=True)
+        # A zero total draws filled slots uniformly and, all quotas being 0, changes nothing.
+        index = jnp.where(total > 0, leaf, point)
+        index_ref[t * width + lane] = index
+        before_ref[t + zeros] = total
+        _barrier(interpret)  # every lane's index is stored before any lane reads them back
+
+        def window(c):
+            first = c * _CHUNK + chunk_lane
+            return (_load(index_ref, t * width + first, interpret, fresh=True),
+                    jnp.where(first < batch, jnp.asarray(-1, dtype), jnp.asarray(0, dtype)))
+
+        combined = _combined(index, window, width // _CHUNK, ADD, dtype)
+        new = jnp.maximum(_load(levels[-1], index, interpret, fresh=True) + combined,
+                          jnp.asarray(0, dtype))
+        _barrier(interpret)  # every lane has read its old leaf before any lane writes
+        _write_up(levels, index, new, arity, interpret)
+        return carry
+
+    jax.lax.fori_loop(0, steps, step, jnp.zeros((), jnp.int32))
+
+
+def draw_and_consume(levels: tuple[Array, ...], words: Array, size: Array,
+                     interpret: bool | None = None) -> tuple[tuple[Array, ...], Array, Array]:
+    """CUER's ``G`` batches in one kernel: for each step, points ``points.below(hi, lo,
+    total)`` from ``words`` uint32 [G, 2, B], descent, then every drawn leaf lowered by one
+    (duplicates by their count, clamped at 0) with its ancestors recomputed, before the next
+    step draws. With a zero total the step's indices are the points below ``size`` (int32 [],
+    the filled slots) and the tree is unchanged. Returns (levels, indices int32 [G, B],
+    totals before each step int32 [G]). Integer trees only."""
+    interpret = _interpret(interpret)
+    arity = _arity(levels)
+    if not jnp.issubdtype(levels[-1].dtype, jnp.integer):
+        raise ValueError(f"draw_and_consume needs an integer tree, got {levels[-1].dtype}")
+    steps, _, batch = words.shape
+    width = _padded(batch)
+    words = jnp.pad(words.astype(jnp.uint32), ((0, 0), (0, 0), (0, width - batch)))
+    n = len(levels)
+    kernel = functools.partial(_draw_kernel, arity=arity, n=n, steps=steps, batch=batch,
+                               interpret=interpret)
+    out_shape = [*(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in levels),
+                 jax.ShapeDtypeStruct((steps * width,), jnp.int32),
+                 jax.ShapeDtypeStruct((steps,), jnp.int32)]
+    out = _call(kernel, out_shape, "cuer_sumtree_draw", interpret,
+                input_output_aliases={i: i for i in range(n)})(
+        *levels, words.reshape(-1), jnp.reshape(size, (1,)).astype(jnp.int32))
+    return tuple(out[:n]), out[n].reshape(steps, width)[:, :batch], out[n + 1]

@@ -86,6 +86,17 @@ def on_sampled(stats: SlotStats, indices: Array) -> SlotStats:
     )
 
 
+def on_sampled_many(stats: SlotStats, indices: Array) -> SlotStats:
+    """``on_sampled`` for G batches ``indices`` [G, B] at once (no slot is added in between,
+    so the ages are those of G separate calls; their sum may round differently)."""
+    age = (stats.num_added - 1 - stats.insert_step[indices]).astype(jnp.float32)
+    return stats._replace(
+        use_count=stats.use_count.at[indices.reshape(-1)].add(1, mode="promise_in_bounds"),
+        age_sum=stats.age_sum + age.mean(axis=-1).sum(),
+        age_batches=stats.age_batches + indices.shape[0],
+    )
+
+
 def reset_window(state):
     """Start a new mean-age window; takes any sampler state (or a bare ``SlotStats``)."""
     if not isinstance(state, SlotStats):

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cuer_jax.replay import gpu_tree, native
+from cuer_jax.replay import gpu_tree, native, points
 
 Array = jax.Array
 
@@ -300,3 +300,30 @@ def sample(tree: SumTree, key: Array, batch_size: int, stratified: bool = False,
     ``total == 0`` the result is meaningless (callers handle that case, e.g. CUER's fallback).
     """
     return descend(tree, _draw_points(tree, key, batch_size, stratified), prefix)
+
+
+def draw_and_consume(tree: SumTree, words: Array, size: Array, prefix: str = "auto",
+                     update: str = "auto") -> tuple[SumTree, Array, Array]:
+    """G batches of CUER draws from an integer tree, each lowering its leaves before the next.
+
+    Step ``t``: points ``points.below(*words[t], total)`` (``words`` uint32 [G, 2, B]),
+    descent, then ``add_to_leaves(-1, floor=0)`` at the drawn leaves; with a zero total the
+    points below ``size`` (int32 []) are the indices and nothing changes. Returns (tree,
+    indices int32 [G, B], totals before each step int32 [G]). With both methods "pallas"
+    (``auto`` on a GPU) all G steps run in one kernel; otherwise a scan of the same steps.
+    """
+    if tree.levels[0].dtype != jnp.int32:
+        raise ValueError(f"draw_and_consume needs an int32 tree, got {tree.levels[0].dtype}")
+    k = arity(tree)
+    if _prefix_method(prefix, k) == "pallas" and _update_method(update, k) == "pallas":
+        levels, indices, before = gpu_tree.draw_and_consume(tree.levels, words, size)
+        return SumTree(levels), indices, before
+
+    def step(tree: SumTree, step_words: Array):
+        before = total(tree)
+        point = points.below(step_words[0], step_words[1], jnp.where(before > 0, before, size))
+        index = jnp.where(before > 0, descend(tree, point, prefix), point)
+        return add_to_leaves(tree, index, -1, 0, update), (index, before)
+
+    tree, (indices, before) = jax.lax.scan(step, tree, words)
+    return tree, indices, before

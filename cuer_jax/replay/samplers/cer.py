@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from cuer_jax.replay.base import Array, ReplayConfigError, SampleBatch, Sampler
+from cuer_jax.replay.base import Array, ReplayConfigError, SampleBatch, Sampler, scan_ahead
 
 
 def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
@@ -28,4 +28,7 @@ def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
         weights = batch.weights.at[batch_size - num_recent:].set(1.0)
         return SampleBatch(indices, weights)
 
-    return inner._replace(sample=sample, name=f"{inner.name}+cer")
+    # The inner sampler consumes the whole batch, the newest included: the fused kernels
+    # of an inner sample_ahead do not know about them, so CER draws ahead by a scan.
+    ahead = None if inner.sample_ahead is None else scan_ahead(sample, inner.on_sampled)
+    return inner._replace(sample=sample, name=f"{inner.name}+cer", sample_ahead=ahead)

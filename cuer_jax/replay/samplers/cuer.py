@@ -18,9 +18,16 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from cuer_jax.replay import points, sumtree
 from cuer_jax.replay import stats as slot_stats
-from cuer_jax.replay import sumtree
-from cuer_jax.replay.base import Array, ReplayConfigError, SampleBatch, Sampler, validate_sizes
+from cuer_jax.replay.base import (
+    Array,
+    ReplayConfigError,
+    SampleBatch,
+    Sampler,
+    scan_ahead,
+    validate_sizes,
+)
 
 INT32_MAX = 2**31 - 1
 
@@ -91,10 +98,11 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
             fallback = jax.random.randint(uniform_key, (batch_size,), 0, size, jnp.int32)
         else:
             # One exact draw serves both cases (under jit both sides of the `where` run):
-            # units of quota while the total is positive, filled slots once it is zero.
-            points = jax.random.randint(key, (batch_size,), 0, jnp.where(total > 0, total, size),
-                                        jnp.int32)
-            drawn, fallback = sumtree.descend(state.tree, points, prefix), points
+            # units of quota while the total is positive, filled slots once it is zero. The
+            # same mapping of random words as sample_ahead's kernel (points.below).
+            words = points.draw_words(key, (batch_size,))
+            point = points.below(words[0], words[1], jnp.where(total > 0, total, size))
+            drawn, fallback = sumtree.descend(state.tree, point, prefix), point
         indices = jnp.where(total > 0, drawn, fallback)
         return SampleBatch(indices, jnp.ones((batch_size,), jnp.float32))
 
@@ -110,6 +118,23 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
             fallback_batches=state.fallback_batches + (before == 0).astype(jnp.int32),
             stats=slot_stats.on_sampled(state.stats, indices))
 
+    def sample_ahead(state: CUERState, keys: Array) -> tuple[CUERState, SampleBatch]:
+        """``G = keys.shape[0]`` batches, each as ``sample`` then ``on_sampled`` would draw
+        and consume it (the quotas ignore TD errors); on a GPU one kernel for all of them."""
+        if stratified:
+            return scan_ahead(sample, on_sampled)(state, keys)
+        before_all = sumtree.total(state.tree)
+        words = jax.vmap(lambda k: points.draw_words(k, (batch_size,)))(keys)
+        prefix, update = sumtree.kernel_methods(tree_kernel)
+        tree, indices, before = sumtree.draw_and_consume(
+            state.tree, words, jnp.maximum(slot_stats.size(state.stats), 1), prefix, update)
+        state = state._replace(
+            tree=tree,
+            quota_consumed=state.quota_consumed + (before_all - sumtree.total(tree)),
+            fallback_batches=state.fallback_batches + (before == 0).sum(dtype=jnp.int32),
+            stats=slot_stats.on_sampled_many(state.stats, indices))
+        return state, SampleBatch(indices, jnp.ones(indices.shape, jnp.float32))
+
     def diagnostics(state: CUERState) -> dict[str, Array]:
         tot = sumtree.total(state.tree)
         leaf_sum = sumtree.leaves(state.tree).sum()
@@ -121,4 +146,5 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
             "fallback_batches": state.fallback_batches,
         }
 
-    return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "cuer")
+    return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "cuer",
+                   sample_ahead)

@@ -34,7 +34,13 @@ def uniform(capacity: int, batch_size: int, hist_bins: int = 4096) -> Sampler:
         del td_error
         return UniformState(slot_stats.on_sampled(state.stats, indices))
 
+    def sample_ahead(state: UniformState, keys: Array) -> tuple[UniformState, SampleBatch]:
+        """``G = keys.shape[0]`` batches at once (the same draws as G calls of ``sample``)."""
+        batches = jax.vmap(sample, in_axes=(None, 0))(state, keys)
+        return UniformState(slot_stats.on_sampled_many(state.stats, batches.indices)), batches
+
     def diagnostics(state: UniformState) -> dict[str, Array]:
         return slot_stats.diagnostics(state.stats)
 
-    return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "uniform")
+    return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "uniform",
+                   sample_ahead)
