@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU measurements of a session in one device call (see BENCHMARKS.md, "GPU").
-#   bash benchmarks/gpu_suite.sh STAGE...     stages: info gputree sumtree sumtree_table trainstep
+#   bash benchmarks/gpu_suite.sh STAGE...     stages: info gputree drawcheck sumtree sumtree_table trainstep
 #                                             (trainstep also profiles: train_step.py --profile)
 #                                             trainstep_cmdbuf env e2e e2e_cmdbuf e2e_seeds
 # The device machine has jax with CUDA but not this project's other packages: wheels carried
@@ -32,18 +32,19 @@ for stage in "$@"; do
     info) nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.mem --format=csv
           python3 -c "import jax; print(jax.__version__, jax.devices())" ;;
     gputree) run gputree 300 python3 benchmarks/gpu_tree_check.py ;;  # 30 cases, ~7 s each on an H100
+    drawcheck) run drawcheck 150 python3 benchmarks/gpu_tree_check.py --draw ;;  # CUER's G-batch kernel
     sumtree) run sumtree 200 python3 benchmarks/sumtree.py --batch 256 --capacity 1048576 \
           --seeds 1 16 --arity ${ARITY:-8 16 32} --prefix ${PREFIX:-masked matmul pallas} --steps 200 \
           --repeats 5 --json "$OUT/sumtree.json" ;;
     sumtree_table) run sumtree_table 240 python3 benchmarks/sumtree.py --arity ${ARITY:-16 32} \
           --prefix ${PREFIX:-auto} --steps 200 --repeats 5 --json "$OUT/sumtree_table.json" ;;
     trainstep) run trainstep 560 python3 benchmarks/train_step.py --preset rejax_hopper --profile \
-          --samplers ${SAMPLERS:-uniform,cuer,cuer:jax,per,per:jax} ;;
+          --samplers ${SAMPLERS:-uniform,cuer,cuer@interleaved,cuer/32,per} ;;
     trainstep_cmdbuf) XLA_FLAGS="$CMDBUF" run trainstep_cmdbuf 300 python3 \
           benchmarks/train_step.py --preset rejax_hopper --samplers ${SAMPLERS:-uniform,cuer,cuer:jax} ;;
     env) run env 400 python3 benchmarks/env_throughput.py --envs ant hopper \
           --num-envs 128 4096 --backend mjx ;;
-    e2e) run e2e 590 python3 benchmarks/e2e_rejax.py --which ${WHICH:-ours-uniform,ours-cuer,rejax} \
+    e2e) run e2e 590 python3 benchmarks/e2e_rejax.py --which ${WHICH:-ours-cuer,rejax,ours-uniform} \
           --json "$OUT/e2e.json" ;;
     e2e_cmdbuf) XLA_FLAGS="$CMDBUF" run e2e_cmdbuf 590 python3 benchmarks/e2e_rejax.py \
           --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_cmdbuf.json" ;;  # both sides

@@ -5,19 +5,24 @@ by Triton on the device, where atomics and the block barrier are real. Per arity
 capacity, batch and seed count: descent (int32 exact; float32: every draw inside its leaf's
 float64 interval up to float32 rounding, never a zero-weight leaf) and the four updates with
 duplicate indices (int32 exact, float32 to 1e-5). Prints one row per case and exits 1 if any fails.
+``--draw``: instead, CUER's G-batch draw kernel (``gpu_tree.draw_and_consume``) against the
+scan of pure-JAX steps (indices, totals and trees exact), timed against that scan and against
+a scan of the two per-step Pallas kernels (descend, then update).
 
-    python benchmarks/gpu_tree_check.py
+    python benchmarks/gpu_tree_check.py [--draw]
 """
 
 from __future__ import annotations
 
+import statistics
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cuer_jax.replay import sumtree
+from cuer_jax.replay import points, sumtree
 
 
 def case(arity: int, dtype, capacity: int, batch: int, seeds: int) -> tuple[bool, str]:
@@ -82,10 +87,68 @@ def case(arity: int, dtype, capacity: int, batch: int, seeds: int) -> tuple[bool
                                       f"{hit_zero}, updates {'equal' if ok_update else 'DIFFER'}")
 
 
+def _median_us(f, *args, repeats: int = 5) -> float:
+    jax.block_until_ready(f(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e6
+
+
+def draw_case(arity: int, capacity: int, batch: int, steps: int, seeds: int
+              ) -> tuple[bool, str]:
+    """The draw kernel vs the scan: exact agreement, and µs per batch of each way."""
+    key = jax.random.PRNGKey(arity + seeds)
+    quota = jax.random.randint(key, (seeds, capacity), 0, 4)  # small quotas: clamps, zeros
+    tree = jax.vmap(lambda v: sumtree.from_leaves(v, arity))(quota)
+    words = jax.vmap(lambda k: jax.vmap(lambda q: points.draw_words(q, (batch,)))(
+        jax.random.split(k, steps)))(jax.random.split(key, seeds))
+    size = jnp.full((seeds,), capacity, jnp.int32)
+
+    def pallas_steps(t, w, s):  # the interleaved trainer's two kernels per batch
+        def step(t, sw):
+            before = sumtree.total(t)
+            p = points.below(sw[0], sw[1], jnp.where(before > 0, before, s))
+            i = jnp.where(before > 0, sumtree.descend(t, p, "pallas"), p)
+            return sumtree.add_to_leaves(t, i, -1, 0, "pallas"), (i, before)
+        return jax.lax.scan(step, t, w)
+
+    fns = {
+        "kernel": jax.jit(jax.vmap(lambda t, w, s: sumtree.draw_and_consume(t, w, s))),
+        "scan": jax.jit(jax.vmap(lambda t, w, s: sumtree.draw_and_consume(t, w, s, "masked",
+                                                                            "jax"))),
+        "pallas x2": jax.jit(jax.vmap(lambda t, w, s: (lambda r: (r[0], *r[1]))(
+            pallas_steps(t, w, s)))),
+    }
+    out = {k: jax.device_get(f(tree, words, size)) for k, f in fns.items()}
+    ok = all(np.array_equal(x, y) for k in ("kernel", "pallas x2")
+             for x, y in zip(jax.tree.leaves(out[k]), jax.tree.leaves(out["scan"]), strict=True))
+    us = {k: _median_us(f, tree, words, size) / steps for k, f in fns.items()}
+    return ok, ", ".join(f"{k} {v:.1f} µs/batch" for k, v in us.items())
+
+
+def main_draw() -> None:
+    print("| arity | capacity | batch | G | seeds | result | time per batch (all seeds) |")
+    print("|---|---|---|---|---|---|---|")
+    failed = 0
+    for arity in (8, 16, 32):
+        for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1 << 20, 256, 128, 16),
+                                              (1000, 100, 7, 3)):
+            ok, detail = draw_case(arity, capacity, batch, steps, seeds)
+            failed += not ok
+            print(f"| {arity} | {capacity} | {batch} | {steps} | {seeds} | "
+                  f"{'PASS' if ok else 'FAIL'} | {detail} |", flush=True)
+    sys.exit(1 if failed else 0)
+
+
 def main() -> None:
     device = jax.devices()[0]
     print(f"# gpu_tree vs pure JAX on {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}\n")
+    if "--draw" in sys.argv[1:]:
+        main_draw()
     print("| arity | dtype | capacity | batch | seeds | result | detail |")
     print("|---|---|---|---|---|---|---|")
     failed = 0
