@@ -363,7 +363,10 @@ def test_cer_puts_the_newest_transitions_in_every_batch(make) -> None:
         assert np.asarray(batch.indices[-2:]).tolist() == newest
         assert np.asarray(batch.weights[-2:]).tolist() == [1.0, 1.0]
         state = sampler.on_sampled(state, batch.indices, jnp.ones(8))
-    assert int(state.stats.use_count[int(slots[2])]) == 1
+    # The newest slot was written in the last round: its uses are its occurrences in that
+    # batch, CER's forced one included (the inner draw may pick it too).
+    used = int((np.asarray(batch.indices) == int(slots[2])).sum())
+    assert used >= 1 and int(state.stats.use_count[int(slots[2])]) == used
 
 
 # --- diagnostics and tracing --------------------------------------------------------------
