@@ -12,6 +12,10 @@ latency. Here each half is one kernel:
   between. Each lane first combines the values of all lanes with the same index (a [B, 32]
   compare per step), so duplicates write equal values and no atomics are needed (jax 0.10's
   Triton lowering mis-lowers vector integer atomics anyway).
+* ``draw_and_consume``: CUER's G batches of an iteration in one program per tree: a loop over
+  steps of (map the step's random words onto the current total, descend, decrement the drawn
+  leaves, recompute ancestors), block barriers between the phases, every node read with a
+  volatile load since this kernel wrote it. One launch per iteration instead of 2G.
 
 Semantics equal ``sumtree``'s pure-JAX path except how ``u`` moves down a level: here ``u``
 minus the sequential running sum before the chosen child (as the CPU kernels do), there
