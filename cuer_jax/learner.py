@@ -197,6 +197,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
             with jax.named_scope("replay_sample"):
                 sampler_state, batches = sampler.sample_ahead(sampler_state, sample_keys)
+            chex.assert_shape([batches.indices, batches.weights], (g, sampler.batch_size))
             inputs, carry = (update_keys, batches), (agent_state, None)
         else:
             inputs, carry = keys, (agent_state, sampler_state)
