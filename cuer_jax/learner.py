@@ -146,8 +146,8 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
     def run_time_schedule(carry, inputs, step, start_phase):
         """G steps from ``start_phase`` (int32 ``[]``, unbatched), every update compiled with a
         static phase: while loops whose trip counts the phase sets run, in order, the steps
-        before the first phase-0 step (one loop per phase, 0 or 1 trips), whole periods, and
-        the steps after the last whole period. (A ``lax.switch`` over the start phases made
+        before the first phase-0 step, whole periods, and the steps after the last whole
+        period (its phase-0 step, then the others). (A ``lax.switch`` over the start phases made
         XLA copy the sampler's capacity-sized arrays into its branches every iteration.)"""
         learnt = []
 
@@ -170,16 +170,18 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
 
             return jax.lax.fori_loop(0, count.astype(jnp.int32), body, state)
 
+        # Phases 1 .. period - 1 are one update (Agent.update_period's contract), so every
+        # step off phase 0 outside whole periods runs in one loop per place, traced with
+        # phase 1: the gradient step is traced period + 3 times (6 for TD3's d = 3, was 7).
         lead = jnp.minimum((period - start_phase) % period, g)
         trips, rest = (g - lead) // period, (g - lead) % period
+        tail = lead + trips * period
         state = (carry, jnp.zeros((g, width), jnp.float32))
-        for phase in range(1, period):  # the lead: phases start_phase .. period - 1, < G steps
-            state = run(state, phase - start_phase,
-                        (start_phase > 0) & (phase >= start_phase) & (phase - start_phase < g),
-                        (phase,))
+        state = run(state, 0, lead, (1,))  # the steps before the first phase-0 step
         state = run(state, lead, trips, tuple(range(period)))
-        for phase in range(period - 1):  # the rest: phases 0 .. rest - 1
-            state = run(state, lead + trips * period + phase, phase < rest, (phase,))
+        state = run(state, tail, rest > 0, (0,))  # the rest: a phase-0 step, then phases >= 1
+        if period > 2:
+            state = run(state, tail + 1, jnp.maximum(rest - 1, 0), (1,))
         carry, rows = state
         return carry, rows, learnt
 

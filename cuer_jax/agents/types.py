@@ -92,7 +92,9 @@ class Agent(NamedTuple):
             time from ``state.step`` by ``lax.cond``, which under a vmap over seeds is a
             select that computes both branches. Same phase, same update.
         update_period: the schedule's period in update calls (TD3: ``policy_delay``; SAC: 1,
-            every update is the same).
+            every update is the same). Phase 0 may differ from the others; phases 1 ..
+            ``update_period - 1`` must be one and the same update (TD3: critic only), which
+            the learner relies on to trace fewer copies of it.
     """
 
     init: Callable[[jax.Array], Any]
