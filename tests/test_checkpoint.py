@@ -289,8 +289,11 @@ def test_corrupted_checkpoint_is_one_error_naming_the_fix(
     if damage == "truncate":
         data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
     elif damage == "flip":
+        # Bytes spread over the file: where one byte falls depends on how the concurrent
+        # writer laid the file out, and one flip could land where no read looks.
         raw = bytearray(data.read_bytes())
-        raw[len(raw) // 2] ^= 0xFF
+        for i in range(16):
+            raw[(2 * i + 1) * len(raw) // 32] ^= 0xFF
         data.write_bytes(bytes(raw))
     else:
         (ckpt / "meta" / "metadata").unlink()
