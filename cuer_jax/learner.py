@@ -65,17 +65,24 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
 
     period = agent.update_period
     ahead = sampler.sample_ahead is not None
+    # Each step's batch drawn at the end of the step before, by the sampler's own
+    # update_then_sample (PER on a GPU: its priority write and the next draw in one kernel).
+    rotated = not ahead and sampler.update_then_sample is not None
 
     def grad_step(carry, step_input, storage, pending, pending_slots, phase):
         """One gradient step reading the buffer as if ``pending`` were already stored;
         ``step_input``: the step's key, or (update key, batch) when the batches were drawn
-        ahead (``Sampler.sample_ahead``: the carry then holds no sampler state);
+        ahead (``Sampler.sample_ahead``: the carry then holds no sampler state), or (next
+        step's sample key, update key) when rotated (the carry then holds this step's batch);
         ``phase``: the update's static phase (``Agent.update``) or None."""
-        agent_state, sampler_state = carry
+        agent_state, sampler_state, *drawn = carry
         # Named scopes only label the compiled ops (benchmarks/profile_step.py groups device
         # time by them); they change no computation.
         if ahead:
             k_update, batch = step_input
+        elif rotated:
+            k_next, k_update = step_input
+            batch = drawn[0]
         else:
             k_sample, k_update = jax.random.split(step_input)
             with jax.named_scope("replay_sample"):
@@ -84,7 +91,12 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             data = replay_storage.gather_pending(storage, batch.indices, pending, pending_slots)
         with jax.named_scope("agent_update"):
             agent_state, info = agent.update(agent_state, data, batch.weights, k_update, phase)
-        if not ahead:
+        if rotated:
+            with jax.named_scope("replay_update"):
+                sampler_state, next_batch = sampler.update_then_sample(
+                    sampler_state, batch.indices, info["td_error"], k_next)
+            drawn = [next_batch]
+        elif not ahead:
             with jax.named_scope("replay_update"):
                 sampler_state = sampler.on_sampled(sampler_state, batch.indices,
                                                    info["td_error"])
@@ -96,7 +108,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         token = read_token(data) if jax.default_backend() == "cpu" else jnp.zeros((), jnp.int32)
         packed = jnp.stack([*(info[k].astype(jnp.float32) for k in names),
                             token.astype(jnp.float32)])
-        return (agent_state, sampler_state), packed, names
+        return (agent_state, sampler_state, *drawn), packed, names
 
     def static_schedule(carry, inputs, step, start_phase):
         """G steps whose phases are known while tracing (``start_phase`` an int: step i has
@@ -193,14 +205,22 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             return grad_step(carry, step_input, storage, pending, pending_slots, step_phase)
 
         keys = jax.random.split(key, g)
+        # The keys each interleaved step would split for itself (sample, update).
+        sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
         if ahead:
-            # The keys each step would split for itself; all G batches first, so the update
-            # loop carries no sampler state (on a GPU, CUER's G draws are one kernel).
-            sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
+            # All G batches first, so the update loop carries no sampler state (on a GPU,
+            # CUER's G draws are one kernel).
             with jax.named_scope("replay_sample"):
                 sampler_state, batches = sampler.sample_ahead(sampler_state, sample_keys)
             chex.assert_shape([batches.indices, batches.weights], (g, sampler.batch_size))
             inputs, carry = (update_keys, batches), (agent_state, None)
+        elif rotated:
+            # Step t draws step t + 1's batch with its key; the last step's draw (with a key
+            # of its own) is discarded, so every step runs the same fused call.
+            with jax.named_scope("replay_sample"):
+                first = sampler.sample(sampler_state, sample_keys[0])
+            next_keys = jnp.concatenate([sample_keys[1:], jax.random.fold_in(key, g)[None]])
+            inputs, carry = (next_keys, update_keys), (agent_state, sampler_state, first)
         else:
             inputs, carry = keys, (agent_state, sampler_state)
         if period == 1 or (phase is not None and g % period == 0):

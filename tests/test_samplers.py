@@ -478,3 +478,37 @@ def test_sample_ahead_equals_sample_then_on_sampled(name: str) -> None:
         state = b_state
     if base.startswith("cuer"):  # 16 draws of 8 per 16 x 3 quota added: it ran dry
         assert int(state.fallback_batches) > 0
+
+
+@pytest.mark.parametrize("name", ["per", "per_pallas", "per_uniform_draws", "per+cer"])
+def test_update_then_sample_equals_on_sampled_then_sample(name: str) -> None:
+    """``update_then_sample`` (PER's path in the trainer: one step's priority write and the
+    next step's draw, one GPU kernel) gives the state and batch of ``on_sampled`` then
+    ``sample`` with the same key, NaN TD errors included (their leaves keep their value);
+    the Pallas kernel interpreted; CER's newest entries on top."""
+    base, _, extra = name.partition("+")
+    sampler = replay.per(64, 8, tree_kernel="pallas" if base == "per_pallas" else "auto",
+                         stratified=base != "per_uniform_draws")
+    if extra:
+        sampler = replay.cer(sampler, 2)
+    assert replay.uniform(64, 8).update_then_sample is None
+    sample, on_sampled = jax.jit(sampler.sample), jax.jit(sampler.on_sampled)
+    fused = jax.jit(sampler.update_then_sample)
+    state = jax.jit(sampler.on_add)(sampler.init(), jnp.arange(40, dtype=jnp.int32))
+    rng = np.random.default_rng(0)
+    batch = sample(state, jax.random.PRNGKey(0))
+    for t in range(12):
+        td = jnp.asarray(rng.normal(size=8) * 3, jnp.float32)
+        if t == 5:
+            td = td.at[2].set(jnp.nan)  # under jit: counted, the leaf keeps its priority
+        key = jax.random.PRNGKey(t + 1)
+        a_state = on_sampled(state, batch.indices, td)
+        a = sample(a_state, key)
+        b_state, b = fused(state, batch.indices, td, key)
+        np.testing.assert_array_equal(a.indices, b.indices, err_msg=f"step {t}")
+        np.testing.assert_allclose(a.weights, b.weights, rtol=1e-6)
+        for x, y in zip(jax.tree.leaves(a_state), jax.tree.leaves(b_state), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-6)
+        state, batch = b_state, b
+    assert int(state.nonfinite) == 1
+    assert np.isfinite(np.asarray(state.tree.levels[-1])).all()

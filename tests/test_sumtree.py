@@ -340,10 +340,12 @@ def test_pallas_kernels_lower_to_triton_for_gpus(dtype) -> None:
         if dtype == jnp.int32:  # CUER's G-batch draw kernel
             words = jnp.zeros((8, 2, 256), jnp.uint32)
             out += (gpu_tree.draw_and_consume(t.levels, words, jnp.int32(9), interpret=False),)
+        else:  # PER's priority write + next draw
+            out += (gpu_tree.set_then_descend(t.levels, i, x, x, interpret=False),)
         return out
 
     lowered = jax.jit(jax.vmap(step)).trace(tree, u, idx).lower(lowering_platforms=("cuda",))
-    assert lowered.as_text().count("__gpu$xla.gpu.triton") == (4 if dtype == jnp.int32 else 3)
+    assert lowered.as_text().count("__gpu$xla.gpu.triton") == 4
 
 
 @pytest.mark.parametrize("capacity,arity,batch", [(1000, 8, 64), (77, 4, 20), (4096, 16, 256)])
@@ -396,3 +398,38 @@ def test_points_below_is_floor_of_the_64_bit_product() -> None:
     words = points.draw_words(jax.random.PRNGKey(0), (60_000,))
     counts = np.bincount(np.asarray(points.below(words[0], words[1], jnp.int32(6))), minlength=6)
     assert _chi_square(counts, np.full(6, 10_000.0)) > 1e-3
+
+
+@pytest.mark.parametrize("capacity,arity,batch,draws", [(1000, 8, 40, 40), (300, 4, 17, 64),
+                                                        (4096, 16, 64, 33)])
+def test_set_then_descend_kernel_matches_update_then_descend(capacity: int, arity: int,
+                                                             batch: int, draws: int) -> None:
+    """PER's fused kernel (priority write, then the next draw from the new total; Pallas,
+    interpreted) equals the update kernel followed by the descent kernel: same trees, same
+    indices, the drawn leaves' values and the total (two vmapped seeds, duplicate indices,
+    leaves set to zero never drawn)."""
+    rng = np.random.default_rng(capacity)
+    trees = jax.vmap(lambda v: sumtree.from_leaves(v, arity))(
+        jnp.asarray(rng.uniform(0, 2, (2, capacity)), jnp.float32))
+    index = jnp.asarray(rng.integers(0, capacity // 4, (2, batch)), jnp.int32)  # duplicates
+    value = jnp.asarray(rng.uniform(0, 3, (2, batch)) * (rng.random((2, batch)) > 0.3),
+                        jnp.float32)
+    frac = jnp.asarray(rng.random((2, draws)), jnp.float32)
+
+    def two_kernels(tree, i, v, f):
+        levels = gpu_tree.update(tree.levels, i, v, gpu_tree.SET, interpret=True)
+        tot = levels[0][0]
+        leaf = gpu_tree.descend(levels, f * tot, interpret=True)
+        return levels, leaf, levels[-1][leaf], tot
+
+    a = jax.jit(jax.vmap(two_kernels))(trees, index, value, frac)
+    b = jax.jit(jax.vmap(lambda t, i, v, f: gpu_tree.set_then_descend(
+        t.levels, i, v, f, interpret=True)))(trees, index, value, frac)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+    levels, leaf, mass, tot = b
+    assert (np.asarray(mass) > 0).all()  # zero-priority leaves are never drawn
+    np.testing.assert_allclose(tot, levels[-1].sum(axis=1), rtol=1e-5)
+    with pytest.raises(ValueError, match="needs a float tree"):
+        sumtree.set_then_sample(sumtree.init(10, jnp.int32), index[0], index[0],
+                                jax.random.PRNGKey(0), 4)

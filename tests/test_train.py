@@ -141,13 +141,18 @@ def test_static_update_schedule_matches_the_run_time_branch(grad_steps: int) -> 
         np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4)
 
 
-@pytest.mark.parametrize("sampler,grad_steps", [("cuer", 4), ("cuer_cer", 3)])
+@pytest.mark.parametrize("sampler,grad_steps,field", [
+    ("cuer", 4, "sample_ahead"), ("cuer_cer", 3, "sample_ahead"),
+    ("per", 4, "update_then_sample"), ("per_cer", 3, "update_then_sample")])
 def test_drawing_ahead_trains_like_sampling_in_the_update_loop(monkeypatch, sampler: str,
-                                                              grad_steps: int) -> None:
+                                                              grad_steps: int,
+                                                              field: str) -> None:
     """Samplers that ignore TD errors draw an iteration's G batches before its G updates
-    (``Sampler.sample_ahead``): the same batches, so the same agent (to rounding) and the
-    same sampler state as sampling and updating the sampler inside the update loop (G = 4:
-    TD3's run-time phase schedule; 3: unrolled, CER's scan over CUER's sample)."""
+    (``Sampler.sample_ahead``); PER draws each step's batch at the end of the step before
+    (``Sampler.update_then_sample``, the loop rotated). Either way: the same batches, so the
+    same agent (to rounding) and the same sampler state as sampling and updating the sampler
+    inside the update loop (G = 4: TD3's run-time phase schedule; 3: unrolled, CER's scan
+    over CUER's sample)."""
     cfg = C.load(["algo.hidden_sizes=[16,16]", "buffer_capacity=200", "batch_size=32",
                   f"grad_steps={grad_steps}", "algo.policy_delay=3", "env.num_envs=4",
                   "log_every=40", "eval_every=1000", "warmup_steps=120", "total_steps=1000",
@@ -155,7 +160,7 @@ def test_drawing_ahead_trains_like_sampling_in_the_update_loop(monkeypatch, samp
     ahead = loop.make_train(cfg)
     build = loop.build_sampler
     monkeypatch.setattr(loop, "build_sampler",
-                        lambda config: build(config)._replace(sample_ahead=None))
+                        lambda config: build(config)._replace(**{field: None}))
     interleaved = loop.make_train(cfg)
     results = []
     for trainer in (ahead, interleaved):

@@ -90,14 +90,18 @@ def _call(kernel, out_shape, name: str, interpret: bool, **kwargs):
         compiler_params=None if interpret else plgpu.CompilerParams(num_warps=4), **kwargs)
 
 
-def _walk_down(levels, u: Array, arity: int, interpret: bool, fresh: bool = False) -> Array:
+def _walk_down(levels, u: Array, arity: int, interpret: bool, fresh: bool = False,
+               with_mass: bool = False):
     """Leaf index of each point ``u`` [P]; ``levels``: the refs below the root, root side
-    first. ``fresh``: read nodes this kernel wrote (volatile loads)."""
+    first. ``fresh``: read nodes this kernel wrote (volatile loads). ``with_mass``: return
+    (index, the chosen leaf's value)."""
     zero = jnp.zeros_like(u)
     node = jnp.zeros(u.shape, jnp.int32)
-    for level in levels:
+    mass = zero
+    for depth, level in enumerate(levels):
+        last = with_mass and depth == len(levels) - 1
         base = node * arity
-        run, left, last_mass = zero, zero, zero
+        run, left, last_mass, hit_mass = zero, zero, zero, zero
         first = jnp.full(u.shape, arity, jnp.int32)
         last_positive = jnp.zeros(u.shape, jnp.int32)
         for j in range(arity):
@@ -107,14 +111,18 @@ def _walk_down(levels, u: Array, arity: int, interpret: bool, fresh: bool = Fals
             hit = positive & (after > u) & (first == arity)
             first = jnp.where(hit, j, first)
             left = jnp.where(hit, run, left)
+            if last:
+                hit_mass = jnp.where(hit, child, hit_mass)
             last_positive = jnp.where(positive, j, last_positive)
             last_mass = jnp.where(positive, child, last_mass)
             run = after
         found = first < arity
+        if last:
+            mass = jnp.where(found, hit_mass, last_mass)
         # Past the right edge stays past the right edge (u = the child's mass), as in sumtree.
         u = jnp.where(found, jnp.maximum(u - left, 0), last_mass)
         node = base + jnp.where(found, first, last_positive)
-    return node
+    return (node, mass) if with_mass else node
 
 
 def _descend_kernel(*refs, arity: int, depth: int, interpret: bool):
@@ -300,3 +308,57 @@ def draw_and_consume(levels: tuple[Array, ...], words: Array, size: Array,
                 input_output_aliases={i: i for i in range(n)})(
         *levels, words.reshape(-1), jnp.reshape(size, (1,)).astype(jnp.int32))
     return tuple(out[:n]), out[n].reshape(steps, width)[:, :batch], out[n + 1]
+
+
+def _set_descend_kernel(*refs, arity: int, n: int, interpret: bool):
+    pl, _ = _pallas()
+    index_ref, value_ref, frac_ref = refs[n], refs[n + 1], refs[n + 2]
+    levels = refs[n + 3:2 * n + 3]
+    out_index, out_mass, out_total = refs[2 * n + 3], refs[2 * n + 4], refs[2 * n + 5]
+    index = index_ref[...]
+    dtype = levels[-1].dtype
+
+    def window(c):
+        span = pl.ds(c * _CHUNK, _CHUNK)
+        return index_ref[span], value_ref[span]
+
+    new = _combined(index, window, index.shape[0] // _CHUNK, SET, dtype)
+    _write_up(levels, index, new, arity, interpret)
+    _barrier(interpret)  # the root (and every level) is written before any lane reads it
+    total = _load(levels[0], jnp.zeros(index.shape, jnp.int32), interpret, fresh=True)
+    leaf, mass = _walk_down(levels[1:], frac_ref[...] * total, arity, interpret, fresh=True,
+                            with_mass=True)
+    out_index[...] = leaf
+    out_mass[...] = mass
+    out_total[...] = total
+
+
+def set_then_descend(levels: tuple[Array, ...], index: Array, value: Array, frac: Array,
+                     interpret: bool | None = None
+                     ) -> tuple[tuple[Array, ...], Array, Array, Array]:
+    """``update(levels, index [B], value [B], SET)`` then the descent of the points
+    ``frac`` [D] x the new total (``frac`` in [0, 1)), in one kernel: PER's priority write of
+    one gradient step and the next step's draw. Returns (levels, leaf index int32 [D], the
+    leaf values there [D], the new total []). Float trees only; in place when the levels
+    are donated."""
+    interpret = _interpret(interpret)
+    arity = _arity(levels)
+    dtype = levels[-1].dtype
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"set_then_descend needs a float tree, got {dtype}")
+    batch, draws = index.shape[0], frac.shape[0]
+    width = _padded(max(batch, draws))
+    index = jnp.asarray(index, jnp.int32)
+    value = jnp.broadcast_to(jnp.asarray(value, dtype), (batch,))
+    # Padding repeats the first entry (SET takes the max of duplicates: nothing changes).
+    index = jnp.concatenate([index, jnp.broadcast_to(index[:1], (width - batch,))])
+    value = jnp.concatenate([value, jnp.broadcast_to(value[:1], (width - batch,))])
+    frac = jnp.pad(jnp.asarray(frac, dtype), (0, width - draws))
+    n = len(levels)
+    kernel = functools.partial(_set_descend_kernel, arity=arity, n=n, interpret=interpret)
+    out_shape = [*(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in levels),
+                 jax.ShapeDtypeStruct((width,), jnp.int32),
+                 jax.ShapeDtypeStruct((width,), dtype), jax.ShapeDtypeStruct((width,), dtype)]
+    out = _call(kernel, out_shape, "cuer_sumtree_set_descend", interpret,
+                input_output_aliases={i: i for i in range(n)})(*levels, index, value, frac)
+    return tuple(out[:n]), out[n][:draws], out[n + 1][:draws], out[n + 2][0]

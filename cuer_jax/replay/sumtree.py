@@ -201,10 +201,15 @@ def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -
         plain = jax.random.randint(jax.random.fold_in(key, 1), (batch_size,), 0,
                                    jnp.maximum(tot, 1), jnp.int32)
         return jnp.where(tot >= batch_size, strat, plain)
+    return _fractions(key, batch_size, stratified) * tot
+
+
+def _fractions(key: Array, batch_size: int, stratified: bool) -> Array:
+    """Float32 points [B] in [0, 1) that a float tree's draw scales by its total."""
     u = jax.random.uniform(key, (batch_size,), jnp.float32)
     if stratified:
         u = (jnp.arange(batch_size, dtype=jnp.float32) + u) / batch_size
-    return u * tot
+    return u
 
 
 # How a descent computes each level's inclusive prefix sums over the k children (all exact for
@@ -300,6 +305,25 @@ def sample(tree: SumTree, key: Array, batch_size: int, stratified: bool = False,
     ``total == 0`` the result is meaningless (callers handle that case, e.g. CUER's fallback).
     """
     return descend(tree, _draw_points(tree, key, batch_size, stratified), prefix)
+
+
+def set_then_sample(tree: SumTree, index: Array, value: Array, key: Array, batch_size: int,
+                    stratified: bool = False, prefix: str = "auto", update: str = "auto"
+                    ) -> tuple[SumTree, Array, Array, Array]:
+    """``set_leaves(tree, index [B], value [B])`` then ``sample(tree', key, batch_size)`` from
+    the new float tree. Returns (tree', indices int32 [D], their leaf values [D], total []).
+    With both methods "pallas" (``auto`` on a GPU) it is one kernel (PER's priority write and
+    the next draw: one launch per gradient step instead of two, and no gathers after)."""
+    if not jnp.issubdtype(tree.levels[0].dtype, jnp.floating):
+        raise ValueError(f"set_then_sample needs a float tree, got {tree.levels[0].dtype}")
+    k = arity(tree)
+    if _prefix_method(prefix, k) == "pallas" and _update_method(update, k) == "pallas":
+        levels, indices, mass, tot = gpu_tree.set_then_descend(
+            tree.levels, index, value, _fractions(key, batch_size, stratified))
+        return SumTree(levels), indices, mass, tot
+    tree = set_leaves(tree, index, value, update)
+    indices = sample(tree, key, batch_size, stratified, prefix)
+    return tree, indices, get(tree, indices), total(tree)
 
 
 def draw_and_consume(tree: SumTree, words: Array, size: Array, prefix: str = "auto",

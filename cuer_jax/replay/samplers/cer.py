@@ -19,8 +19,7 @@ def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
                                 f"got {num_recent}")
     capacity, batch_size = inner.capacity, inner.batch_size
 
-    def sample(state, key: Array) -> SampleBatch:
-        batch = inner.sample(state, key)
+    def with_recent(state, batch: SampleBatch) -> SampleBatch:
         newest = state.stats.num_added - 1 - jnp.arange(num_recent, dtype=jnp.int32)
         # Before num_recent transitions exist, repeat the oldest one rather than read empty slots.
         newest = jnp.maximum(newest, 0) % capacity
@@ -28,7 +27,16 @@ def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
         weights = batch.weights.at[batch_size - num_recent:].set(1.0)
         return SampleBatch(indices, weights)
 
+    def sample(state, key: Array) -> SampleBatch:
+        return with_recent(state, inner.sample(state, key))
+
+    def update_then_sample(state, indices: Array, td_error: Array, key: Array):
+        state, batch = inner.update_then_sample(state, indices, td_error, key)
+        return state, with_recent(state, batch)
+
     # The inner sampler consumes the whole batch, the newest included: the fused kernels
     # of an inner sample_ahead do not know about them, so CER draws ahead by a scan.
     ahead = None if inner.sample_ahead is None else scan_ahead(sample, inner.on_sampled)
-    return inner._replace(sample=sample, name=f"{inner.name}+cer", sample_ahead=ahead)
+    return inner._replace(sample=sample, name=f"{inner.name}+cer", sample_ahead=ahead,
+                          update_then_sample=None if inner.update_then_sample is None
+                          else update_then_sample)

@@ -72,18 +72,23 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         return state._replace(tree=sumtree.set_leaves(state.tree, slots, value, update),
                               stats=slot_stats.on_add(state.stats, slots))
 
-    def sample(state: PERState, key: Array) -> SampleBatch:
-        prefix = sumtree.kernel_methods(tree_kernel)[0]
-        indices = sumtree.sample(state.tree, key, batch_size, stratified, prefix)
-        prob = sumtree.get(state.tree, indices) / sumtree.total(state.tree)
+    def weights(state: PERState, mass: Array, tot: Array) -> Array:
+        """Importance weights [D] of draws whose leaves hold ``mass`` [D] of ``tot``."""
+        prob = mass / tot
         n = slot_stats.size(state.stats).astype(jnp.float32)
         beta = beta_at(state.num_batches, beta_start, beta_steps)
         # log-space keeps (N P)^-beta finite for tiny P; normalising by the max gives <= 1.
         log_w = -beta * jnp.log(jnp.maximum(n * prob, 1e-30))
-        weights = jnp.exp(log_w - log_w.max())
-        return SampleBatch(indices, weights)
+        return jnp.exp(log_w - log_w.max())
 
-    def on_sampled(state: PERState, indices: Array, td_error: Array) -> PERState:
+    def sample(state: PERState, key: Array) -> SampleBatch:
+        prefix = sumtree.kernel_methods(tree_kernel)[0]
+        indices = sumtree.sample(state.tree, key, batch_size, stratified, prefix)
+        return SampleBatch(indices, weights(state, sumtree.get(state.tree, indices),
+                                            sumtree.total(state.tree)))
+
+    def priorities(state: PERState, indices: Array, td_error: Array) -> tuple[Array, Array]:
+        """(priority [B] to write, finite [B]) for the batch's TD errors."""
         if is_concrete(td_error) and not np.all(np.isfinite(np.asarray(td_error))):
             raise NonFinitePriorityError(
                 "PER received NaN/inf TD errors: the critic diverged; lower the learning rate "
@@ -91,15 +96,33 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         finite = jnp.isfinite(td_error)
         priority = (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha
         # Non-finite entries rewrite the leaf's current value: the tree never sees NaN.
-        priority = jnp.where(finite, priority, sumtree.get(state.tree, indices))
+        return jnp.where(finite, priority, sumtree.get(state.tree, indices)), finite
+
+    def counted(state: PERState, indices: Array, priority: Array, finite: Array) -> PERState:
+        """The counters of ``on_sampled`` (the tree already written)."""
         return state._replace(
-            tree=sumtree.set_leaves(state.tree, indices, priority,
-                                    sumtree.kernel_methods(tree_kernel)[1]),
             max_priority=jnp.maximum(state.max_priority, priority.max()),
             num_batches=state.num_batches + 1,
             nonfinite=state.nonfinite + jnp.sum(~finite).astype(jnp.int32),
             stats=slot_stats.on_sampled(state.stats, indices),
         )
+
+    def on_sampled(state: PERState, indices: Array, td_error: Array) -> PERState:
+        priority, finite = priorities(state, indices, td_error)
+        tree = sumtree.set_leaves(state.tree, indices, priority,
+                                  sumtree.kernel_methods(tree_kernel)[1])
+        return counted(state._replace(tree=tree), indices, priority, finite)
+
+    def update_then_sample(state: PERState, indices: Array, td_error: Array, key: Array
+                           ) -> tuple[PERState, SampleBatch]:
+        """``on_sampled`` then ``sample(key)`` of the new state; on a GPU the priority write
+        and the draw are one kernel (``sumtree.set_then_sample``)."""
+        priority, finite = priorities(state, indices, td_error)
+        tree, drawn, mass, tot = sumtree.set_then_sample(
+            state.tree, indices, priority, key, batch_size, stratified,
+            *sumtree.kernel_methods(tree_kernel))
+        state = counted(state._replace(tree=tree), indices, priority, finite)
+        return state, SampleBatch(drawn, weights(state, mass, tot))
 
     def diagnostics(state: PERState) -> dict[str, Array]:
         leaf_sum = sumtree.leaves(state.tree).sum()
@@ -113,4 +136,5 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
             "nonfinite_priorities": state.nonfinite,
         }
 
-    return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "per")
+    return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "per",
+                   update_then_sample=update_then_sample)
