@@ -7,7 +7,8 @@ float64 interval up to float32 rounding, never a zero-weight leaf) and the four 
 duplicate indices (int32 exact, float32 to 1e-5). Prints one row per case and exits 1 if any fails.
 ``--draw``: instead, CUER's G-batch draw kernel (``gpu_tree.draw_and_consume``) against the
 scan of pure-JAX steps (indices, totals and trees exact), timed against that scan and against
-a scan of the two per-step Pallas kernels (descend, then update).
+a scan of the two per-step Pallas kernels (descend, then update); then PER's fused kernel
+(``gpu_tree.set_then_descend``) against the update and descent kernels (exact, µs per step).
 
     python benchmarks/gpu_tree_check.py [--draw]
 """
@@ -22,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cuer_jax.replay import points, sumtree
+from cuer_jax.replay import gpu_tree, points, sumtree
 
 
 def case(arity: int, dtype, capacity: int, batch: int, seeds: int) -> tuple[bool, str]:
@@ -129,6 +130,41 @@ def draw_case(arity: int, capacity: int, batch: int, steps: int, seeds: int
     return ok, ", ".join(f"{k} {v:.1f} µs/batch" for k, v in us.items())
 
 
+def set_case(arity: int, capacity: int, batch: int, steps: int, seeds: int
+             ) -> tuple[bool, str]:
+    """PER's fused kernel (priority write, then the next draw) vs the update kernel and the
+    descent kernel one after the other: exact agreement, and µs per step of each way."""
+    key = jax.random.PRNGKey(arity + seeds)
+    k_tree, k_vals, k_frac = jax.random.split(key, 3)
+    tree = jax.vmap(lambda v: sumtree.from_leaves(v, arity))(
+        jax.random.uniform(k_tree, (seeds, capacity)))
+    values = jax.random.uniform(k_vals, (seeds, steps, batch), maxval=3.0)
+    fracs = jax.random.uniform(k_frac, (seeds, steps, batch))
+
+    def run(fused: bool):
+        def one_seed(t, vals, frs):
+            def step(carry, x):
+                t, idx = carry
+                v, f = x
+                if fused:
+                    levels, nxt, mass, tot = gpu_tree.set_then_descend(t.levels, idx, v, f)
+                else:
+                    levels = gpu_tree.update(t.levels, idx, v, gpu_tree.SET)
+                    tot = levels[0][0]
+                    nxt = gpu_tree.descend(levels, f * tot)
+                    mass = levels[-1][nxt]
+                return (sumtree.SumTree(levels), nxt), (nxt, mass, tot)
+            return jax.lax.scan(step, (t, jnp.arange(batch, dtype=jnp.int32)), (vals, frs))
+        return jax.jit(jax.vmap(one_seed))
+
+    fns = {"fused": run(True), "update + descend": run(False)}
+    out = {k: jax.device_get(f(tree, values, fracs)) for k, f in fns.items()}
+    ok = all(np.array_equal(x, y) for x, y in zip(
+        jax.tree.leaves(out["fused"]), jax.tree.leaves(out["update + descend"]), strict=True))
+    us = {k: _median_us(f, tree, values, fracs) / steps for k, f in fns.items()}
+    return ok, ", ".join(f"{k} {v:.1f} µs/step" for k, v in us.items())
+
+
 def main_draw() -> None:
     print("| arity | capacity | batch | G | seeds | result | time per batch (all seeds) |")
     print("|---|---|---|---|---|---|---|")
@@ -137,6 +173,15 @@ def main_draw() -> None:
         for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1 << 20, 256, 128, 16),
                                               (1000, 100, 7, 3)):
             ok, detail = draw_case(arity, capacity, batch, steps, seeds)
+            failed += not ok
+            print(f"| {arity} | {capacity} | {batch} | {steps} | {seeds} | "
+                  f"{'PASS' if ok else 'FAIL'} | {detail} |", flush=True)
+    print("\n# PER: priority write + next draw (gpu_tree.set_then_descend), float32\n")
+    print("| arity | capacity | batch | steps | seeds | result | time per step (all seeds) |")
+    print("|---|---|---|---|---|---|---|")
+    for arity in (8, 16, 32):
+        for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1000, 100, 7, 3)):
+            ok, detail = set_case(arity, capacity, batch, steps, seeds)
             failed += not ok
             print(f"| {arity} | {capacity} | {batch} | {steps} | {seeds} | "
                   f"{'PASS' if ok else 'FAIL'} | {detail} |", flush=True)
