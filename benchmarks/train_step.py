@@ -12,8 +12,9 @@ gradient steps): what is left of a row's time is learning and sampling.
 
 Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c`` (each
 ``name[:kernel][/arity][@interleaved]``: ``cuer:pallas`` sets ``sampler.tree_kernel``,
-``cuer/32`` ``sampler.arity``, and ``@interleaved`` drops the sampler's ``sample_ahead`` so
-each gradient step samples and updates the sampler in the update loop), ``--repeats R``,
+``cuer/32`` ``sampler.arity``, and ``@interleaved`` drops the sampler's ``sample_ahead`` and
+``update_then_sample`` so each gradient step samples, then updates the sampler, in the update
+loop), ``--repeats R``,
 ``--profile`` (also trace one timed chunk per sampler and print where its device time goes,
 grouped by named scope: ``profile_step.py``; the compiled HLO is read from an XLA dump, so
 nothing is compiled twice).
@@ -62,14 +63,16 @@ def sampler_overrides(spec: str) -> list[str]:
 
 def make_train(cfg, spec: str):
     """``loop.make_train``; a ``@interleaved`` spec builds the sampler without
-    ``sample_ahead`` (the update loop then samples and updates it every gradient step)."""
+    ``sample_ahead`` and ``update_then_sample`` (the update loop then samples, then updates
+    the sampler, every gradient step)."""
     mode = spec.partition("@")[2]
     if mode not in ("", "interleaved"):
         raise SystemExit(f"unknown sampler mode @{mode} in {spec!r}: only @interleaved")
     if not mode:
         return loop.make_train(cfg)
     build = loop.build_sampler
-    loop.build_sampler = lambda config: build(config)._replace(sample_ahead=None)
+    loop.build_sampler = lambda config: build(config)._replace(sample_ahead=None,
+                                                               update_then_sample=None)
     try:
         return loop.make_train(cfg)
     finally:
