@@ -68,6 +68,9 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
     # Each step's batch drawn at the end of the step before, by the sampler's own
     # update_then_sample (PER on a GPU: its priority write and the next draw in one kernel).
     rotated = not ahead and sampler.update_then_sample is not None
+    if rotated and sampler.record_sampled is None:
+        raise ValueError(f"sampler {sampler.name!r} has update_then_sample but no "
+                         "record_sampled: a sampler must define both or neither")
 
     def grad_step(carry, step_input, storage, pending, pending_slots, phase):
         """One gradient step reading the buffer as if ``pending`` were already stored;
@@ -108,6 +111,10 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         token = read_token(data) if jax.default_backend() == "cpu" else jnp.zeros((), jnp.int32)
         packed = jnp.stack([*(info[k].astype(jnp.float32) for k in names),
                             token.astype(jnp.float32)])
+        if rotated:  # the batch and its TD errors, for record_sampled after the loop
+            packed = jnp.concatenate([
+                packed, jax.lax.bitcast_convert_type(batch.indices, jnp.float32),
+                info["td_error"].astype(jnp.float32)])
         return (agent_state, sampler_state, *drawn), packed, names
 
     def static_schedule(carry, inputs, step, start_phase):
@@ -234,7 +241,14 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         agent_state = carry[0]
         sampler_state = sampler_state if ahead else carry[1]
         infos = {k: packed[:, i] for i, k in enumerate(names)}
-        return agent_state, sampler_state, infos, packed[:, -1].sum().astype(jnp.int32)
+        n, b = len(names), sampler.batch_size
+        if rotated:
+            with jax.named_scope("replay_update"):
+                sampler_state = sampler.record_sampled(
+                    sampler_state, jax.lax.bitcast_convert_type(packed[:, n + 1:n + 1 + b],
+                                                                jnp.int32),
+                    packed[:, n + 1 + b:])
+        return agent_state, sampler_state, infos, packed[:, n].sum().astype(jnp.int32)
 
     def check(transition: Transition) -> None:
         chex.assert_shape([transition.obs, transition.next_obs], (e, obs_dim))

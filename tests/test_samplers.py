@@ -482,10 +482,11 @@ def test_sample_ahead_equals_sample_then_on_sampled(name: str) -> None:
 
 @pytest.mark.parametrize("name", ["per", "per_pallas", "per_uniform_draws", "per+cer"])
 def test_update_then_sample_equals_on_sampled_then_sample(name: str) -> None:
-    """``update_then_sample`` (PER's path in the trainer: one step's priority write and the
-    next step's draw, one GPU kernel) gives the state and batch of ``on_sampled`` then
-    ``sample`` with the same key, NaN TD errors included (their leaves keep their value);
-    the Pallas kernel interpreted; CER's newest entries on top."""
+    """PER's path in the trainer: ``update_then_sample`` (one step's priority write and the
+    next step's draw, one GPU kernel) at every step, then ``record_sampled`` once for all
+    the steps' batches, gives the batches and state of ``on_sampled`` then ``sample`` with
+    the same keys, NaN TD errors included (their leaves keep their value); the Pallas kernel
+    interpreted; CER's newest entries on top."""
     base, _, extra = name.partition("+")
     sampler = replay.per(64, 8, tree_kernel="pallas" if base == "per_pallas" else "auto",
                          stratified=base != "per_uniform_draws")
@@ -493,22 +494,31 @@ def test_update_then_sample_equals_on_sampled_then_sample(name: str) -> None:
         sampler = replay.cer(sampler, 2)
     assert replay.uniform(64, 8).update_then_sample is None
     sample, on_sampled = jax.jit(sampler.sample), jax.jit(sampler.on_sampled)
-    fused = jax.jit(sampler.update_then_sample)
+    fused, record = jax.jit(sampler.update_then_sample), jax.jit(sampler.record_sampled)
     state = jax.jit(sampler.on_add)(sampler.init(), jnp.arange(40, dtype=jnp.int32))
     rng = np.random.default_rng(0)
+    a_state = b_state = state
     batch = sample(state, jax.random.PRNGKey(0))
+    indices, tds = [], []
     for t in range(12):
         td = jnp.asarray(rng.normal(size=8) * 3, jnp.float32)
         if t == 5:
             td = td.at[2].set(jnp.nan)  # under jit: counted, the leaf keeps its priority
+        if t == 7:
+            td = td * 10  # a new running max priority
         key = jax.random.PRNGKey(t + 1)
-        a_state = on_sampled(state, batch.indices, td)
+        a_state = on_sampled(a_state, batch.indices, td)
         a = sample(a_state, key)
-        b_state, b = fused(state, batch.indices, td, key)
+        b_state, b = fused(b_state, batch.indices, td, key)
         np.testing.assert_array_equal(a.indices, b.indices, err_msg=f"step {t}")
         np.testing.assert_allclose(a.weights, b.weights, rtol=1e-6)
-        for x, y in zip(jax.tree.leaves(a_state), jax.tree.leaves(b_state), strict=True):
-            np.testing.assert_allclose(x, y, rtol=1e-6)
-        state, batch = b_state, b
-    assert int(state.nonfinite) == 1
-    assert np.isfinite(np.asarray(state.tree.levels[-1])).all()
+        np.testing.assert_array_equal(a_state.tree.levels[-1], b_state.tree.levels[-1])
+        indices.append(batch.indices)
+        tds.append(td)
+        batch = b
+    b_state = record(b_state, jnp.stack(indices), jnp.stack(tds))
+    for path, x in jax.tree_util.tree_flatten_with_path(a_state)[0]:
+        y = dict(jax.tree_util.tree_flatten_with_path(b_state)[0])[path]
+        np.testing.assert_allclose(x, y, rtol=1e-6, err_msg=str(path))
+    assert int(b_state.nonfinite) == 1 and float(b_state.max_priority) > 1.0
+    assert np.isfinite(np.asarray(b_state.tree.levels[-1])).all()

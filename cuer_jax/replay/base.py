@@ -14,9 +14,11 @@ Data flow per gradient step::
 A sampler whose ``on_sampled`` ignores the TD errors (uniform, CUER) also has
 ``sample_ahead``: the G batches of an iteration drawn (and consumed) before the G agent
 updates, with the same results; the trainer then leaves the sampler out of the update loop.
-A sampler that needs the TD errors (PER) may have ``update_then_sample``: one step's
-``on_sampled`` and the next step's ``sample`` in one call, which the trainer's update loop
-then makes once per step (each step's batch drawn at the end of the step before).
+A sampler that needs the TD errors (PER) may have ``update_then_sample``: the part of one
+step's ``on_sampled`` that the next draw depends on and the next step's ``sample`` in one
+call, which the trainer's update loop makes once per step (each step's batch drawn at the
+end of the step before), and ``record_sampled``: the rest of the G steps' ``on_sampled``
+(counters, stats), once after the loop.
 """
 
 from __future__ import annotations
@@ -51,10 +53,14 @@ class Sampler(NamedTuple):
     # (state, keys [G]) -> (state, SampleBatch [G, B]): G x (sample(keys[t]), on_sampled) in
     # one call. None when the draws depend on the agent's TD errors (PER).
     sample_ahead: Callable[[SamplerState, Array], tuple[SamplerState, SampleBatch]] | None = None
-    # (state, idx [B], td [B], key) -> (state, SampleBatch): on_sampled, then sample(key) of
-    # the new state, in one call (PER: one GPU kernel for both). None: the trainer composes.
+    # (state, idx [B], td [B], key) -> (state, SampleBatch): what the next draw needs of
+    # on_sampled, then sample(key) of the new state (PER: one GPU kernel for both); with
+    # record_sampled (state, idx [G, B], td [G, B]) -> state, the rest of G on_sampled calls
+    # (counters and stats), once after G such steps. Both or neither; None: the trainer
+    # calls on_sampled and sample.
     update_then_sample: Callable[[SamplerState, Array, Array, Array],
                                  tuple[SamplerState, SampleBatch]] | None = None
+    record_sampled: Callable[[SamplerState, Array, Array], SamplerState] | None = None
 
 
 def scan_ahead(sample: Callable[[SamplerState, Array], SampleBatch],

@@ -39,4 +39,4 @@ def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
     ahead = None if inner.sample_ahead is None else scan_ahead(sample, inner.on_sampled)
     return inner._replace(sample=sample, name=f"{inner.name}+cer", sample_ahead=ahead,
                           update_then_sample=None if inner.update_then_sample is None
-                          else update_then_sample)
+                          else update_then_sample)  # record_sampled: the inner one

@@ -87,8 +87,8 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         return SampleBatch(indices, weights(state, sumtree.get(state.tree, indices),
                                             sumtree.total(state.tree)))
 
-    def priorities(state: PERState, indices: Array, td_error: Array) -> tuple[Array, Array]:
-        """(priority [B] to write, finite [B]) for the batch's TD errors."""
+    def priorities(state: PERState, indices: Array, td_error: Array) -> Array:
+        """The priorities [B] to write for the batch's TD errors."""
         if is_concrete(td_error) and not np.all(np.isfinite(np.asarray(td_error))):
             raise NonFinitePriorityError(
                 "PER received NaN/inf TD errors: the critic diverged; lower the learning rate "
@@ -96,33 +96,40 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         finite = jnp.isfinite(td_error)
         priority = (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha
         # Non-finite entries rewrite the leaf's current value: the tree never sees NaN.
-        return jnp.where(finite, priority, sumtree.get(state.tree, indices)), finite
-
-    def counted(state: PERState, indices: Array, priority: Array, finite: Array) -> PERState:
-        """The counters of ``on_sampled`` (the tree already written)."""
-        return state._replace(
-            max_priority=jnp.maximum(state.max_priority, priority.max()),
-            num_batches=state.num_batches + 1,
-            nonfinite=state.nonfinite + jnp.sum(~finite).astype(jnp.int32),
-            stats=slot_stats.on_sampled(state.stats, indices),
-        )
+        return jnp.where(finite, priority, sumtree.get(state.tree, indices))
 
     def on_sampled(state: PERState, indices: Array, td_error: Array) -> PERState:
-        priority, finite = priorities(state, indices, td_error)
+        priority = priorities(state, indices, td_error)
         tree = sumtree.set_leaves(state.tree, indices, priority,
                                   sumtree.kernel_methods(tree_kernel)[1])
-        return counted(state._replace(tree=tree), indices, priority, finite)
+        state = state._replace(tree=tree, num_batches=state.num_batches + 1)
+        return record_sampled(state, indices[None], td_error[None])
 
     def update_then_sample(state: PERState, indices: Array, td_error: Array, key: Array
                            ) -> tuple[PERState, SampleBatch]:
-        """``on_sampled`` then ``sample(key)`` of the new state; on a GPU the priority write
-        and the draw are one kernel (``sumtree.set_then_sample``)."""
-        priority, finite = priorities(state, indices, td_error)
+        """The part of ``on_sampled`` the next draw needs (the priorities, the beta
+        schedule's count), then ``sample(key)``; on a GPU the priority write and the draw
+        are one kernel (``sumtree.set_then_sample``). ``record_sampled`` does the rest."""
+        priority = priorities(state, indices, td_error)
         tree, drawn, mass, tot = sumtree.set_then_sample(
             state.tree, indices, priority, key, batch_size, stratified,
             *sumtree.kernel_methods(tree_kernel))
-        state = counted(state._replace(tree=tree), indices, priority, finite)
+        state = state._replace(tree=tree, num_batches=state.num_batches + 1)
         return state, SampleBatch(drawn, weights(state, mass, tot))
+
+    def record_sampled(state: PERState, indices: Array, td_error: Array) -> PERState:
+        """The rest of G ``on_sampled`` calls, for batches ``indices`` [G, B] and their TD
+        errors [G, B]: use counts and ages, the running max priority, the NaN/inf count.
+        (A NaN entry's leaf kept a value already <= the running max, so the max over the
+        finite priorities alone is the same.)"""
+        finite = jnp.isfinite(td_error)
+        priority = (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha
+        top = jnp.where(finite, priority, 0.0).max()
+        return state._replace(
+            max_priority=jnp.maximum(state.max_priority, top),
+            nonfinite=state.nonfinite + jnp.sum(~finite).astype(jnp.int32),
+            stats=slot_stats.on_sampled_many(state.stats, indices),
+        )
 
     def diagnostics(state: PERState) -> dict[str, Array]:
         leaf_sum = sumtree.leaves(state.tree).sum()
@@ -137,4 +144,4 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         }
 
     return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "per",
-                   update_then_sample=update_then_sample)
+                   update_then_sample=update_then_sample, record_sampled=record_sampled)
