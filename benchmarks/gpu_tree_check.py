@@ -10,7 +10,7 @@ scan of pure-JAX steps (indices, totals and trees exact), timed against that sca
 a scan of the two per-step Pallas kernels (descend, then update); then PER's fused kernel
 (``gpu_tree.set_then_descend``) against the update and descent kernels (exact, µs per step).
 
-    python benchmarks/gpu_tree_check.py [--draw]
+    python benchmarks/gpu_tree_check.py [--draw [ARITY ...]]
 """
 
 from __future__ import annotations
@@ -165,11 +165,11 @@ def set_case(arity: int, capacity: int, batch: int, steps: int, seeds: int
     return ok, ", ".join(f"{k} {v:.1f} µs/step" for k, v in us.items())
 
 
-def main_draw() -> None:
+def main_draw(arities: tuple[int, ...]) -> None:
     print("| arity | capacity | batch | G | seeds | result | time per batch (all seeds) |")
     print("|---|---|---|---|---|---|---|")
     failed = 0
-    for arity in (8, 16, 32):
+    for arity in arities:
         for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1 << 20, 256, 128, 16),
                                               (1000, 100, 7, 3)):
             ok, detail = draw_case(arity, capacity, batch, steps, seeds)
@@ -179,7 +179,7 @@ def main_draw() -> None:
     print("\n# PER: priority write + next draw (gpu_tree.set_then_descend), float32\n")
     print("| arity | capacity | batch | steps | seeds | result | time per step (all seeds) |")
     print("|---|---|---|---|---|---|---|")
-    for arity in (8, 16, 32):
+    for arity in arities:
         for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1000, 100, 7, 3)):
             ok, detail = set_case(arity, capacity, batch, steps, seeds)
             failed += not ok
@@ -192,8 +192,8 @@ def main() -> None:
     device = jax.devices()[0]
     print(f"# gpu_tree vs pure JAX on {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}\n")
-    if "--draw" in sys.argv[1:]:
-        main_draw()
+    if "--draw" in sys.argv[1:]:  # --draw [ARITY ...] (default 8 16 32)
+        main_draw(tuple(int(a) for a in sys.argv[sys.argv.index("--draw") + 1:]) or (8, 16, 32))
     print("| arity | dtype | capacity | batch | seeds | result | detail |")
     print("|---|---|---|---|---|---|---|")
     failed = 0
