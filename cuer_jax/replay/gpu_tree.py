@@ -16,6 +16,9 @@ latency. Here each half is one kernel:
   steps of (map the step's random words onto the current total, descend, decrement the drawn
   leaves, recompute ancestors), block barriers between the phases, every node read with a
   volatile load since this kernel wrote it. One launch per iteration instead of 2G.
+* ``set_then_descend``: PER's step in one program per tree: the update's priority write
+  (duplicates combined, ancestors recomputed), a barrier, then the next batch's descent from
+  the new total, returning the drawn leaves' values and the total too (no gathers after).
 
 Semantics equal ``sumtree``'s pure-JAX path except how ``u`` moves down a level: here ``u``
 minus the sequential running sum before the chosen child (as the CPU kernels do), there
