@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU measurements of a session in one device call (see BENCHMARKS.md, "GPU").
 #   bash benchmarks/gpu_suite.sh STAGE...     stages: info gputree drawcheck sumtree sumtree_table trainstep
-#                                             (trainstep also profiles: train_step.py --profile)
+#                                             (trainstep also profiles: train_step.py --profile;
+#                                             PROFILE= turns that off)
 #                                             trainstep_cmdbuf env e2e e2e_cmdbuf e2e_seeds
 # The device machine has jax with CUDA but not this project's other packages: wheels carried
 # in .whl/ (see BENCHMARKS.md for the list) are installed into /tmp/site first. gymnax imports
@@ -38,7 +39,7 @@ for stage in "$@"; do
           --repeats 5 --json "$OUT/sumtree.json" ;;
     sumtree_table) run sumtree_table 240 python3 benchmarks/sumtree.py --arity ${ARITY:-16 32} \
           --prefix ${PREFIX:-auto} --steps 200 --repeats 5 --json "$OUT/sumtree_table.json" ;;
-    trainstep) run trainstep 560 python3 benchmarks/train_step.py --preset rejax_hopper --profile \
+    trainstep) run trainstep 560 python3 benchmarks/train_step.py --preset rejax_hopper ${PROFILE---profile} \
           --samplers ${SAMPLERS:-uniform,cuer,cuer@interleaved,cuer/32,per} ;;
     trainstep_cmdbuf) XLA_FLAGS="$CMDBUF" run trainstep_cmdbuf 300 python3 \
           benchmarks/train_step.py --preset rejax_hopper --samplers ${SAMPLERS:-uniform,cuer,cuer:jax} ;;
