@@ -72,7 +72,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         raise ValueError(f"sampler {sampler.name!r} has update_then_sample but no "
                          "record_sampled: a sampler must define both or neither")
 
-    def grad_step(carry, step_input, storage, pending, pending_slots, phase):
+    def grad_step(carry, step_input, storage, pending, phase):
         """One gradient step reading the buffer as if ``pending`` were already stored;
         ``step_input``: the step's key, or (update key, batch) when the batches were drawn
         ahead (``Sampler.sample_ahead``: the carry then holds no sampler state), or (next
@@ -91,7 +91,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             with jax.named_scope("replay_sample"):
                 batch = sampler.sample(sampler_state, k_sample)
         with jax.named_scope("replay_gather"):
-            data = replay_storage.gather_pending(storage, batch.indices, pending, pending_slots)
+            data = replay_storage.gather_pending(storage, batch.indices, pending)
         with jax.named_scope("agent_update"):
             agent_state, info = agent.update(agent_state, data, batch.weights, k_update, phase)
         if rotated:
@@ -204,12 +204,11 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         carry, rows = state
         return carry, rows, learnt
 
-    def run_grad_steps(agent_state, sampler_state, storage, pending, pending_slots, key,
-                       phase):
+    def run_grad_steps(agent_state, sampler_state, storage, pending, key, phase):
         """G gradient steps; ``phase`` (``learn``) picks the schedule. Returns the agent and
         sampler states, the per-step scalar infos ``[G]`` and the read token (``read_token``)."""
         def step(carry, step_input, step_phase):
-            return grad_step(carry, step_input, storage, pending, pending_slots, step_phase)
+            return grad_step(carry, step_input, storage, pending, step_phase)
 
         keys = jax.random.split(key, g)
         # The keys each interleaved step would split for itself (sample, update).
@@ -280,9 +279,9 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         Returns the state and the mean over the G steps of the agent's scalar infos.
         """
         check(transition)
-        state, slots = register(state)
+        state, _ = register(state)  # the slots: next_slots(state.storage), gather_pending's
         agent_state, sampler_state, infos, token = run_grad_steps(
-            state.agent, state.sampler, state.storage, transition, slots, key, phase)
+            state.agent, state.sampler, state.storage, transition, key, phase)
         # cursor + token == cursor: the write now depends on every batch read (see read_token).
         storage = state.storage._replace(cursor=state.storage.cursor + token)
         with jax.named_scope("replay_add"):

@@ -48,7 +48,7 @@ def test_gather_pending_equals_gather_after_add() -> None:
                "done": jnp.asarray(rng.random(3) < 0.5)}
         indices = jnp.asarray(rng.integers(0, 7, 16), jnp.int32)
         slots = storage.next_slots(buf, 3)
-        before = jax.jit(storage.gather_pending)(buf, indices, new, slots)
+        before = jax.jit(storage.gather_pending)(buf, indices, new)
         buf, written = storage.add(buf, new)
         np.testing.assert_array_equal(written, slots)
         after = storage.gather(buf, indices)

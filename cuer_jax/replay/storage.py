@@ -66,20 +66,22 @@ def gather(storage: Storage, indices: Array) -> PyTree:
     return jax.tree_util.tree_map(lambda buf: buf[indices], storage.data)
 
 
-def gather_pending(storage: Storage, indices: Array, pending: PyTree, pending_slots: Array
-                   ) -> PyTree:
-    """``gather`` as if ``pending`` (leading axis E) were already written at ``pending_slots``.
+def gather_pending(storage: Storage, indices: Array, pending: PyTree) -> PyTree:
+    """``gather`` as if ``pending`` (leading axis E) were already written by the next ``add``
+    (at the E slots from the cursor, ``next_slots``).
 
     Lets a jitted step read the buffer before writing this step's transitions into it: XLA:CPU
-    otherwise fuses the write into the gather and copies the whole buffer every step.
+    otherwise fuses the write into the gather and copies the whole buffer every step. Which
+    index is pending follows from its distance past the cursor (elementwise, no [B, E]
+    compare and reduction: one GPU kernel fewer per gradient step).
     """
     gathered = gather(storage, indices)
-    match = indices[:, None] == pending_slots[None, :]  # [B, E]; slots are distinct
-    hit = match.any(axis=1)
-    which = jnp.argmax(match, axis=1)
+    num = jax.tree_util.tree_leaves(pending)[0].shape[0]
+    offset = (indices - storage.cursor) % capacity_of(storage)  # >= 0
+    hit = offset < num
 
     def patch(old: Array, new: Array) -> Array:
         mask = hit.reshape(hit.shape + (1,) * (old.ndim - 1))
-        return jnp.where(mask, new[which].astype(old.dtype), old)
+        return jnp.where(mask, new[jnp.minimum(offset, num - 1)].astype(old.dtype), old)
 
     return jax.tree_util.tree_map(patch, gathered, pending)
