@@ -340,12 +340,8 @@ def test_pallas_kernels_lower_to_triton_for_gpus(dtype) -> None:
         if dtype == jnp.int32:  # CUER's G-batch draw kernel
             words = jnp.zeros((8, 2, 256), jnp.uint32)
             out += (gpu_tree.draw_and_consume(t.levels, words, jnp.int32(9), interpret=False),)
-        else:  # PER's priority write + next draw, its rules traced into the kernel
-            out += (gpu_tree.set_then_descend(
-                t.levels, i, x, x, lambda v, old, b: jnp.where(jnp.isfinite(v), v ** 0.6, old),
-                lambda m, tot, ok, b: jnp.exp(-b * jnp.log(m / tot))
-                / jnp.where(ok, jnp.exp(-b * jnp.log(m / tot)), 0.0).max(),
-                jnp.ones((1,)), interpret=False),)
+        else:  # PER's priority write + next draw
+            out += (gpu_tree.set_then_descend(t.levels, i, x, x, interpret=False),)
         return out
 
     lowered = jax.jit(jax.vmap(step)).trace(tree, u, idx).lower(lowering_platforms=("cuda",))
@@ -434,31 +430,6 @@ def test_set_then_descend_kernel_matches_update_then_descend(capacity: int, arit
     levels, leaf, mass, tot = b
     assert (np.asarray(mass) > 0).all()  # zero-priority leaves are never drawn
     np.testing.assert_allclose(tot, levels[-1].sum(axis=1), rtol=1e-5)
-
-    # Values from inputs and old leaves, weights with a reduction over the real draws only
-    # (traced inside the kernel), against the same functions applied outside it.
-    def to_value(x, old, scale, _):
-        return jnp.where(x > 1.0, x * scale, old)
-
-    def to_weight(m, t, valid, _, power):
-        w = (m / t) ** power
-        return w / jnp.where(valid, w, 0.0).max()
-
-    aux = jnp.array([0.5, 1.5], jnp.float32)
-    c = jax.jit(jax.vmap(lambda t, i, v, f: gpu_tree.set_then_descend(
-        t.levels, i, v, f, to_value, to_weight, aux, interpret=True)))(trees, index, value, frac)
-
-    def outside(tree, i, v, f):
-        levels = gpu_tree.update(tree.levels, i, to_value(v, tree.levels[-1][i], *aux),
-                                 gpu_tree.SET, interpret=True)
-        leaf = gpu_tree.descend(levels, f * levels[0][0], interpret=True)
-        return levels, leaf, to_weight(levels[-1][leaf], levels[0][0],
-                                       jnp.ones(leaf.shape, bool), *aux), levels[0][0]
-
-    d = jax.jit(jax.vmap(outside))(trees, index, value, frac)
-    for x, y in zip(jax.tree.leaves(c), jax.tree.leaves(d), strict=True):
-        np.testing.assert_allclose(x, y, rtol=1e-6)
-    assert float(np.asarray(c[2]).max()) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="needs a float tree"):
         sumtree.set_then_sample(sumtree.init(10, jnp.int32), index[0], index[0],
                                 jax.random.PRNGKey(0), 4)

@@ -313,59 +313,37 @@ def draw_and_consume(levels: tuple[Array, ...], words: Array, size: Array,
     return tuple(out[:n]), out[n].reshape(steps, width)[:, :batch], out[n + 1]
 
 
-def _set_descend_kernel(*refs, arity: int, n: int, draws: int, num_aux: int, to_value,
-                        to_weight, interpret: bool):
+def _set_descend_kernel(*refs, arity: int, n: int, interpret: bool):
     pl, _ = _pallas()
-    index_ref, x_ref, frac_ref, aux_ref = refs[n:n + 4]
-    levels = refs[n + 4:2 * n + 4]
-    out_index, out_weight, out_total = refs[2 * n + 4], refs[2 * n + 5], refs[2 * n + 6]
+    index_ref, value_ref, frac_ref = refs[n], refs[n + 1], refs[n + 2]
+    levels = refs[n + 3:2 * n + 3]
+    out_index, out_mass, out_total = refs[2 * n + 3], refs[2 * n + 4], refs[2 * n + 5]
     index = index_ref[...]
-    leaf = levels[-1]
-    dtype = leaf.dtype
-    zeros = jnp.zeros(index.shape, jnp.int32)
+    dtype = levels[-1].dtype
 
-    def scalars(shape):  # aux broadcast to a block shape (Triton has vectors, not scalars)
-        return [_load(aux_ref, jnp.full(shape, i, jnp.int32), interpret)
-                for i in range(num_aux)]
-
-    def value_at(x, old):
-        return x if to_value is None else to_value(x, old, *scalars(x.shape))
-
-    # Each lane's value (from its input and its leaf's old value), then the max over its
-    # duplicates. A chunk's old leaves are read while every lane still sees the old tree.
     def window(c):
         span = pl.ds(c * _CHUNK, _CHUNK)
-        other = index_ref[span]
-        return other, value_at(x_ref[span], _load(leaf, other, interpret))
+        return index_ref[span], value_ref[span]
 
     new = _combined(index, window, index.shape[0] // _CHUNK, SET, dtype)
-    _barrier(interpret)  # every lane has read its old leaves before any lane writes
     _write_up(levels, index, new, arity, interpret)
     _barrier(interpret)  # the root (and every level) is written before any lane reads it
-    total = _load(levels[0], zeros, interpret, fresh=True)
-    drawn, mass = _walk_down(levels[1:], frac_ref[...] * total, arity, interpret, fresh=True,
-                             with_mass=True)
-    out_index[...] = drawn
-    lane = jnp.arange(index.shape[0], dtype=jnp.int32)
-    out_weight[...] = (mass if to_weight is None else
-                       to_weight(mass, total, lane < draws, *scalars(mass.shape)))
+    total = _load(levels[0], jnp.zeros(index.shape, jnp.int32), interpret, fresh=True)
+    leaf, mass = _walk_down(levels[1:], frac_ref[...] * total, arity, interpret, fresh=True,
+                            with_mass=True)
+    out_index[...] = leaf
+    out_mass[...] = mass
     out_total[...] = total
 
 
-def set_then_descend(levels: tuple[Array, ...], index: Array, x: Array, frac: Array,
-                     to_value=None, to_weight=None, aux: Array | None = None,
+def set_then_descend(levels: tuple[Array, ...], index: Array, value: Array, frac: Array,
                      interpret: bool | None = None
                      ) -> tuple[tuple[Array, ...], Array, Array, Array]:
-    """Set leaves ``index`` [B], then descend from the points ``frac`` [D] x the new total
-    (``frac`` in [0, 1)), in one kernel: PER's priority write of one gradient step and the
-    next step's draw.
-
-    A leaf becomes the largest over its duplicates of ``to_value(x, old_leaf, *aux)``
-    (default ``x``). Returns (levels, leaf index int32 [D], ``to_weight(mass, total, valid,
-    *aux)`` [D] or the drawn leaves' values ``mass`` (default), the new total []); inside the
-    kernel ``to_weight`` sees a padded block, ``valid`` marking the D real draws. ``aux``:
-    float scalars [K] passed to both. Float trees only; in place when the levels are
-    donated."""
+    """``update(levels, index [B], value [B], SET)`` then the descent of the points
+    ``frac`` [D] x the new total (``frac`` in [0, 1)), in one kernel: PER's priority write of
+    one gradient step and the next step's draw. Returns (levels, leaf index int32 [D], the
+    leaf values there [D], the new total []). Float trees only; in place when the levels
+    are donated."""
     interpret = _interpret(interpret)
     arity = _arity(levels)
     dtype = levels[-1].dtype
@@ -374,20 +352,16 @@ def set_then_descend(levels: tuple[Array, ...], index: Array, x: Array, frac: Ar
     batch, draws = index.shape[0], frac.shape[0]
     width = _padded(max(batch, draws))
     index = jnp.asarray(index, jnp.int32)
-    x = jnp.broadcast_to(jnp.asarray(x, dtype), (batch,))
+    value = jnp.broadcast_to(jnp.asarray(value, dtype), (batch,))
     # Padding repeats the first entry (SET takes the max of duplicates: nothing changes).
     index = jnp.concatenate([index, jnp.broadcast_to(index[:1], (width - batch,))])
-    x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (width - batch,))])
+    value = jnp.concatenate([value, jnp.broadcast_to(value[:1], (width - batch,))])
     frac = jnp.pad(jnp.asarray(frac, dtype), (0, width - draws))
-    num_aux = 0 if aux is None else int(jnp.size(aux))
-    aux = jnp.zeros((1,), dtype) if aux is None else jnp.asarray(aux, dtype).reshape(-1)
     n = len(levels)
-    kernel = functools.partial(_set_descend_kernel, arity=arity, n=n, draws=draws,
-                               num_aux=num_aux, to_value=to_value, to_weight=to_weight,
-                               interpret=interpret)
+    kernel = functools.partial(_set_descend_kernel, arity=arity, n=n, interpret=interpret)
     out_shape = [*(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in levels),
                  jax.ShapeDtypeStruct((width,), jnp.int32),
                  jax.ShapeDtypeStruct((width,), dtype), jax.ShapeDtypeStruct((width,), dtype)]
     out = _call(kernel, out_shape, "cuer_sumtree_set_descend", interpret,
-                input_output_aliases={i: i for i in range(n)})(*levels, index, x, frac, aux)
+                input_output_aliases={i: i for i in range(n)})(*levels, index, value, frac)
     return tuple(out[:n]), out[n][:draws], out[n + 1][:draws], out[n + 2][0]

@@ -307,34 +307,23 @@ def sample(tree: SumTree, key: Array, batch_size: int, stratified: bool = False,
     return descend(tree, _draw_points(tree, key, batch_size, stratified), prefix)
 
 
-def set_then_sample(tree: SumTree, index: Array, x: Array, key: Array, batch_size: int,
-                    stratified: bool = False, prefix: str = "auto", update: str = "auto",
-                    to_value=None, to_weight=None, aux: Array | None = None
+def set_then_sample(tree: SumTree, index: Array, value: Array, key: Array, batch_size: int,
+                    stratified: bool = False, prefix: str = "auto", update: str = "auto"
                     ) -> tuple[SumTree, Array, Array, Array]:
-    """Set leaves ``index`` [B] to ``to_value(x, old_leaf, *aux)`` (default ``x``; duplicates:
-    the largest), then ``sample(tree', key, batch_size)``. Returns (tree', indices int32 [D],
-    ``to_weight(mass, total, valid, *aux)`` [D] or the drawn leaves' values ``mass``, total
-    []). ``to_value`` / ``to_weight``: elementwise functions of arrays and the scalars
-    ``aux`` [K] (``to_weight`` may reduce over the draws marked ``valid``). With both methods
-    "pallas" (``auto`` on a GPU) all of it is one kernel (PER's priorities, their write, the
-    next draw and its importance weights: one launch per gradient step)."""
+    """``set_leaves(tree, index [B], value [B])`` then ``sample(tree', key, batch_size)`` from
+    the new float tree. Returns (tree', indices int32 [D], their leaf values [D], total []).
+    With both methods "pallas" (``auto`` on a GPU) it is one kernel (PER's priority write and
+    the next draw: one launch per gradient step instead of two, and no gathers after)."""
     if not jnp.issubdtype(tree.levels[0].dtype, jnp.floating):
         raise ValueError(f"set_then_sample needs a float tree, got {tree.levels[0].dtype}")
     k = arity(tree)
     if _prefix_method(prefix, k) == "pallas" and _update_method(update, k) == "pallas":
-        levels, indices, weight, tot = gpu_tree.set_then_descend(
-            tree.levels, index, x, _fractions(key, batch_size, stratified), to_value,
-            to_weight, aux)
-        return SumTree(levels), indices, weight, tot
-    scalars = [] if aux is None else list(jnp.asarray(aux, tree.levels[0].dtype).reshape(-1))
-    index = jnp.asarray(index, jnp.int32)
-    value = x if to_value is None else to_value(x, get(tree, index), *scalars)
+        levels, indices, mass, tot = gpu_tree.set_then_descend(
+            tree.levels, index, value, _fractions(key, batch_size, stratified))
+        return SumTree(levels), indices, mass, tot
     tree = set_leaves(tree, index, value, update)
     indices = sample(tree, key, batch_size, stratified, prefix)
-    mass, tot = get(tree, indices), total(tree)
-    weight = mass if to_weight is None else to_weight(
-        mass, tot, jnp.ones(mass.shape, jnp.bool_), *scalars)
-    return tree, indices, weight, tot
+    return tree, indices, get(tree, indices), total(tree)
 
 
 def draw_and_consume(tree: SumTree, words: Array, size: Array, prefix: str = "auto",

@@ -72,43 +72,34 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         return state._replace(tree=sumtree.set_leaves(state.tree, slots, value, update),
                               stats=slot_stats.on_add(state.stats, slots))
 
-    # Elementwise rules, also traced inside the GPU kernel of update_then_sample (with
-    # ``aux`` = (beta, N) as scalars there; ``valid`` marks the real draws of its block).
-    def to_priority(td_error: Array, old: Array, *_) -> Array:
-        """(|delta| + eps) ** alpha; a NaN/inf TD error keeps the leaf's ``old`` value."""
-        finite = jnp.isfinite(td_error)
-        priority = (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha
-        return jnp.where(finite, priority, old)
-
-    def to_weight(mass: Array, tot: Array, valid: Array, beta: Array, n: Array) -> Array:
-        """(N P)^-beta / max over the batch, P = mass / tot."""
+    def weights(state: PERState, mass: Array, tot: Array) -> Array:
+        """Importance weights [D] of draws whose leaves hold ``mass`` [D] of ``tot``."""
+        prob = mass / tot
+        n = slot_stats.size(state.stats).astype(jnp.float32)
+        beta = beta_at(state.num_batches, beta_start, beta_steps)
         # log-space keeps (N P)^-beta finite for tiny P; normalising by the max gives <= 1.
-        log_w = -beta * jnp.log(jnp.maximum(n * (mass / tot), 1e-30))
-        return jnp.exp(log_w - jnp.where(valid, log_w, -jnp.inf).max())
-
-    def weight_scalars(state: PERState) -> Array:
-        """(beta, N) of the state's next batch, float32 [2]."""
-        return jnp.stack([beta_at(state.num_batches, beta_start, beta_steps),
-                          slot_stats.size(state.stats).astype(jnp.float32)])
+        log_w = -beta * jnp.log(jnp.maximum(n * prob, 1e-30))
+        return jnp.exp(log_w - log_w.max())
 
     def sample(state: PERState, key: Array) -> SampleBatch:
         prefix = sumtree.kernel_methods(tree_kernel)[0]
         indices = sumtree.sample(state.tree, key, batch_size, stratified, prefix)
-        mass = sumtree.get(state.tree, indices)
-        beta, n = weight_scalars(state)
-        return SampleBatch(indices, to_weight(mass, sumtree.total(state.tree),
-                                              jnp.ones(mass.shape, jnp.bool_), beta, n))
+        return SampleBatch(indices, weights(state, sumtree.get(state.tree, indices),
+                                            sumtree.total(state.tree)))
 
-    def check_finite(td_error: Array) -> None:
+    def priorities(state: PERState, indices: Array, td_error: Array) -> Array:
+        """The priorities [B] to write for the batch's TD errors."""
         if is_concrete(td_error) and not np.all(np.isfinite(np.asarray(td_error))):
             raise NonFinitePriorityError(
                 "PER received NaN/inf TD errors: the critic diverged; lower the learning rate "
                 "or check rewards/observations")
+        finite = jnp.isfinite(td_error)
+        priority = (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha
+        # Non-finite entries rewrite the leaf's current value: the tree never sees NaN.
+        return jnp.where(finite, priority, sumtree.get(state.tree, indices))
 
     def on_sampled(state: PERState, indices: Array, td_error: Array) -> PERState:
-        check_finite(td_error)
-        # The tree never sees NaN: such entries rewrite the leaf's current value.
-        priority = to_priority(td_error, sumtree.get(state.tree, indices))
+        priority = priorities(state, indices, td_error)
         tree = sumtree.set_leaves(state.tree, indices, priority,
                                   sumtree.kernel_methods(tree_kernel)[1])
         state = state._replace(tree=tree, num_batches=state.num_batches + 1)
@@ -117,26 +108,26 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
     def update_then_sample(state: PERState, indices: Array, td_error: Array, key: Array
                            ) -> tuple[PERState, SampleBatch]:
         """The part of ``on_sampled`` the next draw needs (the priorities, the beta
-        schedule's count), then ``sample(key)``; on a GPU the priorities, their write, the
-        draw and its weights are one kernel (``sumtree.set_then_sample``).
-        ``record_sampled`` does the rest."""
-        check_finite(td_error)
-        state = state._replace(num_batches=state.num_batches + 1)
-        tree, drawn, weights, _ = sumtree.set_then_sample(
-            state.tree, indices, td_error, key, batch_size, stratified,
-            *sumtree.kernel_methods(tree_kernel), to_priority, to_weight,
-            weight_scalars(state))
-        return state._replace(tree=tree), SampleBatch(drawn, weights)
+        schedule's count), then ``sample(key)``; on a GPU the priority write and the draw
+        are one kernel (``sumtree.set_then_sample``). ``record_sampled`` does the rest."""
+        priority = priorities(state, indices, td_error)
+        tree, drawn, mass, tot = sumtree.set_then_sample(
+            state.tree, indices, priority, key, batch_size, stratified,
+            *sumtree.kernel_methods(tree_kernel))
+        state = state._replace(tree=tree, num_batches=state.num_batches + 1)
+        return state, SampleBatch(drawn, weights(state, mass, tot))
 
     def record_sampled(state: PERState, indices: Array, td_error: Array) -> PERState:
         """The rest of G ``on_sampled`` calls, for batches ``indices`` [G, B] and their TD
         errors [G, B]: use counts and ages, the running max priority, the NaN/inf count.
         (A NaN entry's leaf kept a value already <= the running max, so the max over the
         finite priorities alone is the same.)"""
-        top = to_priority(td_error, jnp.zeros_like(td_error)).max()
+        finite = jnp.isfinite(td_error)
+        priority = (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha
+        top = jnp.where(finite, priority, 0.0).max()
         return state._replace(
             max_priority=jnp.maximum(state.max_priority, top),
-            nonfinite=state.nonfinite + jnp.sum(~jnp.isfinite(td_error)).astype(jnp.int32),
+            nonfinite=state.nonfinite + jnp.sum(~finite).astype(jnp.int32),
             stats=slot_stats.on_sampled_many(state.stats, indices),
         )
 
