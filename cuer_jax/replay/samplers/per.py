@@ -87,14 +87,18 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         return SampleBatch(indices, weights(state, sumtree.get(state.tree, indices),
                                             sumtree.total(state.tree)))
 
+    def raw_priorities(td_error: Array) -> tuple[Array, Array]:
+        """((|delta| + eps) ** alpha, finite), both shaped like ``td_error``."""
+        finite = jnp.isfinite(td_error)
+        return (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha, finite
+
     def priorities(state: PERState, indices: Array, td_error: Array) -> Array:
         """The priorities [B] to write for the batch's TD errors."""
         if is_concrete(td_error) and not np.all(np.isfinite(np.asarray(td_error))):
             raise NonFinitePriorityError(
                 "PER received NaN/inf TD errors: the critic diverged; lower the learning rate "
                 "or check rewards/observations")
-        finite = jnp.isfinite(td_error)
-        priority = (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha
+        priority, finite = raw_priorities(td_error)
         # Non-finite entries rewrite the leaf's current value: the tree never sees NaN.
         return jnp.where(finite, priority, sumtree.get(state.tree, indices))
 
@@ -122,8 +126,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         errors [G, B]: use counts and ages, the running max priority, the NaN/inf count.
         (A NaN entry's leaf kept a value already <= the running max, so the max over the
         finite priorities alone is the same.)"""
-        finite = jnp.isfinite(td_error)
-        priority = (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha
+        priority, finite = raw_priorities(td_error)
         top = jnp.where(finite, priority, 0.0).max()
         return state._replace(
             max_priority=jnp.maximum(state.max_priority, top),
