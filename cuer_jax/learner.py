@@ -211,8 +211,9 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
             return grad_step(carry, step_input, storage, pending, step_phase)
 
         keys = jax.random.split(key, g)
-        # The keys each interleaved step would split for itself (sample, update).
-        sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
+        if ahead or rotated:
+            # The keys each interleaved step would split for itself (sample, update).
+            sample_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
         if ahead:
             # All G batches first, so the update loop carries no sampler state (on a GPU,
             # CUER's G draws are one kernel).
@@ -279,7 +280,8 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         Returns the state and the mean over the G steps of the agent's scalar infos.
         """
         check(transition)
-        state, _ = register(state)  # the slots: next_slots(state.storage), gather_pending's
+        # The new slots are next_slots(state.storage): gather_pending finds them from the cursor.
+        state, _ = register(state)
         agent_state, sampler_state, infos, token = run_grad_steps(
             state.agent, state.sampler, state.storage, transition, key, phase)
         # cursor + token == cursor: the write now depends on every batch read (see read_token).
