@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The GPU measurements of a session in one device call (see BENCHMARKS.md, "GPU").
 #   bash benchmarks/gpu_suite.sh STAGE...     stages: info gputree drawcheck sumtree sumtree_table trainstep
-#                                             (trainstep also profiles: train_step.py --profile;
-#                                             PROFILE= turns that off)
-#                                             trainstep_cmdbuf env e2e e2e_cmdbuf e2e_seeds
+#                                             profile (train_step.py --profile: command buffers
+#                                             off, so its kernels are named; times differ)
+#                                             trainstep_cmdbuf env env_hopper e2e e2e_cmdbuf e2e_seeds
 # The device machine has jax with CUDA but not this project's other packages: wheels carried
 # in .whl/ (see BENCHMARKS.md for the list) are installed into /tmp/site first. gymnax imports
 # seaborn at module level only for rendering; an empty module stands in for it.
@@ -39,13 +39,17 @@ for stage in "$@"; do
           --repeats 5 --json "$OUT/sumtree.json" ;;
     sumtree_table) run sumtree_table 240 python3 benchmarks/sumtree.py --arity ${ARITY:-16 32} \
           --prefix ${PREFIX:-auto} --steps 200 --repeats 5 --json "$OUT/sumtree_table.json" ;;
-    trainstep) run trainstep 560 python3 benchmarks/train_step.py --preset rejax_hopper ${PROFILE---profile} \
-          --samplers ${SAMPLERS:-uniform,cuer,cuer@interleaved,cuer/32,per} ;;
+    trainstep) run trainstep 560 python3 benchmarks/train_step.py --preset rejax_hopper \
+          --samplers ${SAMPLERS:-uniform,cuer,cuer@iteration,per} ;;
+    profile) run profile 560 python3 benchmarks/train_step.py --preset rejax_hopper --profile \
+          --repeats 1 --samplers ${SAMPLERS:-uniform,cuer,cuer@iteration,per} ;;
     trainstep_cmdbuf) XLA_FLAGS="$CMDBUF" run trainstep_cmdbuf 300 python3 \
           benchmarks/train_step.py --preset rejax_hopper --samplers ${SAMPLERS:-uniform,cuer,cuer:jax} ;;
     env) run env 400 python3 benchmarks/env_throughput.py --envs ant hopper \
           --num-envs 128 4096 --backend mjx ;;
-    e2e) run e2e 590 python3 benchmarks/e2e_rejax.py --which ${WHICH:-ours-cuer,rejax,ours-uniform} \
+    env_hopper) run env_hopper 400 python3 benchmarks/env_throughput.py --envs hopper \
+          --num-envs 4096 --backend mjx ;;  # env's last case (its 400 s ran out in session 9)
+    e2e) run e2e 590 python3 benchmarks/e2e_rejax.py --which ${WHICH:-ours-cuer@iteration,rejax,ours-uniform} \
           --json "$OUT/e2e.json" ;;
     e2e_cmdbuf) XLA_FLAGS="$CMDBUF" run e2e_cmdbuf 590 python3 benchmarks/e2e_rejax.py \
           --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_cmdbuf.json" ;;  # both sides

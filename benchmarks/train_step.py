@@ -11,13 +11,15 @@ gradient steps): what is left of a row's time is learning and sampling.
     python benchmarks/train_step.py --preset rejax_hopper            # rejax's tuned TD3 config
 
 Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c`` (each
-``name[:kernel][/arity][@interleaved]``: ``cuer:pallas`` sets ``sampler.tree_kernel``,
-``cuer/32`` ``sampler.arity``, and ``@interleaved`` drops the sampler's ``sample_ahead`` and
-``update_then_sample`` so each gradient step samples, then updates the sampler, in the update
-loop), ``--repeats R``,
+``name[:kernel][/arity][@mode]``: ``cuer:pallas`` sets ``sampler.tree_kernel``,
+``cuer/32`` ``sampler.arity``, ``@iteration`` ``sampler.quota_update=iteration``, and
+``@interleaved`` drops the sampler's ``sample_ahead`` and ``update_then_sample`` so each
+gradient step samples, then updates the sampler, in the update loop), ``--repeats R``,
 ``--profile`` (also trace one timed chunk per sampler and print where its device time goes,
 grouped by named scope: ``profile_step.py``; the compiled HLO is read from an XLA dump, so
-nothing is compiled twice).
+nothing is compiled twice). On a GPU ``--profile`` turns XLA's command buffers off: jax 0.11
+runs whole loops as one CUDA graph, and a trace then names graphs, not the HLO ops in them,
+so the timings of a profiled run are without command buffers.
 """
 
 from __future__ import annotations
@@ -52,13 +54,15 @@ PRESETS = {
 
 
 def sampler_overrides(spec: str) -> list[str]:
-    """``"cuer"``, ``"cuer:pallas"``, ``"cuer/16"`` (sampler, its ``tree_kernel``, its arity;
-    any ``@mode`` suffix ignored) as overrides."""
-    spec = spec.partition("@")[0]
+    """``"cuer"``, ``"cuer:pallas"``, ``"cuer/16"``, ``"cuer@iteration"`` (sampler, its
+    ``tree_kernel``, its arity, ``sampler.quota_update=iteration``; other ``@mode``
+    suffixes are ``make_train``'s) as overrides."""
+    spec, _, mode = spec.partition("@")
     spec, _, arity = spec.partition("/")
     name, _, kernel = spec.partition(":")
     return [f"sampler={name}", *([f"sampler.tree_kernel={kernel}"] if kernel else []),
-            *([f"sampler.arity={arity}"] if arity else [])]
+            *([f"sampler.arity={arity}"] if arity else []),
+            *(["sampler.quota_update=iteration"] if mode == "iteration" else [])]
 
 
 def make_train(cfg, spec: str):
@@ -66,9 +70,10 @@ def make_train(cfg, spec: str):
     ``sample_ahead`` and ``update_then_sample`` (the update loop then samples, then updates
     the sampler, every gradient step)."""
     mode = spec.partition("@")[2]
-    if mode not in ("", "interleaved"):
-        raise SystemExit(f"unknown sampler mode @{mode} in {spec!r}: only @interleaved")
-    if not mode:
+    if mode not in ("", "interleaved", "iteration"):
+        raise SystemExit(f"unknown sampler mode @{mode} in {spec!r}: @interleaved or "
+                         "@iteration")
+    if mode != "interleaved":
         return loop.make_train(cfg)
     build = loop.build_sampler
     loop.build_sampler = lambda config: build(config)._replace(sample_ahead=None,
@@ -141,11 +146,14 @@ def main() -> None:
     if args.profile:  # before the backend starts: XLA reads its flags once
         dump_dir = tempfile.mkdtemp(prefix="cuer_hlo_")
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_dump_to={dump_dir}"
-                                   " --xla_dump_hlo_as_text --xla_dump_hlo_module_re=.*chunk.*")
+                                   " --xla_dump_hlo_as_text --xla_dump_hlo_module_re=.*chunk.*"
+                                   " --xla_gpu_enable_command_buffer=")
     overrides = [*(PRESETS[args.preset] if args.preset else []), *overrides]
     device = jax.devices()[0]
     print(f"# train iteration, {device.platform} ({device.device_kind}), jax {jax.__version__}, "
-          f"{time.strftime('%Y-%m-%d')}; overrides: {' '.join(BASE + overrides)}\n")
+          f"{time.strftime('%Y-%m-%d')}"
+          f"{' (profiled: command buffers off)' if args.profile else ''}; "
+          f"overrides: {' '.join(BASE + overrides)}\n")
     print("| sampler | ms / iteration | env-steps/s | grad-steps/s | vs uniform | compile s |")
     print("|---|---|---|---|---|---|")
     base, profiles = None, []

@@ -91,7 +91,7 @@ def build_sampler(config: TrainConfig) -> replay.Sampler:
         sampler = replay.cuer(capacity, batch, initial_quota=s.initial_quota,
                               grad_steps=config.grad_steps, num_envs=e,
                               stratified=bool(s.stratified), arity=s.arity,
-                              tree_kernel=s.tree_kernel)
+                              tree_kernel=s.tree_kernel, quota_update=s.quota_update)
     if s.cer:
         sampler = replay.cer(sampler, num_recent=s.cer_num_recent or min(e, batch))
     return sampler

@@ -480,6 +480,87 @@ def test_sample_ahead_equals_sample_then_on_sampled(name: str) -> None:
         assert int(state.fallback_batches) > 0
 
 
+@pytest.mark.parametrize("name", ["plain", "stratified", "pallas", "pallas_big"])
+def test_cuer_iteration_quota_update_draws_from_the_start_then_consumes(monkeypatch,
+                                                                         name: str) -> None:
+    """``quota_update="iteration"``: batch t is ``sample(state, keys[t])`` of the iteration's
+    starting state for every t; then each slot loses its count over all G batches, clamped
+    at 0 (the quota removed, the use counts and the fallback counter follow); with G = 1 it
+    is the batch rule exactly. Pallas interpreted; "pallas_big": the consume has more entries
+    than the Pallas update takes, so it goes through XLA's scatter."""
+    if name == "pallas_big":
+        monkeypatch.setattr(sumtree, "PALLAS_MAX_UPDATE", 16)
+    kernel = "pallas" if name.startswith("pallas") else "auto"
+    make = lambda update: replay.cuer(64, 8, initial_quota=3, stratified=name == "stratified",
+                                      tree_kernel=kernel, quota_update=update)
+    sampler, per_batch = make("iteration"), make("batch")
+    ahead, sample = jax.jit(sampler.sample_ahead), jax.jit(sampler.sample)
+    on_add = jax.jit(sampler.on_add)
+    state = sampler.init()
+    for t in range(8):
+        state = on_add(state, (t * 16 + jnp.arange(16, dtype=jnp.int32)) % 64)
+        g = 1 if t == 0 else 10
+        keys = jax.random.split(jax.random.PRNGKey(t), g)
+        new_state, batches = ahead(state, keys)
+        assert batches.indices.shape == (g, 8)
+        for i in range(g):
+            np.testing.assert_array_equal(batches.indices[i], sample(state, keys[i]).indices)
+        np.testing.assert_array_equal(batches.weights, np.ones((g, 8)))
+        before = np.asarray(sumtree.leaves(state.tree, 64))
+        counts = np.bincount(np.asarray(batches.indices).reshape(-1), minlength=64)
+        after = np.asarray(sumtree.leaves(new_state.tree, 64))
+        dry = before.sum() == 0
+        np.testing.assert_array_equal(after, before if dry else np.maximum(before - counts, 0))
+        assert int(sumtree.total(new_state.tree)) == after.sum()
+        assert int(new_state.quota_consumed - state.quota_consumed) == before.sum() - after.sum()
+        assert int(new_state.fallback_batches - state.fallback_batches) == (g if dry else 0)
+        np.testing.assert_array_equal(new_state.stats.use_count - state.stats.use_count, counts)
+        if g == 1:  # one batch per iteration: the two rules are one
+            b_state, b = jax.jit(per_batch.sample_ahead)(state, keys)
+            np.testing.assert_array_equal(b.indices, batches.indices)
+            chex.assert_trees_all_close(b_state, new_state)
+        state = new_state
+    # Every quota used up: the batches are uniform over the filled slots, the tree unchanged.
+    drain = jnp.repeat(jnp.arange(64, dtype=jnp.int32), 3)
+    state = jax.jit(sampler.on_sampled)(state, drain, jnp.zeros(drain.shape))
+    assert int(sumtree.total(state.tree)) == 0
+    dry, batches = ahead(state, jax.random.split(jax.random.PRNGKey(9), 10))
+    assert int(dry.fallback_batches - state.fallback_batches) == 10
+    assert int(sumtree.total(dry.tree)) == 0 and len(np.unique(batches.indices)) > 32
+
+
+def test_cuer_iteration_quota_update_keeps_the_sample_age_and_fairness() -> None:
+    """Over a long stream the iteration rule gives CUER's law: the same mean sample age
+    (Little's law: total / (B G) iterations) and fair lifetime counts, like the batch rule."""
+    capacity, batch, envs, g, warmup, iters = 8192, 32, 4, 8, 200, 2500
+    diags = {}
+    for update in ("batch", "iteration"):
+        cuer = replay.cuer(capacity, batch, grad_steps=g, num_envs=envs, quota_update=update)
+
+        def add(state, t, cuer=cuer):
+            return cuer.on_add(state, (t * envs + jnp.arange(envs, dtype=jnp.int32)) % capacity)
+
+        def iteration(state, t, cuer=cuer, add=add):
+            state = add(state, t)
+            state, _ = cuer.sample_ahead(state, jax.random.split(jax.random.PRNGKey(t), g))
+            return jax.lax.cond(t == warmup + iters // 2, replay.reset_window, lambda s: s,
+                                state), None
+
+        @jax.jit
+        def go(add=add, iteration=iteration, cuer=cuer):
+            state = jax.lax.fori_loop(0, warmup, lambda t, s: add(s, t), cuer.init())
+            return jax.lax.scan(iteration, state, jnp.arange(warmup, warmup + iters))[0]
+
+        diags[update] = jax.tree.map(float, cuer.diagnostics(go()))
+    for update, d in diags.items():
+        assert d["lifetime_count"] > 1000, update
+        assert d["lifetime_cv"] < 0.05, (update, d["lifetime_cv"])
+        expected = d["expected_sample_age"]
+        assert abs(d["mean_sample_age"] - expected) <= 0.10 * expected, (update, d)
+    a, b = diags["batch"]["mean_sample_age"], diags["iteration"]["mean_sample_age"]
+    assert abs(a - b) <= 0.05 * a, (a, b)
+
+
 @pytest.mark.parametrize("name", ["per", "per_pallas", "per_uniform_draws", "per+cer"])
 def test_update_then_sample_equals_on_sampled_then_sample(name: str) -> None:
     """PER's path in the trainer: ``update_then_sample`` (one step's priority write and the

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -180,6 +181,34 @@ def test_drawing_ahead_trains_like_sampling_in_the_update_loop(monkeypatch, samp
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(metrics_a["critic_loss"], metrics_b["critic_loss"], rtol=1e-4)
     assert int(a.sampler.stats.use_count.sum()) > 0
+
+
+@pytest.mark.parametrize("grad_steps", [1, 4])
+def test_cuer_iteration_quota_update_trains(grad_steps: int) -> None:
+    """``sampler.quota_update=iteration`` in the trainer: with one gradient step per
+    iteration it is the batch rule (same agent, same sampler state); with four, quotas are
+    conserved (added = held + consumed + evicted) and the losses stay finite."""
+    base = ["algo.hidden_sizes=[16,16]", "buffer_capacity=200", "batch_size=32",
+            f"grad_steps={grad_steps}", "env.num_envs=4", "log_every=40", "eval_every=1000",
+            "warmup_steps=120", "total_steps=1000", "seeds=2", "sampler=cuer"]
+    states = []
+    for update in ("batch", "iteration"):
+        trainer = loop.make_train(C.load([*base, f"sampler.quota_update={update}"]))
+        state = jax.jit(jax.vmap(trainer.init))(loop.seed_keys(0, 2))
+        state, _ = jax.jit(jax.vmap(trainer.warmup_chunk))(state)
+        chunk = jax.jit(loop.vmap_train_chunk(trainer.train_chunk))
+        for _ in range(3):
+            state, metrics = chunk(state)
+        states.append(state)
+    batch_rule, iteration_rule = states
+    s = iteration_rule.sampler
+    held = np.asarray(s.tree.levels[0][:, 0])
+    np.testing.assert_array_equal(
+        np.asarray(s.quota_added), held + np.asarray(s.quota_consumed + s.quota_evicted))
+    assert np.isfinite(np.asarray(metrics["critic_loss"])).all()
+    assert int(s.stats.use_count.sum()) > 0
+    if grad_steps == 1:
+        chex.assert_trees_all_close(batch_rule, iteration_rule)
 
 
 @pytest.mark.parametrize("sampler,envs", [("cuer", 1), ("per", 1), ("uniform_cer", 4)])

@@ -101,15 +101,24 @@ def _pallas_by_default(k: int) -> bool:
     return jax.default_backend() == "gpu" and k & (k - 1) == 0
 
 
-def _update_method(method: str, k: int) -> str:
-    """``method`` resolved for arity ``k``: "native" (XLA:CPU custom call), "pallas" (GPU
-    kernel) or "jax"."""
+# The Pallas update combines duplicates by comparing every entry with every other inside one
+# program (quadratic in the entries): fine for a batch, not for the 32,768 entries of CUER's
+# whole-iteration consume, which XLA's scatter-add does in a few parallel kernels.
+PALLAS_MAX_UPDATE = 4096
+
+
+def _update_method(method: str, k: int, n: int = 0) -> str:
+    """``method`` resolved for arity ``k`` and ``n`` entries: "native" (XLA:CPU custom call),
+    "pallas" (GPU kernel, up to ``PALLAS_MAX_UPDATE`` entries) or "jax"."""
     if method not in UPDATE_METHODS:
         raise ValueError(f"update method must be one of {UPDATE_METHODS}, got {method!r}")
     if method == "auto":
         if _pallas_by_default(k):
-            return "pallas"
-        return "native" if jax.default_backend() == "cpu" and native.available() else "jax"
+            method = "pallas"
+        else:
+            return "native" if jax.default_backend() == "cpu" and native.available() else "jax"
+    if method == "pallas" and n > PALLAS_MAX_UPDATE:
+        return "jax"
     return method
 
 
@@ -133,7 +142,7 @@ def set_leaves(tree: SumTree, index: Array, value: Array, method: str = "auto") 
     levels = list(tree.levels)
     leaf = levels[-1]
     value = jnp.asarray(value, leaf.dtype)
-    method = _update_method(method, arity(tree))
+    method = _update_method(method, arity(tree), index.size)
     if method == "native":
         return SumTree(native.update(tree.levels, index, value, native.SET_MAX))
     if method == "pallas":
@@ -157,7 +166,7 @@ def add_to_leaves(tree: SumTree, index: Array, delta: Array | int | float,
     index = jnp.asarray(index, jnp.int32)
     levels = list(tree.levels)
     leaf = levels[-1]
-    method = _update_method(method, arity(tree))
+    method = _update_method(method, arity(tree), index.size)
     if method == "pallas":
         return SumTree(gpu_tree.update(tree.levels, index, delta, gpu_tree.ADD, floor))
     delta = jnp.broadcast_to(jnp.asarray(delta, leaf.dtype), index.shape)
@@ -185,7 +194,7 @@ def from_leaves(values: Array, arity: int = DEFAULT_ARITY) -> SumTree:
     return SumTree(tuple(reversed(levels)))
 
 
-def _draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool) -> Array:
+def draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool = False) -> Array:
     """``batch_size`` points in ``[0, total)``: float32 (float trees) or exact int32 (int trees)."""
     tot = total(tree)
     if jnp.issubdtype(tot.dtype, jnp.integer):
@@ -266,7 +275,9 @@ def _inclusive_prefix(children: Array, method: str) -> Array:
 
 
 def descend(tree: SumTree, u: Array, prefix: str = "auto") -> Array:
-    """Leaf index [B] holding each point ``u`` [B] of ``[0, total)`` (half-open intervals).
+    """Leaf index [..., B] holding each point ``u`` [..., B] of ``[0, total)`` (half-open
+    intervals). Leading axes are batches drawn from the same tree (with "pallas", one
+    program per batch in one launch; otherwise one flat descent).
 
     At each level the chosen child is the first one with positive weight whose inclusive
     prefix sum exceeds ``u``; the explicit positivity mask (not rounding luck) is what makes
@@ -275,6 +286,10 @@ def descend(tree: SumTree, u: Array, prefix: str = "auto") -> Array:
     """
     k = arity(tree)
     method = _prefix_method(prefix, k)
+    if u.ndim > 1:
+        if method == "pallas":  # a grid of programs, each batch's walk in its own
+            return jax.vmap(lambda x: descend(tree, x, prefix))(u)
+        return descend(tree, u.reshape(-1), prefix).reshape(u.shape)
     if method == "native":
         return native.descend(tree.levels, u.astype(tree.levels[0].dtype))
     if method == "pallas":
@@ -304,7 +319,7 @@ def sample(tree: SumTree, key: Array, batch_size: int, stratified: bool = False,
     fewer duplicates). A draw never lands on a zero-weight leaf while ``total > 0``; with
     ``total == 0`` the result is meaningless (callers handle that case, e.g. CUER's fallback).
     """
-    return descend(tree, _draw_points(tree, key, batch_size, stratified), prefix)
+    return descend(tree, draw_points(tree, key, batch_size, stratified), prefix)
 
 
 def set_then_sample(tree: SumTree, index: Array, value: Array, key: Array, batch_size: int,

@@ -8,6 +8,16 @@ exceeds ``K``. Default ``K = B * G / E`` (batch x gradient steps per iteration /
 quota added per iteration equals the quota consumed and every transition gets about ``K``
 uses in its life. A slot drawn twice in one batch loses two; quotas clamp at 0; with a zero
 total the batch is uniform. No importance weights. The int32 tree makes all of this exact.
+
+``quota_update``: when a batch's draws lower the quotas. "batch" (the thesis's rule): after
+each batch, before the next is drawn; an iteration's G batches are a chain of G dependent
+(draw, consume) steps. "iteration": the G batches of an iteration are all drawn from the
+quotas at its start, then every drawn slot loses its count over all of them (clamped at 0),
+as a replay buffer that samples ``[G, B]`` at once does (brax's SAC). With G = 1 the two are
+the same. With G > 1 a slot's probability within an iteration ignores its own earlier draws
+in it: with the default K each iteration consumes about 1/(mean age in iterations) of the
+total, so a slot's quota moves by a few units of K within one. On a GPU it turns G serial
+steps into one parallel descent and one update (BENCHMARKS.md, session 9).
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ from cuer_jax.replay.base import (
 )
 
 INT32_MAX = 2**31 - 1
+QUOTA_UPDATES = ("batch", "iteration")
 
 
 class CUERState(NamedTuple):
@@ -48,10 +59,15 @@ def default_quota(batch_size: int, grad_steps: int = 1, num_envs: int = 1) -> in
 
 def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_steps: int = 1,
          num_envs: int = 1, stratified: bool = False, arity: int = sumtree.DEFAULT_ARITY,
-         hist_bins: int = 4096, tree_kernel: str = "auto") -> Sampler:
+         hist_bins: int = 4096, tree_kernel: str = "auto", quota_update: str = "batch"
+         ) -> Sampler:
     """CUER over an int32 sum-tree. ``initial_quota`` None means ``default_quota(B, G, E)``;
-    ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``)."""
+    ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``);
+    ``quota_update``: "batch" or "iteration" (module docstring)."""
     validate_sizes(capacity, batch_size)
+    if quota_update not in QUOTA_UPDATES:
+        raise ReplayConfigError(f"quota_update must be one of {QUOTA_UPDATES}, got "
+                                f"{quota_update!r}")
     if tree_kernel not in sumtree.KERNELS:
         raise ReplayConfigError(f"tree_kernel must be one of {sumtree.KERNELS}, got "
                                 f"{tree_kernel!r}")
@@ -87,23 +103,26 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
             quota_evicted=state.quota_evicted + evicted,
             stats=slot_stats.on_add(state.stats, slots))
 
-    def sample(state: CUERState, key: Array) -> SampleBatch:
+    def draw_points(state: CUERState, key: Array) -> tuple[Array, Array]:
+        """(points [B] to descend while the total is positive, the slots [B] to take when it
+        is zero)."""
         total = sumtree.total(state.tree)
         size = jnp.maximum(slot_stats.size(state.stats), 1)
-        prefix = sumtree.kernel_methods(tree_kernel)[0]
         if stratified:
             tree_key, uniform_key = jax.random.split(key)
-            drawn = sumtree.sample(state.tree, tree_key, batch_size, stratified=True,
-                                   prefix=prefix)
-            fallback = jax.random.randint(uniform_key, (batch_size,), 0, size, jnp.int32)
-        else:
-            # One exact draw serves both cases (under jit both sides of the `where` run):
-            # units of quota while the total is positive, filled slots once it is zero. The
-            # same mapping of random words as sample_ahead's kernel (points.below).
-            words = points.draw_words(key, (batch_size,))
-            point = points.below(words[0], words[1], jnp.where(total > 0, total, size))
-            drawn, fallback = sumtree.descend(state.tree, point, prefix), point
-        indices = jnp.where(total > 0, drawn, fallback)
+            return (sumtree.draw_points(state.tree, tree_key, batch_size, stratified=True),
+                    jax.random.randint(uniform_key, (batch_size,), 0, size, jnp.int32))
+        # One exact draw serves both cases (under jit both sides of the `where` run): units
+        # of quota while the total is positive, filled slots once it is zero. The same
+        # mapping of random words as sample_ahead's kernel (points.below).
+        words = points.draw_words(key, (batch_size,))
+        point = points.below(words[0], words[1], jnp.where(total > 0, total, size))
+        return point, point
+
+    def sample(state: CUERState, key: Array) -> SampleBatch:
+        point, fallback = draw_points(state, key)
+        drawn = sumtree.descend(state.tree, point, sumtree.kernel_methods(tree_kernel)[0])
+        indices = jnp.where(sumtree.total(state.tree) > 0, drawn, fallback)
         return SampleBatch(indices, jnp.ones((batch_size,), jnp.float32))
 
     def on_sampled(state: CUERState, indices: Array, td_error: Array) -> CUERState:
@@ -135,6 +154,24 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
             stats=slot_stats.on_sampled_many(state.stats, indices))
         return state, SampleBatch(indices, jnp.ones(indices.shape, jnp.float32))
 
+    def sample_from_start(state: CUERState, keys: Array) -> tuple[CUERState, SampleBatch]:
+        """``quota_update="iteration"``: ``G = keys.shape[0]`` batches ``sample(keys[t])`` of
+        the same state, then one consume of all of them (a slot drawn m times loses m)."""
+        point, fallback = jax.vmap(draw_points, in_axes=(None, 0))(state, keys)  # [G, B]
+        prefix, update = sumtree.kernel_methods(tree_kernel)
+        before = sumtree.total(state.tree)
+        indices = jnp.where(before > 0, sumtree.descend(state.tree, point, prefix), fallback)
+        # Above sumtree.PALLAS_MAX_UPDATE entries even "pallas" writes with XLA's scatter.
+        tree = sumtree.add_to_leaves(state.tree, indices.reshape(-1), -1, floor=0,
+                                     method=update)
+        state = state._replace(
+            tree=tree,
+            quota_consumed=state.quota_consumed + (before - sumtree.total(tree)),
+            fallback_batches=state.fallback_batches
+            + (before == 0).astype(jnp.int32) * keys.shape[0],
+            stats=slot_stats.on_sampled_many(state.stats, indices))
+        return state, SampleBatch(indices, jnp.ones(indices.shape, jnp.float32))
+
     def diagnostics(state: CUERState) -> dict[str, Array]:
         tot = sumtree.total(state.tree)
         leaf_sum = sumtree.leaves(state.tree).sum()
@@ -147,4 +184,4 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
         }
 
     return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "cuer",
-                   sample_ahead)
+                   sample_from_start if quota_update == "iteration" else sample_ahead)
