@@ -9,7 +9,7 @@ separate columns. Needs the ``rejax`` and ``gymnax`` packages (not a project dep
     python benchmarks/e2e_rejax.py                          # 1 seed, ours uniform+CUER, rejax
     python benchmarks/e2e_rejax.py --seeds 16 --which ours-cuer,rejax
     python benchmarks/e2e_rejax.py --which ours-cuer:pallas     # sampler.tree_kernel=pallas
-    python benchmarks/e2e_rejax.py --which ours-cuer@iteration  # sampler.quota_update=iteration
+    python benchmarks/e2e_rejax.py --which ours-cuer@iteration  # sampler.update_every=iteration
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ gradient steps): what is left of a row's time is learning and sampling.
 
 Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c`` (each
 ``name[:kernel][/arity][@mode]``: ``cuer:pallas`` sets ``sampler.tree_kernel``,
-``cuer/32`` ``sampler.arity``, ``@iteration`` ``sampler.quota_update=iteration``, and
+``cuer/32`` ``sampler.arity``, ``@iteration`` ``sampler.update_every=iteration``, and
 ``@interleaved`` drops the sampler's ``sample_ahead`` and ``update_then_sample`` so each
 gradient step samples, then updates the sampler, in the update loop), ``--repeats R``,
 ``--profile`` (also trace one timed chunk per sampler and print where its device time goes,
@@ -55,14 +55,14 @@ PRESETS = {
 
 def sampler_overrides(spec: str) -> list[str]:
     """``"cuer"``, ``"cuer:pallas"``, ``"cuer/16"``, ``"cuer@iteration"`` (sampler, its
-    ``tree_kernel``, its arity, ``sampler.quota_update=iteration``; other ``@mode``
+    ``tree_kernel``, its arity, ``sampler.update_every=iteration``; other ``@mode``
     suffixes are ``make_train``'s) as overrides."""
     spec, _, mode = spec.partition("@")
     spec, _, arity = spec.partition("/")
     name, _, kernel = spec.partition(":")
     return [f"sampler={name}", *([f"sampler.tree_kernel={kernel}"] if kernel else []),
             *([f"sampler.arity={arity}"] if arity else []),
-            *(["sampler.quota_update=iteration"] if mode == "iteration" else [])]
+            *(["sampler.update_every=iteration"] if mode == "iteration" else [])]
 
 
 def make_train(cfg, spec: str):

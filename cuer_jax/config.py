@@ -64,9 +64,10 @@ class SamplerConfig:
     beta_start: float = 0.4
     # CUER
     initial_quota: int | None = None  # None = batch_size * grad_steps / num_envs
-    # when draws lower quotas: batch (after each batch, the thesis's rule) | iteration (all
-    # grad_steps batches of an iteration drawn from its starting quotas, then consumed)
-    quota_update: str = "batch"
+    # when draws change the tree (PER, CUER): batch (after each batch, the papers' rule) |
+    # iteration (all grad_steps batches of an iteration drawn from the tree at its start,
+    # then the TD-error priorities / quota uses written at once)
+    update_every: str = "batch"
     # tree sampling (PER, CUER)
     stratified: bool | None = None  # None = PER stratified, CUER plain (as the paper's code)
     arity: int = 8
@@ -279,15 +280,15 @@ def validate(c: TrainConfig) -> None:
     if c.sampler.initial_quota is not None:
         need(c.sampler.initial_quota >= 1,
              f"sampler.initial_quota must be >= 1, got {c.sampler.initial_quota}")
-    need(c.sampler.quota_update in ("batch", "iteration"),
-         f"sampler.quota_update must be batch or iteration, got {c.sampler.quota_update!r}")
-    if c.sampler.quota_update != "batch":
-        need(c.sampler.name == "cuer",
-             f"sampler.quota_update={c.sampler.quota_update} is a CUER setting; "
-             f"sampler.name is {c.sampler.name}: drop it or set sampler=cuer")
+    need(c.sampler.update_every in ("batch", "iteration"),
+         f"sampler.update_every must be batch or iteration, got {c.sampler.update_every!r}")
+    if c.sampler.update_every != "batch":
+        need(c.sampler.name in ("per", "cuer"),
+             f"sampler.update_every={c.sampler.update_every} is a PER / CUER setting; "
+             f"sampler.name is {c.sampler.name}: drop it or pick per or cuer")
         need(not c.sampler.cer,
-             "sampler.quota_update=iteration with sampler.cer=true is not built (CER draws "
-             "its batches one after another): use quota_update=batch with CER")
+             "sampler.update_every=iteration with sampler.cer=true is not built (CER draws "
+             "its batches one after another): use update_every=batch with CER")
     _validate_gym_env(c.env)
 
 

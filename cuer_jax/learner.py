@@ -68,9 +68,13 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
     # Each step's batch drawn at the end of the step before, by the sampler's own
     # update_then_sample (PER on a GPU: its priority write and the next draw in one kernel).
     rotated = not ahead and sampler.update_then_sample is not None
+    # The G batches and their TD errors go back to the sampler once after the loop: the rest
+    # of a rotated loop's on_sampled, or all of it when the batches were drawn ahead (PER's
+    # update_every=iteration). Interleaved, on_sampled does all of it.
     if rotated and sampler.record_sampled is None:
         raise ValueError(f"sampler {sampler.name!r} has update_then_sample but no "
                          "record_sampled: a sampler must define both or neither")
+    records = sampler.record_sampled is not None and (ahead or rotated)
 
     def grad_step(carry, step_input, storage, pending, phase):
         """One gradient step reading the buffer as if ``pending`` were already stored;
@@ -111,7 +115,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         token = read_token(data) if jax.default_backend() == "cpu" else jnp.zeros((), jnp.int32)
         packed = jnp.stack([*(info[k].astype(jnp.float32) for k in names),
                             token.astype(jnp.float32)])
-        if rotated:  # the batch and its TD errors, for record_sampled after the loop
+        if records:  # the batch and its TD errors, for record_sampled after the loop
             packed = jnp.concatenate([
                 packed, jax.lax.bitcast_convert_type(batch.indices, jnp.float32),
                 info["td_error"].astype(jnp.float32)])
@@ -242,7 +246,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         sampler_state = sampler_state if ahead else carry[1]
         infos = {k: packed[:, i] for i, k in enumerate(names)}
         n, b = len(names), sampler.batch_size
-        if rotated:
+        if records:
             with jax.named_scope("replay_update"):
                 sampler_state = sampler.record_sampled(
                     sampler_state, jax.lax.bitcast_convert_type(packed[:, n + 1:n + 1 + b],

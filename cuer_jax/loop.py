@@ -86,12 +86,13 @@ def build_sampler(config: TrainConfig) -> replay.Sampler:
         sampler = replay.per(capacity, batch, alpha=s.alpha, eps=s.eps, beta_start=s.beta_start,
                              beta_steps=max(1, total_grad_steps(config)),
                              stratified=True if s.stratified is None else s.stratified,
-                             arity=s.arity, tree_kernel=s.tree_kernel)
+                             arity=s.arity, tree_kernel=s.tree_kernel,
+                             update_every=s.update_every)
     else:
         sampler = replay.cuer(capacity, batch, initial_quota=s.initial_quota,
                               grad_steps=config.grad_steps, num_envs=e,
                               stratified=bool(s.stratified), arity=s.arity,
-                              tree_kernel=s.tree_kernel, quota_update=s.quota_update)
+                              tree_kernel=s.tree_kernel, update_every=s.update_every)
     if s.cer:
         sampler = replay.cer(sampler, num_recent=s.cer_num_recent or min(e, batch))
     return sampler

@@ -54,11 +54,11 @@ def test_every_paper_config_loads(paper: str) -> None:
     (["sampler.tree_kernel=triton"], "sampler.tree_kernel must be one of"),
     (["sampler.tree_kernel=pallas", "sampler.arity=6"],
      "sampler.tree_kernel=pallas needs a power-of-two sampler.arity, got 6"),
-    (["sampler.quota_update=epoch"], "sampler.quota_update must be batch or iteration"),
-    (["sampler=per", "sampler.quota_update=iteration"],
-     "sampler.quota_update=iteration is a CUER setting; sampler.name is per"),
-    (["sampler=cuer_cer", "sampler.quota_update=iteration"],
-     "sampler.quota_update=iteration with sampler.cer=true is not built"),
+    (["sampler.update_every=epoch"], "sampler.update_every must be batch or iteration"),
+    (["sampler=uniform", "sampler.update_every=iteration"],
+     "sampler.update_every=iteration is a PER / CUER setting; sampler.name is uniform"),
+    (["sampler=cuer_cer", "sampler.update_every=iteration"],
+     "sampler.update_every=iteration with sampler.cer=true is not built"),
 ])
 def test_config_errors_name_the_key(overrides: list[str], message: str) -> None:
     with pytest.raises(C.ConfigError) as info:

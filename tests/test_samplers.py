@@ -481,9 +481,9 @@ def test_sample_ahead_equals_sample_then_on_sampled(name: str) -> None:
 
 
 @pytest.mark.parametrize("name", ["plain", "stratified", "pallas", "pallas_big"])
-def test_cuer_iteration_quota_update_draws_from_the_start_then_consumes(monkeypatch,
+def test_cuer_iteration_update_every_draws_from_the_start_then_consumes(monkeypatch,
                                                                          name: str) -> None:
-    """``quota_update="iteration"``: batch t is ``sample(state, keys[t])`` of the iteration's
+    """``update_every="iteration"``: batch t is ``sample(state, keys[t])`` of the iteration's
     starting state for every t; then each slot loses its count over all G batches, clamped
     at 0 (the quota removed, the use counts and the fallback counter follow); with G = 1 it
     is the batch rule exactly. Pallas interpreted; "pallas_big": the consume has more entries
@@ -492,7 +492,7 @@ def test_cuer_iteration_quota_update_draws_from_the_start_then_consumes(monkeypa
         monkeypatch.setattr(sumtree, "PALLAS_MAX_UPDATE", 16)
     kernel = "pallas" if name.startswith("pallas") else "auto"
     make = lambda update: replay.cuer(64, 8, initial_quota=3, stratified=name == "stratified",
-                                      tree_kernel=kernel, quota_update=update)
+                                      tree_kernel=kernel, update_every=update)
     sampler, per_batch = make("iteration"), make("batch")
     ahead, sample = jax.jit(sampler.sample_ahead), jax.jit(sampler.sample)
     on_add = jax.jit(sampler.on_add)
@@ -529,13 +529,13 @@ def test_cuer_iteration_quota_update_draws_from_the_start_then_consumes(monkeypa
     assert int(sumtree.total(dry.tree)) == 0 and len(np.unique(batches.indices)) > 32
 
 
-def test_cuer_iteration_quota_update_keeps_the_sample_age_and_fairness() -> None:
+def test_cuer_iteration_update_every_keeps_the_sample_age_and_fairness() -> None:
     """Over a long stream the iteration rule gives CUER's law: the same mean sample age
     (Little's law: total / (B G) iterations) and fair lifetime counts, like the batch rule."""
     capacity, batch, envs, g, warmup, iters = 8192, 32, 4, 8, 200, 2500
     diags = {}
     for update in ("batch", "iteration"):
-        cuer = replay.cuer(capacity, batch, grad_steps=g, num_envs=envs, quota_update=update)
+        cuer = replay.cuer(capacity, batch, grad_steps=g, num_envs=envs, update_every=update)
 
         def add(state, t, cuer=cuer):
             return cuer.on_add(state, (t * envs + jnp.arange(envs, dtype=jnp.int32)) % capacity)
@@ -559,6 +559,51 @@ def test_cuer_iteration_quota_update_keeps_the_sample_age_and_fairness() -> None
         assert abs(d["mean_sample_age"] - expected) <= 0.10 * expected, (update, d)
     a, b = diags["batch"]["mean_sample_age"], diags["iteration"]["mean_sample_age"]
     assert abs(a - b) <= 0.05 * a, (a, b)
+
+
+@pytest.mark.parametrize("name", ["stratified", "plain", "pallas"])
+def test_per_iteration_update_draws_from_the_start_then_writes_in_step_order(name: str
+                                                                             ) -> None:
+    """PER's ``update_every="iteration"``: batch t is ``sample(state, keys[t])`` of the
+    iteration's starting tree with beta at ``num_batches + t``; ``record_sampled`` then leaves
+    the tree as G ``on_sampled`` calls in step order would (a slot's last step wins, the
+    largest duplicate within it, NaN entries keep the leaf), with the same running max, NaN
+    count and use counts; with G = 1 the whole state equals the batch rule's."""
+    kernel = "pallas" if name == "pallas" else "auto"
+    make = lambda update: replay.per(64, 8, stratified=name != "plain", tree_kernel=kernel,
+                                     beta_steps=50, update_every=update)
+    sampler, per_batch = make("iteration"), make("batch")
+    assert sampler.update_then_sample is None and per_batch.sample_ahead is None
+    with pytest.raises(replay.ReplayConfigError, match="update_every='batch'"):
+        replay.cer(sampler, 2)
+    ahead, record = jax.jit(sampler.sample_ahead), jax.jit(sampler.record_sampled)
+    sample, on_sampled = jax.jit(per_batch.sample), jax.jit(per_batch.on_sampled)
+    state = jax.jit(sampler.on_add)(sampler.init(), jnp.arange(40, dtype=jnp.int32))
+    rng = np.random.default_rng(0)
+    for t, g in enumerate([1, 5, 7]):
+        keys = jax.random.split(jax.random.PRNGKey(t), g)
+        drawn_state, batches = ahead(state, keys)
+        td = rng.normal(size=(g, 8)).astype(np.float32) * 3
+        td[0, 1] = np.nan
+        new = record(drawn_state, batches.indices, jnp.asarray(td))
+        # The batch rule, step by step, from the same start (each draw from the start tree).
+        ref = state
+        for i in range(g):
+            b = sample(state._replace(num_batches=state.num_batches + i), keys[i])
+            np.testing.assert_array_equal(batches.indices[i], b.indices)
+            np.testing.assert_allclose(batches.weights[i], b.weights, rtol=1e-6)
+            ref = on_sampled(ref, b.indices, jnp.asarray(td[i]))
+        np.testing.assert_allclose(sumtree.leaves(new.tree), sumtree.leaves(ref.tree),
+                                   rtol=1e-6)
+        assert float(sumtree.total(new.tree)) == pytest.approx(
+            float(sumtree.leaves(new.tree).sum()), rel=1e-5)
+        for field in ("max_priority", "num_batches", "nonfinite"):
+            np.testing.assert_allclose(getattr(new, field), getattr(ref, field), rtol=1e-6)
+        np.testing.assert_array_equal(new.stats.use_count, ref.stats.use_count)
+        if g == 1:
+            chex.assert_trees_all_close(new, ref, rtol=1e-6)
+        state = new
+    assert int(state.nonfinite) == 3
 
 
 @pytest.mark.parametrize("name", ["per", "per_pallas", "per_uniform_draws", "per+cer"])

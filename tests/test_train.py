@@ -183,17 +183,19 @@ def test_drawing_ahead_trains_like_sampling_in_the_update_loop(monkeypatch, samp
     assert int(a.sampler.stats.use_count.sum()) > 0
 
 
-@pytest.mark.parametrize("grad_steps", [1, 4])
-def test_cuer_iteration_quota_update_trains(grad_steps: int) -> None:
-    """``sampler.quota_update=iteration`` in the trainer: with one gradient step per
-    iteration it is the batch rule (same agent, same sampler state); with four, quotas are
-    conserved (added = held + consumed + evicted) and the losses stay finite."""
+@pytest.mark.parametrize("sampler,grad_steps", [("cuer", 1), ("cuer", 4), ("per", 1),
+                                                ("per", 4)])
+def test_iteration_update_every_trains(sampler: str, grad_steps: int) -> None:
+    """``sampler.update_every=iteration`` in the trainer: with one gradient step per
+    iteration it is the batch rule (same agent, same sampler state); with four, CUER's quotas
+    are conserved (added = held + consumed + evicted), PER's tree holds the priorities of
+    what it drew, and the losses stay finite."""
     base = ["algo.hidden_sizes=[16,16]", "buffer_capacity=200", "batch_size=32",
             f"grad_steps={grad_steps}", "env.num_envs=4", "log_every=40", "eval_every=1000",
-            "warmup_steps=120", "total_steps=1000", "seeds=2", "sampler=cuer"]
+            "warmup_steps=120", "total_steps=1000", "seeds=2", f"sampler={sampler}"]
     states = []
     for update in ("batch", "iteration"):
-        trainer = loop.make_train(C.load([*base, f"sampler.quota_update={update}"]))
+        trainer = loop.make_train(C.load([*base, f"sampler.update_every={update}"]))
         state = jax.jit(jax.vmap(trainer.init))(loop.seed_keys(0, 2))
         state, _ = jax.jit(jax.vmap(trainer.warmup_chunk))(state)
         chunk = jax.jit(loop.vmap_train_chunk(trainer.train_chunk))
@@ -203,8 +205,13 @@ def test_cuer_iteration_quota_update_trains(grad_steps: int) -> None:
     batch_rule, iteration_rule = states
     s = iteration_rule.sampler
     held = np.asarray(s.tree.levels[0][:, 0])
-    np.testing.assert_array_equal(
-        np.asarray(s.quota_added), held + np.asarray(s.quota_consumed + s.quota_evicted))
+    if sampler == "cuer":
+        np.testing.assert_array_equal(
+            np.asarray(s.quota_added), held + np.asarray(s.quota_consumed + s.quota_evicted))
+    else:  # TD-error priorities were written: not all leaves hold the running max any more
+        leaves = np.asarray(s.tree.levels[-1][:, :200])
+        assert (leaves < np.asarray(s.max_priority)[:, None] * (1 - 1e-6)).any(axis=1).all()
+        np.testing.assert_allclose(held, leaves.sum(axis=1), rtol=1e-4)
     assert np.isfinite(np.asarray(metrics["critic_loss"])).all()
     assert int(s.stats.use_count.sum()) > 0
     if grad_steps == 1:

@@ -18,7 +18,9 @@ A sampler that needs the TD errors (PER) may have ``update_then_sample``: the pa
 step's ``on_sampled`` that the next draw depends on and the next step's ``sample`` in one
 call, which the trainer's update loop makes once per step (each step's batch drawn at the
 end of the step before), and ``record_sampled``: the rest of the G steps' ``on_sampled``
-(counters, stats), once after the loop.
+(counters, stats), once after the loop. A sampler may also pair ``sample_ahead`` with
+``record_sampled`` (PER with ``update_every="iteration"``): the G batches drawn first, their
+TD errors all written after the G updates.
 """
 
 from __future__ import annotations
@@ -51,13 +53,14 @@ class Sampler(NamedTuple):
     capacity: int
     name: str
     # (state, keys [G]) -> (state, SampleBatch [G, B]): G x (sample(keys[t]), on_sampled) in
-    # one call. None when the draws depend on the agent's TD errors (PER).
+    # one call (or, with record_sampled, G draws whose TD errors record_sampled takes after
+    # the updates). None when each draw depends on the TD errors before it (PER's default).
     sample_ahead: Callable[[SamplerState, Array], tuple[SamplerState, SampleBatch]] | None = None
     # (state, idx [B], td [B], key) -> (state, SampleBatch): what the next draw needs of
     # on_sampled, then sample(key) of the new state (PER: one GPU kernel for both); with
     # record_sampled (state, idx [G, B], td [G, B]) -> state, the rest of G on_sampled calls
-    # (counters and stats), once after G such steps. Both or neither; None: the trainer
-    # calls on_sampled and sample.
+    # (counters and stats), once after G such steps. Both or neither (record_sampled may
+    # also follow sample_ahead, see above); None: the trainer calls on_sampled and sample.
     update_then_sample: Callable[[SamplerState, Array, Array, Array],
                                  tuple[SamplerState, SampleBatch]] | None = None
     record_sampled: Callable[[SamplerState, Array, Array], SamplerState] | None = None

@@ -17,6 +17,10 @@ def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
     if not 1 <= num_recent <= inner.batch_size:
         raise ReplayConfigError(f"cer num_recent must be in [1, batch_size={inner.batch_size}], "
                                 f"got {num_recent}")
+    if inner.sample_ahead is not None and inner.record_sampled is not None:
+        raise ReplayConfigError(f"cer over {inner.name!r} with its batches drawn ahead of their "
+                                "TD errors (update_every='iteration') is not built: use "
+                                "update_every='batch'")
     capacity, batch_size = inner.capacity, inner.batch_size
 
     def with_recent(state, batch: SampleBatch) -> SampleBatch:

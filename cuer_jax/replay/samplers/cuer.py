@@ -9,7 +9,7 @@ quota added per iteration equals the quota consumed and every transition gets ab
 uses in its life. A slot drawn twice in one batch loses two; quotas clamp at 0; with a zero
 total the batch is uniform. No importance weights. The int32 tree makes all of this exact.
 
-``quota_update``: when a batch's draws lower the quotas. "batch" (the thesis's rule): after
+``update_every``: when a batch's draws lower the quotas. "batch" (the thesis's rule): after
 each batch, before the next is drawn; an iteration's G batches are a chain of G dependent
 (draw, consume) steps. "iteration": the G batches of an iteration are all drawn from the
 quotas at its start, then every drawn slot loses its count over all of them (clamped at 0),
@@ -40,7 +40,7 @@ from cuer_jax.replay.base import (
 )
 
 INT32_MAX = 2**31 - 1
-QUOTA_UPDATES = ("batch", "iteration")
+UPDATE_EVERY = ("batch", "iteration")
 
 
 class CUERState(NamedTuple):
@@ -59,15 +59,15 @@ def default_quota(batch_size: int, grad_steps: int = 1, num_envs: int = 1) -> in
 
 def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_steps: int = 1,
          num_envs: int = 1, stratified: bool = False, arity: int = sumtree.DEFAULT_ARITY,
-         hist_bins: int = 4096, tree_kernel: str = "auto", quota_update: str = "batch"
+         hist_bins: int = 4096, tree_kernel: str = "auto", update_every: str = "batch"
          ) -> Sampler:
     """CUER over an int32 sum-tree. ``initial_quota`` None means ``default_quota(B, G, E)``;
     ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``);
-    ``quota_update``: "batch" or "iteration" (module docstring)."""
+    ``update_every``: "batch" or "iteration" (module docstring)."""
     validate_sizes(capacity, batch_size)
-    if quota_update not in QUOTA_UPDATES:
-        raise ReplayConfigError(f"quota_update must be one of {QUOTA_UPDATES}, got "
-                                f"{quota_update!r}")
+    if update_every not in UPDATE_EVERY:
+        raise ReplayConfigError(f"update_every must be one of {UPDATE_EVERY}, got "
+                                f"{update_every!r}")
     if tree_kernel not in sumtree.KERNELS:
         raise ReplayConfigError(f"tree_kernel must be one of {sumtree.KERNELS}, got "
                                 f"{tree_kernel!r}")
@@ -155,7 +155,7 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
         return state, SampleBatch(indices, jnp.ones(indices.shape, jnp.float32))
 
     def sample_from_start(state: CUERState, keys: Array) -> tuple[CUERState, SampleBatch]:
-        """``quota_update="iteration"``: ``G = keys.shape[0]`` batches ``sample(keys[t])`` of
+        """``update_every="iteration"``: ``G = keys.shape[0]`` batches ``sample(keys[t])`` of
         the same state, then one consume of all of them (a slot drawn m times loses m)."""
         point, fallback = jax.vmap(draw_points, in_axes=(None, 0))(state, keys)  # [G, B]
         prefix, update = sumtree.kernel_methods(tree_kernel)
@@ -184,4 +184,4 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
         }
 
     return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "cuer",
-                   sample_from_start if quota_update == "iteration" else sample_ahead)
+                   sample_from_start if update_every == "iteration" else sample_ahead)

@@ -6,12 +6,21 @@ weights ``(N * P(i)) ** -beta`` are normalised by the batch maximum (so they are
 ``beta`` annealed linearly from ``beta_start`` to 1 over ``beta_steps`` sampled batches.
 NaN/inf TD errors never enter the tree: eager calls raise at once; under jit the leaf keeps
 its old priority and ``nonfinite_priorities`` counts them (see ``raise_if_unhealthy``).
+
+``update_every``: "batch" (the paper's rule) writes each batch's priorities before the next
+batch is drawn. "iteration" draws all G batches of an iteration from the priorities at its
+start (their weights from those, beta advancing per batch as before) and writes the G
+batches' priorities once after the G updates, in step order (a slot drawn in several steps
+keeps its last step's priority), as distributed PER (Ape-X) writes priorities late. A slot
+drawn in step 1 keeps its old priority until the iteration ends, so with G > 1 a high-
+priority slot can be drawn again within the iteration before its TD error has been seen.
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -45,10 +54,14 @@ def beta_at(num_batches: Array, beta_start: float, beta_steps: int) -> Array:
 def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         beta_start: float = 0.4, beta_steps: int = 1_000_000, stratified: bool = True,
         arity: int = sumtree.DEFAULT_ARITY, hist_bins: int = 4096,
-        tree_kernel: str = "auto") -> Sampler:
+        tree_kernel: str = "auto", update_every: str = "batch") -> Sampler:
     """PER over a float32 sum-tree. ``beta_steps``: batches over which beta reaches 1.
-    ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``)."""
+    ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``);
+    ``update_every``: "batch" or "iteration" (module docstring)."""
     validate_sizes(capacity, batch_size)
+    if update_every not in ("batch", "iteration"):
+        raise ReplayConfigError(f"update_every must be 'batch' or 'iteration', got "
+                                f"{update_every!r}")
     if tree_kernel not in sumtree.KERNELS:
         raise ReplayConfigError(f"tree_kernel must be one of {sumtree.KERNELS}, got "
                                 f"{tree_kernel!r}")
@@ -72,11 +85,14 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         return state._replace(tree=sumtree.set_leaves(state.tree, slots, value, update),
                               stats=slot_stats.on_add(state.stats, slots))
 
-    def weights(state: PERState, mass: Array, tot: Array) -> Array:
-        """Importance weights [D] of draws whose leaves hold ``mass`` [D] of ``tot``."""
+    def weights(state: PERState, mass: Array, tot: Array, batches_before: Array | None = None
+                ) -> Array:
+        """Importance weights [D] of draws whose leaves hold ``mass`` [D] of ``tot``; beta of
+        ``batches_before`` sampled batches (None: the state's count)."""
         prob = mass / tot
         n = slot_stats.size(state.stats).astype(jnp.float32)
-        beta = beta_at(state.num_batches, beta_start, beta_steps)
+        count = state.num_batches if batches_before is None else batches_before
+        beta = beta_at(count, beta_start, beta_steps)
         # log-space keeps (N P)^-beta finite for tiny P; normalising by the max gives <= 1.
         log_w = -beta * jnp.log(jnp.maximum(n * prob, 1e-30))
         return jnp.exp(log_w - log_w.max())
@@ -134,6 +150,34 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
             stats=slot_stats.on_sampled_many(state.stats, indices),
         )
 
+    def sample_from_start(state: PERState, keys: Array) -> tuple[PERState, SampleBatch]:
+        """``update_every="iteration"``: ``G = keys.shape[0]`` batches ``sample(keys[t])`` of
+        the same tree (batch t's beta that of ``num_batches + t``); the priorities come with
+        ``write_priorities`` after the G updates."""
+        g = keys.shape[0]
+        point = jax.vmap(lambda k: sumtree.draw_points(state.tree, k, batch_size, stratified))(
+            keys)  # [G, B]
+        indices = sumtree.descend(state.tree, point, sumtree.kernel_methods(tree_kernel)[0])
+        counts = state.num_batches + jnp.arange(g, dtype=jnp.int32)
+        w = jax.vmap(lambda m, c: weights(state, m, sumtree.total(state.tree), c))(
+            sumtree.get(state.tree, indices), counts)
+        return state._replace(num_batches=state.num_batches + g), SampleBatch(indices, w)
+
+    def write_priorities(state: PERState, indices: Array, td_error: Array) -> PERState:
+        """G batches' priorities (``indices``, ``td_error`` [G, B]) written as G
+        ``on_sampled`` calls in step order would leave them (per slot its last step's, the
+        largest of that step's duplicates; NaN entries keep the leaf), then
+        ``record_sampled``."""
+        g = indices.shape[0]
+        step = jnp.broadcast_to(jnp.arange(g, dtype=jnp.int32)[:, None], indices.shape)
+        flat, step = indices.reshape(-1), step.reshape(-1)
+        last = jnp.full((capacity,), -1, jnp.int32).at[flat].max(step, mode="promise_in_bounds")
+        priority = priorities(state, flat, td_error.reshape(-1))
+        # Entries of earlier steps lose to the last step's under the write's max rule.
+        value = jnp.where(step == last[flat], priority, -jnp.inf)
+        tree = sumtree.set_leaves(state.tree, flat, value, sumtree.kernel_methods(tree_kernel)[1])
+        return record_sampled(state._replace(tree=tree), indices, td_error)
+
     def diagnostics(state: PERState) -> dict[str, Array]:
         leaf_sum = sumtree.leaves(state.tree).sum()
         tot = sumtree.total(state.tree)
@@ -146,5 +190,8 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
             "nonfinite_priorities": state.nonfinite,
         }
 
+    if update_every == "iteration":
+        return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity,
+                       "per", sample_ahead=sample_from_start, record_sampled=write_priorities)
     return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "per",
                    update_then_sample=update_then_sample, record_sampled=record_sampled)
