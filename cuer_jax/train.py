@@ -39,7 +39,11 @@ class TrainingError(RuntimeError):
 
 
 def sampler_label(config: TrainConfig) -> str:
-    return config.sampler.name + ("+cer" if config.sampler.cer else "")
+    """``cuer``, ``cuer+cer``, ``per@iteration`` (``sampler.update_every=iteration``): runs
+    of different rules never share a label in run names and reports."""
+    s = config.sampler
+    return s.name + ("+cer" if s.cer else "") + ("" if s.update_every == "batch"
+                                                  else f"@{s.update_every}")
 
 
 def make_run_dir(config: TrainConfig) -> Path:

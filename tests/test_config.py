@@ -94,3 +94,11 @@ def test_unwritable_output_dir_is_a_clear_error(tmp_path: Path) -> None:
     result = _cli(f"run_root={blocker}", "total_steps=3000", cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "cannot write the run directory" in result.stderr and "run_root" in result.stderr
+
+
+def test_sampler_labels_tell_the_update_rules_apart() -> None:
+    from cuer_jax.train import sampler_label
+
+    assert sampler_label(C.load(["sampler=cuer_cer"])) == "cuer+cer"
+    assert sampler_label(C.load(["sampler=per", "sampler.update_every=iteration"])) == \
+        "per@iteration"
