@@ -604,6 +604,18 @@ def test_per_iteration_update_draws_from_the_start_then_writes_in_step_order(nam
             chex.assert_trees_all_close(new, ref, rtol=1e-6)
         state = new
     assert int(state.nonfinite) == 3
+    # Duplicates across and within steps, NaN entries after a finite one and alone.
+    idx = jnp.asarray([[3, 3, 5, 6, 7, 8, 9, 10], [3, 5, 11, 12, 13, 14, 15, 16],
+                       [5, 9, 9, 2, 2, 2, 1, 0]], jnp.int32)
+    td = np.ones((3, 8), np.float32)
+    td[0, :2] = 2.0, 4.0
+    td[1, 0] = td[2, 0] = td[2, 6] = np.nan  # slot 3: step 0's max stays; 5: NaN in step 2
+    td[2, 1:3] = 0.5, 7.0
+    ref = state
+    for i in range(3):
+        ref = on_sampled(ref, idx[i], jnp.asarray(td[i]))
+    new = record(state, idx, jnp.asarray(td))
+    np.testing.assert_allclose(sumtree.leaves(new.tree), sumtree.leaves(ref.tree), rtol=1e-6)
 
 
 @pytest.mark.parametrize("name", ["per", "per_pallas", "per_uniform_draws", "per+cer"])

@@ -165,16 +165,18 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
 
     def write_priorities(state: PERState, indices: Array, td_error: Array) -> PERState:
         """G batches' priorities (``indices``, ``td_error`` [G, B]) written as G
-        ``on_sampled`` calls in step order would leave them (per slot its last step's, the
-        largest of that step's duplicates; NaN entries keep the leaf), then
-        ``record_sampled``."""
+        ``on_sampled`` calls in step order would leave them (per slot the largest finite
+        priority of the last step with one; a slot with only NaN/inf entries keeps its
+        leaf), then ``record_sampled``."""
         g = indices.shape[0]
         step = jnp.broadcast_to(jnp.arange(g, dtype=jnp.int32)[:, None], indices.shape)
-        flat, step = indices.reshape(-1), step.reshape(-1)
-        last = jnp.full((capacity,), -1, jnp.int32).at[flat].max(step, mode="promise_in_bounds")
-        priority = priorities(state, flat, td_error.reshape(-1))
-        # Entries of earlier steps lose to the last step's under the write's max rule.
-        value = jnp.where(step == last[flat], priority, -jnp.inf)
+        flat, step, td = indices.reshape(-1), step.reshape(-1), td_error.reshape(-1)
+        priority = priorities(state, flat, td)  # NaN entries: the leaf's current value
+        finite = jnp.isfinite(td)
+        last = jnp.full((capacity,), -1, jnp.int32).at[flat].max(
+            jnp.where(finite, step, -1), mode="promise_in_bounds")[flat]
+        # Entries other than the last finite step's lose under the write's max rule.
+        value = jnp.where(jnp.where(finite, step == last, last < 0), priority, -jnp.inf)
         tree = sumtree.set_leaves(state.tree, flat, value, sumtree.kernel_methods(tree_kernel)[1])
         return record_sampled(state._replace(tree=tree), indices, td_error)
 
