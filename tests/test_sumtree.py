@@ -334,7 +334,10 @@ def test_pallas_kernels_lower_to_triton_for_gpus(dtype) -> None:
     idx = jnp.zeros((2, 256), jnp.int32)
 
     def step(t, x, i):
-        out = (gpu_tree.descend(t.levels, x, interpret=False),
+        # G batches from one tree (update_every=iteration): one launch, a program per batch.
+        many = jax.vmap(lambda y: gpu_tree.descend(t.levels, y, interpret=False))(
+            jnp.stack([x] * 8))
+        out = (gpu_tree.descend(t.levels, x, interpret=False), many,
                gpu_tree.update(t.levels, i, x, gpu_tree.SET, interpret=False),
                gpu_tree.update(t.levels, i, x, gpu_tree.ADD, 0, interpret=False))
         if dtype == jnp.int32:  # CUER's G-batch draw kernel
@@ -345,7 +348,7 @@ def test_pallas_kernels_lower_to_triton_for_gpus(dtype) -> None:
         return out
 
     lowered = jax.jit(jax.vmap(step)).trace(tree, u, idx).lower(lowering_platforms=("cuda",))
-    assert lowered.as_text().count("__gpu$xla.gpu.triton") == 4
+    assert lowered.as_text().count("__gpu$xla.gpu.triton") == 5
 
 
 @pytest.mark.parametrize("capacity,arity,batch", [(1000, 8, 64), (77, 4, 20), (4096, 16, 256)])
