@@ -1,10 +1,12 @@
 """Hypothesis state machine: storage + PER + CUER against a NumPy float64 reference.
 
 Random sequences of batch inserts (with wrap-around), PER priority updates and CUER
-consumption (duplicates included), sampling from both. After every step the trees are checked
-node by node: parents equal the sum of their children (exactly for the int32 CUER tree), no
-node is negative, leaves match the reference, padding stays zero, and no draw ever lands on a
-zero-weight or unfilled slot. Each machine runs eagerly, jitted, or vmapped over two seeds.
+consumption (duplicates included), the same for G batches at once (``update_every=
+"iteration"``: PER's step-ordered write, CUER's draw-then-consume), sampling from both.
+After every step the trees are checked node by node: parents equal the sum of their
+children (exactly for the int32 CUER tree), no node is negative, leaves match the reference,
+padding stays zero, and no draw ever lands on a zero-weight or unfilled slot. Each machine
+runs eagerly, jitted, or vmapped over two seeds.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ CAPACITIES = (1, 3, 8, 13)
 BATCH = 4  # sampler batch size B (<= capacity is required, so capacity 1..3 use B = capacity)
 ALPHA, EPS = 0.6, 1e-3
 NUM_SEEDS = 2  # for the vmap variant
+ITERATION_STEPS = 3  # G of the update_every="iteration" rules
 
 
 def check_tree(tree: sumtree.SumTree, reference_leaves: np.ndarray, exact: bool) -> None:
@@ -57,11 +60,17 @@ def _built(capacity: int, arity: int, mode: str):
     batch = min(BATCH, capacity)
     per = replay.per(capacity, batch, alpha=ALPHA, eps=EPS, arity=arity)
     cuer = replay.cuer(capacity, batch, initial_quota=3, arity=arity, stratified=arity == 3)
+    # The update_every="iteration" rules act on the same states.
+    per_it = replay.per(capacity, batch, alpha=ALPHA, eps=EPS, arity=arity,
+                        update_every="iteration")
+    cuer_it = replay.cuer(capacity, batch, initial_quota=3, arity=arity,
+                          stratified=arity == 3, update_every="iteration")
     fns = {
         "storage_add": storage.add,
         "per_add": per.on_add, "cuer_add": cuer.on_add,
         "per_update": per.on_sampled, "cuer_update": cuer.on_sampled,
         "per_sample": per.sample, "cuer_sample": cuer.sample,
+        "per_write_many": per_it.record_sampled, "cuer_draw_many": cuer_it.sample_ahead,
     }
     if mode == "vmap":
         fns = {k: jax.jit(jax.vmap(f)) for k, f in fns.items()}
@@ -159,6 +168,46 @@ class ReplayMachine(RuleBasedStateMachine):
         np.subtract.at(self.ref_quota, idx, 1)  # multiplicity: a slot named twice loses two
         self.ref_quota = np.maximum(self.ref_quota, 0)
         self.consumed += int(before - self.ref_quota.sum())
+
+    @precondition(lambda self: self.filled > 0)
+    @rule(data=st.data())
+    def per_write_many(self, data) -> None:
+        """PER's iteration write of G = 3 batches: step order, the last step wins."""
+        shape = (ITERATION_STEPS, self.batch)
+        idx = np.asarray(data.draw(st.lists(st.integers(0, self.filled - 1),
+                                            min_size=shape[0] * shape[1],
+                                            max_size=shape[0] * shape[1]), label="indices"),
+                         np.int32).reshape(shape)
+        td = np.asarray(data.draw(st.lists(st.floats(-1e3, 1e3, width=32),
+                                           min_size=idx.size, max_size=idx.size), label="td"),
+                        np.float32).reshape(shape)
+        self.per_state = self.fns["per_write_many"](self.per_state, self._batched(idx),
+                                                    self._batched(td))
+        prio = (np.abs(td.astype(np.float64)) + EPS) ** ALPHA
+        for t in range(shape[0]):
+            for i in np.unique(idx[t]):
+                self.ref_priority[i] = prio[t][idx[t] == i].max()
+        self.ref_max_priority = max(self.ref_max_priority, float(prio.max()))
+
+    @precondition(lambda self: self.filled > 0)
+    @rule()
+    def cuer_draw_many(self) -> None:
+        """CUER's iteration rule: G = 3 batches from the same quotas, then consumed at once."""
+        # The same keys for every seed under vmap: their states stay equal to the reference.
+        self.key, sub = jax.random.split(self.key)
+        keys = self._batched(jax.random.split(sub, ITERATION_STEPS))
+        self.cuer_state, batches = self.fns["cuer_draw_many"](self.cuer_state, keys)
+        drawn = np.asarray(batches.indices).reshape(-1, ITERATION_STEPS * self.batch)
+        assert (drawn < self.filled).all(), "CUER drew an unfilled slot"
+        if self.ref_quota.sum() == 0:
+            return  # uniform fallback: nothing changes
+        assert (self.ref_quota[drawn] > 0).all(), "CUER drew a slot with zero quota"
+        before = self.ref_quota.sum()
+        np.subtract.at(self.ref_quota, drawn[0], 1)
+        self.ref_quota = np.maximum(self.ref_quota, 0)
+        self.consumed += int(before - self.ref_quota.sum())
+        for row in drawn[1:]:
+            np.testing.assert_array_equal(row, drawn[0])
 
     @precondition(lambda self: self.filled > 0)
     @rule()
