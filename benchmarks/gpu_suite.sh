@@ -33,7 +33,7 @@ for stage in "$@"; do
     info) nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.mem --format=csv
           python3 -c "import jax; print(jax.__version__, jax.devices())" ;;
     gputree) run gputree 300 python3 benchmarks/gpu_tree_check.py ;;  # 30 cases, ~7 s each on an H100
-    drawcheck) run drawcheck 240 python3 benchmarks/gpu_tree_check.py --draw ${ARITY:-8 16 32} ;;  # CUER and PER fused kernels
+    drawcheck) run drawcheck 300 python3 benchmarks/gpu_tree_check.py --draw ${ARITY:-8 16 32} ;;  # CUER, PER kernels; CUER iteration draw
     sumtree) run sumtree 200 python3 benchmarks/sumtree.py --batch 256 --capacity 1048576 \
           --seeds 1 16 --arity ${ARITY:-8 16 32} --prefix ${PREFIX:-masked matmul pallas} --steps 200 \
           --repeats 5 --json "$OUT/sumtree.json" ;;

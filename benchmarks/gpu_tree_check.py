@@ -7,7 +7,9 @@ float64 interval up to float32 rounding, never a zero-weight leaf) and the four 
 duplicate indices (int32 exact, float32 to 1e-5). Prints one row per case and exits 1 if any fails.
 ``--draw``: instead, CUER's G-batch draw kernel (``gpu_tree.draw_and_consume``) against the
 scan of pure-JAX steps (indices, totals and trees exact), timed against that scan and against
-a scan of the two per-step Pallas kernels (descend, then update); then PER's fused kernel
+a scan of the two per-step Pallas kernels (descend, then update); then CUER's
+``update_every=iteration`` draw (G batches from one tree, one consume; Pallas vs pure JAX,
+exact, timed beside the batch rule's kernel); then PER's fused kernel
 (``gpu_tree.set_then_descend``) against the update and descent kernels (exact, µs per step).
 
     python benchmarks/gpu_tree_check.py [--draw [ARITY ...]]
@@ -165,6 +167,35 @@ def set_case(arity: int, capacity: int, batch: int, steps: int, seeds: int
     return ok, ", ".join(f"{k} {v:.1f} µs/step" for k, v in us.items())
 
 
+def iteration_case(arity: int, capacity: int, batch: int, steps: int, seeds: int
+                   ) -> tuple[bool, str]:
+    """CUER's ``update_every=iteration`` draw: G batches from one tree ([G, B] points, the
+    Pallas descent vmapped into one launch), then one consume of all G x B draws; Pallas vs
+    pure JAX, exact, and µs per batch, beside the serial kernel of the batch rule."""
+    key = jax.random.PRNGKey(arity + seeds + 1)
+    quota = jax.random.randint(key, (seeds, capacity), 0, 4)
+    tree = jax.vmap(lambda v: sumtree.from_leaves(v, arity))(quota)
+    words = jax.vmap(lambda k: jax.vmap(lambda q: points.draw_words(q, (batch,)))(
+        jax.random.split(k, steps)))(jax.random.split(key, seeds))
+
+    def iteration(prefix: str, update: str):
+        def one_seed(t, w):
+            p = points.below(w[:, 0], w[:, 1], sumtree.total(t))  # [G, B]
+            i = sumtree.descend(t, p, prefix)
+            return sumtree.add_to_leaves(t, i.reshape(-1), -1, 0, update), i
+        return jax.jit(jax.vmap(one_seed))
+
+    fns = {"pallas": iteration("pallas", "pallas"), "jax": iteration("masked", "jax")}
+    out = {k: jax.device_get(f(tree, words)) for k, f in fns.items()}
+    ok = all(np.array_equal(x, y) for x, y in zip(
+        jax.tree.leaves(out["pallas"]), jax.tree.leaves(out["jax"]), strict=True))
+    serial = jax.jit(jax.vmap(lambda t, w: sumtree.draw_and_consume(
+        t, w, jnp.int32(capacity))))
+    us = {**{f"iteration {k}": _median_us(f, tree, words) / steps for k, f in fns.items()},
+          "batch rule kernel": _median_us(serial, tree, words) / steps}
+    return ok, ", ".join(f"{k} {v:.1f} µs/batch" for k, v in us.items())
+
+
 def main_draw(arities: tuple[int, ...]) -> None:
     print("| arity | capacity | batch | G | seeds | result | time per batch (all seeds) |")
     print("|---|---|---|---|---|---|---|")
@@ -173,6 +204,16 @@ def main_draw(arities: tuple[int, ...]) -> None:
         for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1 << 20, 256, 128, 16),
                                               (1000, 100, 7, 3)):
             ok, detail = draw_case(arity, capacity, batch, steps, seeds)
+            failed += not ok
+            print(f"| {arity} | {capacity} | {batch} | {steps} | {seeds} | "
+                  f"{'PASS' if ok else 'FAIL'} | {detail} |", flush=True)
+    print("\n# CUER update_every=iteration: G batches from one tree, one consume (int32)\n")
+    print("| arity | capacity | batch | G | seeds | result | time per batch (all seeds) |")
+    print("|---|---|---|---|---|---|---|")
+    for arity in arities:
+        for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1 << 20, 256, 128, 16),
+                                              (1000, 100, 7, 3)):
+            ok, detail = iteration_case(arity, capacity, batch, steps, seeds)
             failed += not ok
             print(f"| {arity} | {capacity} | {batch} | {steps} | {seeds} | "
                   f"{'PASS' if ok else 'FAIL'} | {detail} |", flush=True)
