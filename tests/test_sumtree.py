@@ -82,6 +82,28 @@ def test_prefix_methods_keep_zero_leaves_unreachable(prefix: str) -> None:
     np.testing.assert_array_equal(idx, [0, 0, 1, 1, 2, 2, 2])
 
 
+@pytest.mark.parametrize("prefix", ["native", "matmul", "masked", "pallas"])
+def test_descend_of_several_batches_equals_one_flat_descent(prefix: str) -> None:
+    """Points [G, B] (update_every=iteration's G batches from one tree): the same leaves as
+    one descent of the G x B points, however the method handles the leading axis."""
+    tree = sumtree.from_leaves(jnp.arange(200, dtype=jnp.int32) % 7, arity=8)
+    u = jax.random.randint(jax.random.PRNGKey(0), (5, 16), 0, sumtree.total(tree))
+    many = jax.jit(lambda t, x: sumtree.descend(t, x, prefix))(tree, u)
+    flat = jax.jit(lambda t, x: sumtree.descend(t, x, prefix))(tree, u.reshape(-1))
+    assert many.shape == (5, 16)
+    np.testing.assert_array_equal(many.reshape(-1), flat)
+
+
+def test_large_pallas_updates_use_xla_scatter(monkeypatch) -> None:
+    """Above PALLAS_MAX_UPDATE entries the Pallas update (quadratic duplicate combine) gives
+    way to the pure-JAX update, on a GPU and when asked for by name."""
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    n = sumtree.PALLAS_MAX_UPDATE
+    assert sumtree._update_method("auto", 8, n) == "pallas"
+    assert sumtree._update_method("auto", 8, n + 1) == "jax"
+    assert sumtree._update_method("pallas", 8, n + 1) == "jax"
+
+
 @pytest.mark.parametrize("backend,arity,expected", [
     ("gpu", 8, ("pallas", "pallas")), ("gpu", 6, ("masked", "jax")),
     ("cpu", 8, ("native", "native"))])
