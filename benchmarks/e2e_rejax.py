@@ -112,6 +112,14 @@ def main() -> None:
               f"{row['train_s']:.1f} | {row['env_steps'] * row['seeds'] / row['train_s']:.0f} | "
               f"{ret.mean():.0f} ({ret.min():.0f}..{ret.max():.0f}) |", flush=True)
         rows.append({**row, "final_return": ret.tolist(), "device": device.device_kind})
+    rejax = next((r for r in rows if r["impl"].startswith("rejax")), None)
+    if rejax is not None and len(rows) > 1:
+        print("\n| impl | train vs rejax | compile + train vs rejax |\n|---|---|---|")
+        for r in rows:
+            if r is not rejax:
+                total = (r["compile_s"] + r["train_s"]) / (rejax["compile_s"] + rejax["train_s"])
+                print(f"| {r['impl']} | {r['train_s'] / rejax['train_s']:.3f}x | "
+                      f"{total:.3f}x |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
