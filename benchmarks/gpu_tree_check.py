@@ -196,36 +196,30 @@ def iteration_case(arity: int, capacity: int, batch: int, steps: int, seeds: int
     return ok, ", ".join(f"{k} {v:.1f} µs/batch" for k, v in us.items())
 
 
-def main_draw(arities: tuple[int, ...]) -> None:
-    print("| arity | capacity | batch | G | seeds | result | time per batch (all seeds) |")
+def _case_table(case, arities: tuple[int, ...], cases, steps_name: str, per: str) -> int:
+    """Print one row per (arity, case) of ``case(arity, capacity, batch, steps, seeds)``;
+    returns how many failed."""
+    print(f"| arity | capacity | batch | {steps_name} | seeds | result | "
+          f"time per {per} (all seeds) |")
     print("|---|---|---|---|---|---|---|")
     failed = 0
     for arity in arities:
-        for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1 << 20, 256, 128, 16),
-                                              (1000, 100, 7, 3)):
-            ok, detail = draw_case(arity, capacity, batch, steps, seeds)
+        for capacity, batch, steps, seeds in cases:
+            ok, detail = case(arity, capacity, batch, steps, seeds)
             failed += not ok
             print(f"| {arity} | {capacity} | {batch} | {steps} | {seeds} | "
                   f"{'PASS' if ok else 'FAIL'} | {detail} |", flush=True)
+    return failed
+
+
+def main_draw(arities: tuple[int, ...]) -> None:
+    big = ((1 << 20, 256, 128, 1), (1 << 20, 256, 128, 16), (1000, 100, 7, 3))
+    failed = _case_table(draw_case, arities, big, "G", "batch")
     print("\n# CUER update_every=iteration: G batches from one tree, one consume (int32)\n")
-    print("| arity | capacity | batch | G | seeds | result | time per batch (all seeds) |")
-    print("|---|---|---|---|---|---|---|")
-    for arity in arities:
-        for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1 << 20, 256, 128, 16),
-                                              (1000, 100, 7, 3)):
-            ok, detail = iteration_case(arity, capacity, batch, steps, seeds)
-            failed += not ok
-            print(f"| {arity} | {capacity} | {batch} | {steps} | {seeds} | "
-                  f"{'PASS' if ok else 'FAIL'} | {detail} |", flush=True)
+    failed += _case_table(iteration_case, arities, big, "G", "batch")
     print("\n# PER: priority write + next draw (gpu_tree.set_then_descend), float32\n")
-    print("| arity | capacity | batch | steps | seeds | result | time per step (all seeds) |")
-    print("|---|---|---|---|---|---|---|")
-    for arity in arities:
-        for capacity, batch, steps, seeds in ((1 << 20, 256, 128, 1), (1000, 100, 7, 3)):
-            ok, detail = set_case(arity, capacity, batch, steps, seeds)
-            failed += not ok
-            print(f"| {arity} | {capacity} | {batch} | {steps} | {seeds} | "
-                  f"{'PASS' if ok else 'FAIL'} | {detail} |", flush=True)
+    failed += _case_table(set_case, arities, ((1 << 20, 256, 128, 1), (1000, 100, 7, 3)),
+                          "steps", "step")
     sys.exit(1 if failed else 0)
 
 
