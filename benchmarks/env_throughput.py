@@ -1,11 +1,11 @@
 """Env-steps/s of our brax adapter against raw brax with its own training wrappers, same run.
 
 Ours: ``cuer_jax.envs.make_env`` (true final observation, termination vs truncation, fresh
-reset keys) as the trainer runs it: under a ``vmap`` over one seed, with ``lazy_reset=False``
-(under vmap a ``lax.cond`` would be a select anyway), so a fresh vmapped reset is computed on
-every step. Raw brax: ``brax.envs.training.wrap`` (vmap + episode limit +
-auto-reset that reuses the first reset state). Both step random actions in a jitted
-``lax.scan`` of S steps; median of R repeats.
+start states) as the trainer runs it, under a ``vmap`` over one seed, once per ``--resets``
+mode (``every_step``: a fresh vmapped reset on every step; ``lazy``: only on steps where an
+env finished; ``pool``: E start states computed ahead, refilled when used up). Raw brax:
+``brax.envs.training.wrap`` (vmap + episode limit + auto-reset that reuses the first reset
+state). All step random actions in a jitted ``lax.scan`` of S steps; median of R repeats.
 
     python benchmarks/env_throughput.py --envs ant hopper --num-envs 128 4096 --backend mjx
 """
@@ -19,7 +19,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from cuer_jax.envs import make_env
+from cuer_jax.envs import RESET_MODES, make_env
 
 
 def time_scan(step, carry, steps: int, repeats: int) -> float:
@@ -40,8 +40,8 @@ def time_scan(step, carry, steps: int, repeats: int) -> float:
     return statistics.median(times) / steps
 
 
-def ours(name: str, n: int, backend: str, steps: int, repeats: int) -> float:
-    env = make_env(name, n, backend=backend, lazy_reset=False)
+def ours(name: str, n: int, backend: str, steps: int, repeats: int, resets: str) -> float:
+    env = make_env(name, n, backend=backend, resets=resets)
     state, _ = jax.vmap(env.reset)(jax.random.PRNGKey(0)[None])  # one seed, as trained
 
     def step(state, key):
@@ -74,18 +74,23 @@ def main() -> None:
     parser.add_argument("--backend", default="mjx")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--resets", nargs="+", default=list(RESET_MODES), choices=RESET_MODES)
     args = parser.parse_args()
     device = jax.devices()[0]
     print(f"# env throughput, backend {args.backend}, {device.platform} ({device.device_kind}), "
           f"jax {jax.__version__}, {time.strftime('%Y-%m-%d')}, {args.steps} steps per scan\n")
-    print("| env | num envs | ours env-steps/s | raw brax env-steps/s | ours / raw time |")
-    print("|---|---|---|---|---|")
+    print("| env | num envs | raw brax env-steps/s | "
+          + " | ".join(f"ours `{m}` env-steps/s (time / raw)" for m in args.resets) + " |")
+    print("|---|---|---|" + "---|" * len(args.resets))
     for name in args.envs:
         for n in args.num_envs:
-            t_ours = ours(name, n, args.backend, args.steps, args.repeats)
             t_raw = raw_brax(name, n, args.backend, args.steps, args.repeats)
-            print(f"| {name} | {n} | {n / t_ours:,.0f} | {n / t_raw:,.0f} | "
-                  f"{t_ours / t_raw:.3f}x |", flush=True)
+            cells = []
+            for mode in args.resets:
+                t = ours(name, n, args.backend, args.steps, args.repeats, mode)
+                cells.append(f"{n / t:,.0f} ({t / t_raw:.3f}x)")
+            print(f"| {name} | {n} | {n / t_raw:,.0f} | " + " | ".join(cells) + " |",
+                  flush=True)
 
 
 if __name__ == "__main__":

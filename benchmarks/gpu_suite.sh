@@ -3,7 +3,7 @@
 #   bash benchmarks/gpu_suite.sh STAGE...     stages: info gputree drawcheck sumtree sumtree_table trainstep
 #                                             profile (train_step.py --profile: command buffers
 #                                             off, so its kernels are named; times differ)
-#                                             trainstep_cmdbuf env env_hopper e2e e2e_cmdbuf e2e_seeds
+#                                             trainstep_cmdbuf env (ENVS=ant, ...) e2e e2e_cmdbuf e2e_seeds
 # The device machine has jax with CUDA but not this project's other packages: wheels carried
 # in .whl/ (see BENCHMARKS.md for the list) are installed into /tmp/site first. gymnax imports
 # seaborn at module level only for rendering; an empty module stands in for it.
@@ -45,10 +45,10 @@ for stage in "$@"; do
           --repeats 1 --samplers ${SAMPLERS:-uniform,cuer,cuer@iteration,per} ;;
     trainstep_cmdbuf) XLA_FLAGS="$CMDBUF" run trainstep_cmdbuf 300 python3 \
           benchmarks/train_step.py --preset rejax_hopper --samplers ${SAMPLERS:-uniform,cuer,cuer:jax} ;;
-    env) run env 400 python3 benchmarks/env_throughput.py --envs ant hopper \
-          --num-envs 128 4096 --backend mjx ;;
-    env_hopper) run env_hopper 400 python3 benchmarks/env_throughput.py --envs hopper \
-          --num-envs 4096 --backend mjx ;;  # env's last case (its 400 s ran out in session 9)
+    env) for e in ${ENVS:-ant hopper}; do  # one env per run: each mode compiles its own MJX step
+          run env_$e 560 python3 benchmarks/env_throughput.py --envs $e \
+          --num-envs ${NUM_ENVS:-128 4096} --backend mjx --resets ${RESETS:-every_step lazy pool}
+          done ;;
     e2e) run e2e 590 python3 benchmarks/e2e_rejax.py --which ${WHICH:-ours-cuer@iteration,rejax,ours-uniform} \
           --json "$OUT/e2e.json" ;;
     e2e_cmdbuf) XLA_FLAGS="$CMDBUF" run e2e_cmdbuf 590 python3 benchmarks/e2e_rejax.py \

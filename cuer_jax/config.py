@@ -32,6 +32,9 @@ class EnvConfig:
     # brax physics pipeline (mjx, generalized, positional, spring), or 'gymnasium' for the
     # host loop (the default for a Gymnasium id such as HalfCheetah-v4)
     backend: str | None = None
+    # how finished envs get fresh start states: every_step | lazy | pool (see
+    # cuer_jax.envs.base.build_vec_env); every_step and lazy give the same numbers
+    resets: str = "every_step"
 
 
 @dataclass
@@ -289,6 +292,10 @@ def validate(c: TrainConfig) -> None:
         need(not c.sampler.cer,
              "sampler.update_every=iteration with sampler.cer=true is not built (CER draws "
              "its batches one after another): use update_every=batch with CER")
+    from cuer_jax.envs import RESET_MODES
+
+    need(c.env.resets in RESET_MODES,
+         f"env.resets must be one of {', '.join(RESET_MODES)}, got {c.env.resets!r}")
     _validate_gym_env(c.env)
 
 

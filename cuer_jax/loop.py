@@ -102,13 +102,11 @@ def make_train(config: TrainConfig) -> Trainer:
     """Build the single-seed functions for ``config`` (static); state is all traced."""
     e = config.env.num_envs
     try:
-        # Every env function runs under a vmap over seeds, where the lazy reset's lax.cond
-        # becomes a select: the reset is computed anyway and the select copies the whole env
-        # state once more (MJX ant, 128 envs, CPU: 15.9 vs 17.9 ms per step; raw brax 12.5).
         env = make_env(config.env.name, e, config.env.episode_length, config.env.backend,
-                       lazy_reset=False)
+                       resets=config.env.resets)
+        # evaluation reads one episode per env: what it restarts to is never used
         eval_env = make_env(config.env.name, config.eval_episodes, config.env.episode_length,
-                            config.env.backend, lazy_reset=False)
+                            config.env.backend, resets="every_step")
     except ValueError as err:
         raise ConfigError(f"env: {err} (config keys env.name, env.backend, "
                           "env.episode_length)") from None

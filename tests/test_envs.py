@@ -374,8 +374,8 @@ def test_vmap_over_outer_seed_axis(name: str):
 @pytest.mark.parametrize("make", [make_pendulum, make_pointmass])
 def test_lazy_and_eager_reset_agree(make: Callable[..., VecEnv]):
     outs = []
-    for lazy in (True, False):
-        env = make(3, episode_length=4, lazy_reset=lazy)
+    for mode in ("lazy", "every_step"):
+        env = make(3, episode_length=4, resets=mode)
         outs.append(jax.jit(rollout_fn(env, random_policy(env), 13))(jax.random.PRNGKey(9)))
     for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)

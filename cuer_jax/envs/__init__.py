@@ -16,7 +16,14 @@ jittable ``VecEnv``s: they run on the host in the host loop (``cuer_jax/host_loo
 
 from __future__ import annotations
 
-from cuer_jax.envs.base import EnvState, EnvStep, VecEnv, build_vec_env
+from cuer_jax.envs.base import (
+    RESET_MODES,
+    EnvState,
+    EnvStep,
+    ResetPool,
+    VecEnv,
+    build_vec_env,
+)
 from cuer_jax.envs.gym_env import GYM_BACKEND, GYM_ENV_IDS
 from cuer_jax.envs.pendulum import make_pendulum
 from cuer_jax.envs.pointmass import make_pointmass
@@ -37,6 +44,8 @@ __all__ = [
     "BRAX_TASKS",
     "ENV_NAMES",
     "EnvState",
+    "RESET_MODES",
+    "ResetPool",
     "EnvStep",
     "VecEnv",
     "build_vec_env",
@@ -57,7 +66,7 @@ def make_env(
     num_envs: int,
     episode_length: int | None = None,
     backend: str | None = None,
-    lazy_reset: bool = True,
+    resets: str = "lazy",
 ) -> VecEnv:
     """Build E vectorised envs of task ``name``.
 
@@ -68,9 +77,8 @@ def make_env(
             brax tasks 1000).
         backend: brax physics pipeline (one of :data:`BRAX_BACKENDS`, None for brax's default);
             for the native envs only None or 'jax'.
-        lazy_reset: put the auto-reset in a ``lax.cond`` on "any env done" (see
-            :func:`~cuer_jax.envs.base.build_vec_env`); False computes it every step, which is
-            what a ``vmap`` over seeds does anyway, without the cond's extra select.
+        resets: how finished envs get fresh start states, one of :data:`RESET_MODES`
+            (see :func:`~cuer_jax.envs.base.build_vec_env`).
 
     Raises:
         ValueError: unknown ``name`` or ``backend`` (the message lists the valid ones).
@@ -83,8 +91,8 @@ def make_env(
             )
         maker = make_pendulum if name == "pendulum" else make_pointmass
         if episode_length is None:
-            return maker(num_envs, lazy_reset=lazy_reset)
-        return maker(num_envs, episode_length, lazy_reset=lazy_reset)
+            return maker(num_envs, resets=resets)
+        return maker(num_envs, episode_length, resets=resets)
     if name in BRAX_TASKS:
         if backend is not None and backend not in BRAX_BACKENDS:
             raise ValueError(
@@ -94,7 +102,7 @@ def make_env(
         from cuer_jax.envs.brax_env import DEFAULT_EPISODE_LENGTH, make_brax_env
 
         length = DEFAULT_EPISODE_LENGTH if episode_length is None else episode_length
-        return make_brax_env(name, num_envs, length, backend, lazy_reset=lazy_reset)
+        return make_brax_env(name, num_envs, length, backend, resets=resets)
     if uses_host_loop(name, backend):
         raise ValueError(f"{name!r} is a Gymnasium env: it runs in the host loop "
                          "(cuer_jax.host_loop.run), not as a jittable VecEnv")

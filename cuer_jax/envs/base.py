@@ -26,6 +26,10 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+
+#: How finished envs get their fresh start states (``build_vec_env``'s ``resets``).
+RESET_MODES = ("every_step", "lazy", "pool")
 
 
 class EnvState(NamedTuple):
@@ -37,12 +41,28 @@ class EnvState(NamedTuple):
             returned ``obs``).
         step_count: ``[E]`` int32, steps taken in the current episode (its running length).
         episode_return: ``[E]`` float32, undiscounted return of the current episode so far.
+        pool: start states computed ahead (``resets="pool"`` only, else None).
     """
 
     core: Any
     obs: jax.Array
     step_count: jax.Array
     episode_return: jax.Array
+    pool: ResetPool | None = None
+
+
+class ResetPool(NamedTuple):
+    """E start states computed ahead from fresh keys, handed out in order, each once.
+
+    Attributes:
+        core: backend state of the start states, leaves ``[E, ...]``.
+        obs: ``[E, obs_dim]`` float32 their first observations.
+        used: ``[]`` int32, how many have been handed out (E: empty).
+    """
+
+    core: Any
+    obs: jax.Array
+    used: jax.Array
 
 
 class EnvStep(NamedTuple):
@@ -113,6 +133,26 @@ def _select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
     return jax.tree.map(sel, on_true, on_false)
 
 
+@custom_vmap
+def any_in_any_batch(x: jax.Array) -> jax.Array:
+    """``jnp.any(x)``, taken also across every ``vmap`` axis of the caller (a scalar that is
+    not batched).
+
+    As the predicate of a ``lax.cond`` under a ``vmap`` over seeds, it keeps the cond a cond
+    (run the branch if any seed needs it) where a batched predicate would turn it into a
+    select that computes both branches on every call. The branch must then leave the seeds
+    that did not ask for it bit-for-bit unchanged, so that a seed's numbers do not depend on
+    which seeds run beside it.
+    """
+    return jnp.any(x)
+
+
+@any_in_any_batch.def_vmap
+def _any_in_any_batch_vmap(axis_size, in_batched, x):
+    del axis_size, in_batched
+    return jnp.any(x), False
+
+
 def build_vec_env(
     name: str,
     obs_dim: int,
@@ -121,19 +161,26 @@ def build_vec_env(
     episode_length: int,
     single_reset: SingleReset,
     single_step: SingleStep,
-    lazy_reset: bool = True,
+    resets: str = "lazy",
 ) -> VecEnv:
     """Vectorise a single-env ``reset``/``step`` pair over ``num_envs`` with time limit,
     auto-reset and episode statistics.
 
-    A ``step`` in which any env finishes runs one ``jax.vmap``-ed reset over E fresh keys split
-    from the step key and keeps it only for the envs that just finished (``jnp.where`` over the
-    state pytree), so every episode starts from its own random initial state. With
-    ``lazy_reset`` (default) that reset sits in a ``lax.cond`` on "any env done" and is skipped
-    on the other steps; the results are the same either way. Under an outer ``jax.vmap`` (over
-    seeds) the cond becomes a select, i.e. the reset is computed every step. Measured cost of
-    the reset on this 2-core CPU, hopper/spring E=64: raw brax 37.5k env-steps/s, lazy 32.5k,
-    always-reset 29.7k; pendulum E=64: lazy 6.1M, always-reset 3.8M.
+    Every episode starts from its own random initial state (fresh keys; never brax's one
+    cached start state). How the start states are computed (``resets``):
+
+    - ``"every_step"``: one ``jax.vmap``-ed reset over E keys split from the step key on every
+      step, kept (``jnp.where`` over the state) for the envs that just finished.
+    - ``"lazy"`` (default): the same in a ``lax.cond`` that skips it on steps where no env
+      finished; its predicate is :func:`any_in_any_batch`, so under a ``vmap`` over seeds the
+      cond stays a cond (skipped when no env of any seed finished). Same numbers as
+      ``"every_step"``.
+    - ``"pool"``: E start states computed ahead (the state's :class:`ResetPool`) and handed
+      out in order to the envs that finish; refilled with E fresh resets (a cond as above) only
+      when a step's finished envs outnumber the states left, the leftovers dropped. One reset
+      per E finished episodes instead of one per step with any finished, for one gather of
+      the start states per step and a second copy of the env state in memory. Different
+      start states than the other two modes (other keys), drawn from the same distribution.
 
     Args:
         name: env name reported in ``VecEnv.name``.
@@ -144,26 +191,65 @@ def build_vec_env(
         single_reset: ``key -> (core, obs [obs_dim])``.
         single_step: ``(core, action [action_dim]) -> (core, next_obs, reward, terminated)``;
             it must be deterministic (randomness only through reset keys).
-        lazy_reset: skip the reset computation on steps where no env finished.
+        resets: one of :data:`RESET_MODES`.
     """
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
     if not isinstance(episode_length, int) or episode_length < 1:
         raise ValueError(f"episode_length must be a positive int, got {episode_length!r}")
+    if resets not in RESET_MODES:
+        raise ValueError(f"unknown resets {resets!r}; valid: {', '.join(RESET_MODES)}")
     v_reset = jax.vmap(single_reset)
     v_step = jax.vmap(single_step)
 
+    def fresh(key: jax.Array) -> tuple[Any, jax.Array]:
+        core, obs = v_reset(jax.random.split(key, num_envs))
+        return core, obs.astype(jnp.float32)
+
     def reset(key: jax.Array) -> tuple[EnvState, jax.Array]:
         """key -> (state, obs [E, obs_dim])."""
-        core, obs = v_reset(jax.random.split(key, num_envs))
-        obs = obs.astype(jnp.float32)
+        core, obs = fresh(key)
+        pool = None
+        if resets == "pool":
+            # Starts empty (used = E; the zeros are never read): the first finished env fills
+            # it. Zeros rather than the start state itself, so no two leaves share a buffer.
+            pool = ResetPool(core=jax.tree.map(jnp.zeros_like, core), obs=jnp.zeros_like(obs),
+                             used=jnp.asarray(num_envs, jnp.int32))
         state = EnvState(
             core=core,
             obs=obs,
             step_count=jnp.zeros((num_envs,), jnp.int32),
             episode_return=jnp.zeros((num_envs,), jnp.float32),
+            pool=pool,
         )
         return state, obs
+
+    def restart_from_resets(core, next_obs, done, key):
+        def with_resets(operand):
+            core, next_obs = operand
+            reset_core, reset_obs = fresh(key)
+            return _select(done, reset_core, core), _select(done, reset_obs, next_obs)
+
+        if resets == "every_step":
+            return with_resets((core, next_obs))
+        return jax.lax.cond(any_in_any_batch(done), with_resets, lambda o: o, (core, next_obs))
+
+    def restart_from_pool(core, next_obs, done, pool, key):
+        finished = jnp.sum(done, dtype=jnp.int32)
+        short = pool.used + finished > num_envs  # per seed; [] here
+
+        def refill(pool):
+            new_core, new_obs = fresh(key)
+            new = ResetPool(core=new_core, obs=new_obs, used=jnp.zeros((), jnp.int32))
+            # seeds that were not short keep their pool exactly (see any_in_any_batch)
+            return jax.tree.map(lambda n, o: jnp.where(short, n, o).astype(o.dtype), new, pool)
+
+        pool = jax.lax.cond(any_in_any_batch(short), refill, lambda p: p, pool)
+        # the k-th finished env (in env order) takes the pool's next-k-th start state
+        src = jnp.clip(pool.used + jnp.cumsum(done, dtype=jnp.int32) - 1, 0, num_envs - 1)
+        core = _select(done, jax.tree.map(lambda x: x[src], pool.core), core)
+        obs = _select(done, pool.obs[src], next_obs)
+        return core, obs, pool._replace(used=pool.used + finished)
 
     def step(state: EnvState, action: jax.Array, key: jax.Array) -> tuple[EnvState, EnvStep]:
         """(state, action [E, action_dim] in [-1, 1], key) -> (state, EnvStep)."""
@@ -181,16 +267,11 @@ def build_vec_env(
         done = terminated | truncated
         episode_return = state.episode_return + reward
 
-        def with_resets(operand):
-            core, next_obs = operand
-            reset_core, reset_obs = v_reset(jax.random.split(key, num_envs))
-            core = _select(done, reset_core, core)
-            return core, _select(done, reset_obs.astype(jnp.float32), next_obs)
-
-        if lazy_reset:
-            core, obs = jax.lax.cond(jnp.any(done), with_resets, lambda o: o, (core, next_obs))
+        pool = state.pool
+        if resets == "pool":
+            core, obs, pool = restart_from_pool(core, next_obs, done, pool, key)
         else:
-            core, obs = with_resets((core, next_obs))
+            core, obs = restart_from_resets(core, next_obs, done, key)
         # keep the carried dtypes stable for lax.scan
         core = jax.tree.map(lambda new, old: new.astype(jnp.result_type(old)), core, state.core)
         new_state = EnvState(
@@ -198,6 +279,7 @@ def build_vec_env(
             obs=obs,
             step_count=jnp.where(done, 0, step_count).astype(jnp.int32),
             episode_return=jnp.where(done, 0.0, episode_return).astype(jnp.float32),
+            pool=pool,
         )
         ts = EnvStep(
             obs=obs,

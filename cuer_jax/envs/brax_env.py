@@ -10,11 +10,10 @@ bootstrapping at the time limit) and resets every env to ONE cached first state 
 unhealthy check of hopper/walker2d/ant/humanoid), ``truncated`` is "hit the time limit and not
 terminated", and finished envs restart from a fresh vmapped reset over new keys every time.
 
-Cost: on a step where any env finishes, one vmapped reset is computed for all E envs and
-selected per env with ``jnp.where`` (under an outer vmap over seeds: on every step). For the
-generalized/positional/spring pipelines that is a forward-kinematics pass; with random actions
-on hopper/spring E=64 on a 2-core CPU the adapter runs at ~32.5k env-steps/s vs ~37.5k for the
-raw vmapped brax step without any resets (29.7k when resetting on every step).
+Cost: a reset is a forward pass of the physics (for MJX one ``mjx.forward``, against a
+step's 4-5 physics substeps); how often it is computed is ``resets`` (see
+:func:`~cuer_jax.envs.base.build_vec_env`): for all E envs on every step, on steps where
+any env finished, or once per E finished episodes from a pool computed ahead.
 """
 
 from __future__ import annotations
@@ -55,7 +54,7 @@ def make_brax_env(
     num_envs: int,
     episode_length: int = DEFAULT_EPISODE_LENGTH,
     backend: str | None = None,
-    lazy_reset: bool = True,
+    resets: str = "lazy",
 ) -> VecEnv:
     """E vectorised copies of brax task ``name`` on physics ``backend`` (None: brax's default
     for that env, 'generalized' in brax 0.14). The core state is the raw brax ``State``
@@ -98,5 +97,5 @@ def make_brax_env(
         episode_length=episode_length,
         single_reset=single_reset,
         single_step=single_step,
-        lazy_reset=lazy_reset,
+        resets=resets,
     )
