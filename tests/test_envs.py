@@ -12,12 +12,14 @@ import pytest
 
 from cuer_jax.envs import (
     ENV_NAMES,
+    RESET_MODES,
     EnvState,
     VecEnv,
     make_env,
     make_pendulum,
     make_pointmass,
 )
+from cuer_jax.envs.base import build_vec_env
 from cuer_jax.envs.brax_env import BRAX_BACKENDS, action_bounds
 from cuer_jax.envs.pendulum import pendulum_dynamics, pendulum_obs
 
@@ -254,10 +256,11 @@ def test_terminated_wins_over_truncated_on_the_same_step():
 # ---------------------------------------------------------------------------- fresh resets
 
 
+@pytest.mark.parametrize("resets", RESET_MODES)
 @pytest.mark.parametrize("name", ["pendulum", "pointmass"])
-def test_resets_are_fresh(name: str):
+def test_resets_are_fresh(name: str, resets: str):
     num_envs, episode_length, num_steps = 4, 2, 60
-    env = make_env(name, num_envs, episode_length=episode_length)
+    env = make_env(name, num_envs, episode_length=episode_length, resets=resets)
     obs0, _, _, ts = jax.jit(rollout_fn(env, random_policy(env), num_steps))(jax.random.PRNGKey(7))
     done = np.asarray(ts.terminated + ts.truncated) > 0
     reset_obs = np.concatenate([np.asarray(obs0), np.asarray(ts.obs)[done]])
@@ -352,9 +355,10 @@ def test_action_bounds():
 # ------------------------------------------------------------------------- vmap over seeds
 
 
+@pytest.mark.parametrize("resets", RESET_MODES)
 @pytest.mark.parametrize("name", ["pendulum", "pointmass"])
-def test_vmap_over_outer_seed_axis(name: str):
-    env = make_env(name, 3, episode_length=4)
+def test_vmap_over_outer_seed_axis(name: str, resets: str):
+    env = make_env(name, 3, episode_length=4, resets=resets)
     run = rollout_fn(env, random_policy(env), 10)
     k1, k2 = jax.random.PRNGKey(1), jax.random.PRNGKey(2)
     batched = jax.jit(jax.vmap(run))
@@ -379,6 +383,110 @@ def test_lazy_and_eager_reset_agree(make: Callable[..., VecEnv]):
         outs.append(jax.jit(rollout_fn(env, random_policy(env), 13))(jax.random.PRNGKey(9)))
     for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+
+
+# ------------------------------------------------------------------ how resets are computed
+
+
+def counter_env(num_envs: int, resets: str, episode_length: int = 1000) -> VecEnv:
+    """A task whose episodes end when the action says so (action > 0.5 terminates): the
+    state is a counter started at a uniform random value, and obs shows it."""
+
+    def single_reset(key):
+        start = jax.random.uniform(key, ())
+        return start, start[None]
+
+    def single_step(core, action):
+        return core + 1.0, (core + 1.0)[None], jnp.zeros(()), action[0] > 0.5
+
+    return build_vec_env("counter", 1, 1, num_envs, episode_length, single_reset, single_step,
+                         resets=resets)
+
+
+def counter_run(env: VecEnv, key: jax.Array, ends: jax.Array):
+    """Step ``env`` with ``ends`` [T, E] (1: that env's episode ends at that step); returns
+    the states after each step and the EnvSteps, both with a leading T axis."""
+
+    def body(state, xs):
+        end, k = xs
+        state, ts = env.step(state, end[:, None], k)
+        return state, (state, ts)
+
+    state, _ = env.reset(jax.random.fold_in(key, 0))
+    keys = jax.random.split(jax.random.fold_in(key, 1), ends.shape[0])
+    return jax.lax.scan(body, state, (ends.astype(jnp.float32), keys))[1]
+
+
+def test_pool_hands_out_its_start_states_in_order_and_refills_when_short():
+    num_envs, num_steps = 5, 40
+    env = counter_env(num_envs, "pool")
+    ends = jax.random.bernoulli(jax.random.PRNGKey(3), 0.3, (num_steps, num_envs))
+    ends = ends.at[7].set(True)  # every env at once: a refill whatever was left
+    states, ts = jax.jit(counter_run, static_argnums=0)(env, jax.random.PRNGKey(0), ends)
+    pool_obs, used = np.asarray(states.pool.obs[..., 0]), np.asarray(states.pool.used)
+    ends, obs = np.asarray(ends), np.asarray(ts.obs[..., 0])
+    left, refills = 0, 0  # the pool starts empty
+    for t in range(num_steps):
+        finished = int(ends[t].sum())
+        if finished > left:  # refilled with E fresh states, the leftovers dropped
+            refills += 1
+            first = 0
+        else:
+            first = num_envs - left
+            np.testing.assert_array_equal(pool_obs[t], pool_obs[t - 1])
+        assert used[t] == first + finished
+        left = num_envs - used[t]
+        # the k-th finished env (in env order) starts from the pool's next-k-th state
+        np.testing.assert_array_equal(obs[t][ends[t]], pool_obs[t][first:first + finished])
+    assert refills >= 4 and ends[7].all()
+    # every start state handed out once only: all episode starts differ
+    starts = obs[ends]
+    assert len(np.unique(starts)) == len(starts) == ends.sum()
+    assert np.all((starts >= 0) & (starts < 1))
+
+
+@pytest.mark.parametrize("resets", RESET_MODES)
+def test_a_seed_does_not_depend_on_the_seeds_beside_it(resets: str):
+    """The lazy cond and the pool's refill run when any seed needs them: a seed that did not
+    must come out bit-for-bit as it would alone."""
+    num_envs, num_steps = 3, 30
+    env = counter_env(num_envs, resets)
+    run = jax.jit(jax.vmap(lambda k, e: counter_run(env, k, e)))
+    ends_a = jax.random.bernoulli(jax.random.PRNGKey(1), 0.1, (num_steps, num_envs))
+    ends_b = jax.random.bernoulli(jax.random.PRNGKey(2), 0.6, (num_steps, num_envs))
+    never = jnp.zeros_like(ends_a)
+    keys = jnp.stack([jax.random.PRNGKey(10), jax.random.PRNGKey(11)])
+    with_busy = run(keys, jnp.stack([ends_a, ends_b]))
+    with_idle = run(keys, jnp.stack([ends_a, never]))
+    alone = jax.jit(lambda k, e: counter_run(env, k, e))(keys[0], ends_a)
+    for x, y, z in zip(*map(jax.tree.leaves, (with_busy, with_idle, alone)), strict=True):
+        np.testing.assert_array_equal(x[0], y[0])
+        np.testing.assert_array_equal(x[0], z)
+
+
+def test_lazy_and_every_step_give_the_same_numbers_under_vmap():
+    ends = jax.random.bernoulli(jax.random.PRNGKey(4), 0.2, (2, 25, 4))
+    keys = jnp.stack([jax.random.PRNGKey(5), jax.random.PRNGKey(6)])
+    outs = [jax.jit(jax.vmap(lambda k, e, m=m: counter_run(counter_env(4, m), k, e)))(keys, ends)
+            for m in ("lazy", "every_step")]
+    for a, b in zip(*map(jax.tree.leaves, outs), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("resets", ["lazy", "pool"])
+def test_the_reset_stays_a_cond_under_a_vmap_over_seeds(resets: str):
+    """Under vmap a batched predicate would turn the cond into a select of both branches
+    (the reset computed on every step); the unbatched "any" keeps it skippable."""
+    env = counter_env(4, resets)
+    state, _ = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    step = jax.vmap(env.step)
+    jaxpr = jax.make_jaxpr(step)(state, jnp.zeros((3, 4, 1)), jax.random.split(
+        jax.random.PRNGKey(1), 3))
+    assert "cond[" in str(jaxpr)
+    every = counter_env(4, "every_step")
+    state, _ = jax.vmap(every.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    assert "cond[" not in str(jax.make_jaxpr(jax.vmap(every.step))(
+        state, jnp.zeros((3, 4, 1)), jax.random.split(jax.random.PRNGKey(1), 3)))
 
 
 def test_vmap_with_new_style_keys():
@@ -430,6 +538,11 @@ def test_unknown_backend():
     with pytest.raises(ValueError, match="unknown backend 'mjx' for env 'pendulum'"):
         make_env("pendulum", 2, backend="mjx")
     assert make_env("pendulum", 2, backend="jax").name == "pendulum"
+
+
+def test_unknown_reset_mode():
+    with pytest.raises(ValueError, match="unknown resets 'sometimes'; valid: every_step, lazy, pool"):
+        make_env("pendulum", 2, resets="sometimes")
 
 
 def test_bad_shapes_and_sizes():
