@@ -541,7 +541,8 @@ def test_unknown_backend():
 
 
 def test_unknown_reset_mode():
-    with pytest.raises(ValueError, match="unknown resets 'sometimes'; valid: every_step, lazy, pool"):
+    with pytest.raises(ValueError,
+                       match="unknown resets 'sometimes'; valid: every_step, lazy, pool"):
         make_env("pendulum", 2, resets="sometimes")
 
 
