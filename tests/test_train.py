@@ -259,3 +259,34 @@ def test_cli_run_writes_the_outputs(tmp_path: Path) -> None:
     assert rows[-1]["grad_steps"] == 1000 and "critic_loss" in rows[-1]
     assert "replay/mean_sample_age" in rows[-1] and "replay/tree_total" in rows[-1]
     assert "final" in result.stdout and str(run) in result.stdout
+
+
+def test_reset_modes_train_as_every_step_when_episodes_end_together() -> None:
+    """Short episodes (7 steps) so that resets happen often: ``lazy`` trains bit for bit as
+    ``every_step`` (its cond skips only steps where no env of any seed finished). Pendulum's
+    episodes all end together at the time limit, so each time the pool is short and refills
+    from the step's E keys, which are every_step's: ``pool`` too trains bit for bit as
+    ``every_step`` here (not in general). That a seed does not depend on the seeds beside
+    it is tested on the envs (test_envs)."""
+    over = ["total_steps=600", "warmup_steps=200", "log_every=200", "eval_every=600",
+            "algo.hidden_sizes=[16,16]", "buffer_capacity=1000", "batch_size=32",
+            "eval_episodes=1", "env.num_envs=4", "env.episode_length=7", "sampler=cuer",
+            "seeds=2"]
+    runs = {m: loop.run(C.load([*over, f"env.resets={m}"]))
+            for m in ("every_step", "lazy", "pool")}
+
+    def same(a, b) -> bool:
+        return all(np.array_equal(x, y) for x, y in
+                   zip(jax.tree.leaves(a[0].agent), jax.tree.leaves(b[0].agent), strict=True))
+
+    assert same(runs["lazy"], runs["every_step"])
+    assert same(runs["pool"], runs["every_step"])
+    pool = runs["pool"][0].env.pool
+    assert runs["lazy"][0].env.pool is None
+    np.testing.assert_array_equal(pool.used, [4, 4])  # refilled at the last episode end
+
+
+def test_unknown_reset_mode_is_a_config_error() -> None:
+    with pytest.raises(C.ConfigError, match="env.resets must be one of every_step, lazy, "
+                                            "pool, got 'often'"):
+        C.load(["env.resets=often"])
