@@ -5,7 +5,8 @@ start states) as the trainer runs it, under a ``vmap`` over one seed, once per `
 mode (``every_step``: a fresh vmapped reset on every step; ``lazy``: only on steps where an
 env finished; ``pool``: E start states computed ahead, refilled when used up). Raw brax:
 ``brax.envs.training.wrap`` (vmap + episode limit + auto-reset that reuses the first reset
-state). All step random actions in a jitted ``lax.scan`` of S steps; median of R repeats.
+state). All step random actions in a jitted ``lax.scan`` of S steps; median of R rounds, each
+round timing one scan of every variant in turn (a slow spell hits all alike).
 
     python benchmarks/env_throughput.py --envs ant hopper --num-envs 128 4096 --backend mjx
 """
@@ -22,25 +23,29 @@ import jax.numpy as jnp
 from cuer_jax.envs import RESET_MODES, make_env
 
 
-def time_scan(step, carry, steps: int, repeats: int) -> float:
-    """Seconds per scan step (median over repeats, compile excluded)."""
+def scan_runner(step, carry, steps: int):
+    """A compiled, warmed-up ``() -> seconds`` that runs ``steps`` scan steps from the last
+    carry (so each call continues the rollout)."""
+
     def run(carry, key):
         return jax.lax.scan(step, carry, jax.random.split(key, steps))[0]
 
     run = jax.jit(run, donate_argnums=0)
     # Reset states share buffers between leaves (brax keeps the first obs twice); donating
     # one buffer twice is an error, so give every leaf its own first.
-    carry = jax.tree.map(jnp.copy, carry)
-    carry = jax.block_until_ready(run(carry, jax.random.PRNGKey(0)))
-    times = []
-    for r in range(repeats):
+    box = [jax.block_until_ready(run(jax.tree.map(jnp.copy, carry), jax.random.PRNGKey(0)))]
+    calls = [0]
+
+    def timed() -> float:
+        calls[0] += 1
         t0 = time.perf_counter()
-        carry = jax.block_until_ready(run(carry, jax.random.PRNGKey(r + 1)))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) / steps
+        box[0] = jax.block_until_ready(run(box[0], jax.random.PRNGKey(calls[0])))
+        return time.perf_counter() - t0
+
+    return timed
 
 
-def ours(name: str, n: int, backend: str, steps: int, repeats: int, resets: str) -> float:
+def ours(name: str, n: int, backend: str, steps: int, resets: str):
     env = make_env(name, n, backend=backend, resets=resets)
     state, _ = jax.vmap(env.reset)(jax.random.PRNGKey(0)[None])  # one seed, as trained
 
@@ -50,10 +55,10 @@ def ours(name: str, n: int, backend: str, steps: int, repeats: int, resets: str)
         state, ts = jax.vmap(env.step)(state, action, k_env[None])
         return state, None
 
-    return time_scan(step, state, steps, repeats)
+    return scan_runner(step, state, steps)
 
 
-def raw_brax(name: str, n: int, backend: str, steps: int, repeats: int) -> float:
+def raw_brax(name: str, n: int, backend: str, steps: int):
     from brax import envs as brax_envs
 
     env = brax_envs.training.wrap(brax_envs.get_environment(name, backend=backend),
@@ -64,7 +69,17 @@ def raw_brax(name: str, n: int, backend: str, steps: int, repeats: int) -> float
         action = jax.random.uniform(key, (n, env.action_size), jnp.float32, -1.0, 1.0)
         return env.step(state, action), None
 
-    return time_scan(step, state, steps, repeats)
+    return scan_runner(step, state, steps)
+
+
+def interleaved(runners: dict, repeats: int) -> dict[str, float]:
+    """Median seconds per call of each runner, timed in rounds (one call of each per
+    round) so that a slow spell of a shared machine hits all of them alike."""
+    times: dict[str, list[float]] = {k: [] for k in runners}
+    for _ in range(repeats):
+        for k, timed in runners.items():
+            times[k].append(timed())
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def main() -> None:
@@ -73,7 +88,7 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, nargs="+", default=[128, 4096])
     parser.add_argument("--backend", default="mjx")
     parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--resets", nargs="+", default=list(RESET_MODES), choices=RESET_MODES)
     args = parser.parse_args()
     device = jax.devices()[0]
@@ -84,11 +99,12 @@ def main() -> None:
     print("|---|---|---|" + "---|" * len(args.resets))
     for name in args.envs:
         for n in args.num_envs:
-            t_raw = raw_brax(name, n, args.backend, args.steps, args.repeats)
-            cells = []
+            runners = {"raw": raw_brax(name, n, args.backend, args.steps)}
             for mode in args.resets:
-                t = ours(name, n, args.backend, args.steps, args.repeats, mode)
-                cells.append(f"{n / t:,.0f} ({t / t_raw:.3f}x)")
+                runners[mode] = ours(name, n, args.backend, args.steps, mode)
+            t = {k: v / args.steps for k, v in interleaved(runners, args.repeats).items()}
+            t_raw = t["raw"]
+            cells = [f"{n / t[m]:,.0f} ({t[m] / t_raw:.3f}x)" for m in args.resets]
             print(f"| {name} | {n} | {n / t_raw:,.0f} | " + " | ".join(cells) + " |",
                   flush=True)
 
