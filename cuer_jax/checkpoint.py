@@ -271,7 +271,9 @@ def load_latest(run_dir: Path) -> tuple[TrainConfig, Any, Progress]:
 
 class _UnretrievedFutureFilter(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
-        return not record.getMessage().startswith("Future exception was never retrieved")
+        # asyncio says "Future" or "Task" depending on which orbax left behind
+        return not record.getMessage().startswith(("Future exception was never retrieved",
+                                                   "Task exception was never retrieved"))
 
 
 def quiet_orbax_logging() -> None:
@@ -282,9 +284,9 @@ def quiet_orbax_logging() -> None:
     Python prints as "Exception ignored ... RuntimeError: Event loop is closed". Only that
     exception is dropped; every other unraisable exception still reaches the previous hook.
     Likewise a failed write can leave an orbax asyncio future whose exception we already
-    reported through ``wait``; when it is garbage-collected asyncio logs "Future exception was
-    never retrieved" with the traceback. Only asyncio runs orbax's loop here, so those records
-    are dropped.
+    reported through ``wait``; when it is garbage-collected asyncio logs "Future (or Task)
+    exception was never retrieved" with the traceback. Only asyncio runs orbax's loop here, so
+    those records are dropped.
     """
     logging.getLogger("absl").setLevel(logging.CRITICAL)
     asyncio_log = logging.getLogger("asyncio")

@@ -10,6 +10,7 @@ does not recompile for half a minute on a 2-core machine; the cache only stores 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import random
 import shutil
@@ -221,6 +222,19 @@ def test_full_disk_stops_with_one_message_and_keeps_the_metrics(
     # The write of step 250 failed in the background; it is reported at the next checkpoint.
     assert [r["env_steps"] for r in rows(tmp_path / "full")] == [250, 500]
     assert not [p for p in (tmp_path / "full" / "checkpoints").iterdir() if p.name.isdigit()]
+
+
+def test_orbax_leftover_futures_and_tasks_are_not_logged(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """After a failed write, asyncio may log a leftover orbax future *or task* with its
+    traceback when it is collected (the full-disk run above saw both); only those go."""
+    ck.quiet_orbax_logging()
+    log = logging.getLogger("asyncio")
+    with caplog.at_level(logging.ERROR, logger="asyncio"):
+        log.error("Future exception was never retrieved\nfuture: <Future finished>")
+        log.error("Task exception was never retrieved\nfuture: <Task finished>")
+        log.error("something else went wrong")
+    assert [r.getMessage() for r in caplog.records] == ["something else went wrong"]
 
 
 def test_unwritable_output_dir_is_one_config_error(tmp_path: Path,
