@@ -32,9 +32,9 @@ class EnvConfig:
     # brax physics pipeline (mjx, generalized, positional, spring), or 'gymnasium' for the
     # host loop (the default for a Gymnasium id such as HalfCheetah-v4)
     backend: str | None = None
-    # how finished envs get fresh start states: every_step | lazy | pool (see
+    # how finished JAX envs get fresh start states: pool | every_step | lazy (see
     # cuer_jax.envs.base.build_vec_env); every_step and lazy give the same numbers
-    resets: str = "every_step"
+    resets: str = "pool"
 
 
 @dataclass
@@ -292,10 +292,14 @@ def validate(c: TrainConfig) -> None:
         need(not c.sampler.cer,
              "sampler.update_every=iteration with sampler.cer=true is not built (CER draws "
              "its batches one after another): use update_every=batch with CER")
-    from cuer_jax.envs import RESET_MODES
+    from cuer_jax.envs import RESET_MODES, uses_host_loop
 
     need(c.env.resets in RESET_MODES,
          f"env.resets must be one of {', '.join(RESET_MODES)}, got {c.env.resets!r}")
+    if uses_host_loop(c.env.name, c.env.backend):
+        need(c.env.resets == "pool",
+             f"env.resets={c.env.resets} is a setting of the JAX envs; Gymnasium envs reset "
+             "in the host loop (autoreset SAME_STEP, fresh seeds): drop it")
     _validate_gym_env(c.env)
 
 

@@ -222,6 +222,12 @@ def test_unknown_env_id_lists_the_valid_ones(overrides, message) -> None:
     assert "LunarLanderContinuous-v3" in str(err.value)
 
 
+def test_reset_modes_are_refused_for_gymnasium_envs() -> None:
+    with pytest.raises(C.ConfigError, match="env.resets=lazy is a setting of the JAX envs; "
+                                            "Gymnasium envs reset in the host loop"):
+        C.load(["env=pendulum_v1", "env.resets=lazy", *TINY])
+
+
 def test_missing_extra_names_the_install(monkeypatch) -> None:
     real = gym_env.importlib.import_module
 

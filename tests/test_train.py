@@ -290,3 +290,4 @@ def test_unknown_reset_mode_is_a_config_error() -> None:
     with pytest.raises(C.ConfigError, match="env.resets must be one of every_step, lazy, "
                                             "pool, got 'often'"):
         C.load(["env.resets=often"])
+    assert C.load([]).env.resets == "pool"

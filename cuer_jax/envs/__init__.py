@@ -66,7 +66,7 @@ def make_env(
     num_envs: int,
     episode_length: int | None = None,
     backend: str | None = None,
-    resets: str = "lazy",
+    resets: str = "pool",
 ) -> VecEnv:
     """Build E vectorised envs of task ``name``.
 

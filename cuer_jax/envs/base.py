@@ -161,7 +161,7 @@ def build_vec_env(
     episode_length: int,
     single_reset: SingleReset,
     single_step: SingleStep,
-    resets: str = "lazy",
+    resets: str = "pool",
 ) -> VecEnv:
     """Vectorise a single-env ``reset``/``step`` pair over ``num_envs`` with time limit,
     auto-reset and episode statistics.
@@ -171,16 +171,20 @@ def build_vec_env(
 
     - ``"every_step"``: one ``jax.vmap``-ed reset over E keys split from the step key on every
       step, kept (``jnp.where`` over the state) for the envs that just finished.
-    - ``"lazy"`` (default): the same in a ``lax.cond`` that skips it on steps where no env
-      finished; its predicate is :func:`any_in_any_batch`, so under a ``vmap`` over seeds the
-      cond stays a cond (skipped when no env of any seed finished). Same numbers as
-      ``"every_step"``.
-    - ``"pool"``: E start states computed ahead (the state's :class:`ResetPool`) and handed
-      out in order to the envs that finish; refilled with E fresh resets (a cond as above) only
-      when a step's finished envs outnumber the states left, the leftovers dropped. One reset
-      per E finished episodes instead of one per step with any finished, for one gather of
-      the start states per step and a second copy of the env state in memory. Different
-      start states than the other two modes (other keys), drawn from the same distribution.
+    - ``"lazy"``: the same in a ``lax.cond`` that skips it on steps where no env finished;
+      its predicate is :func:`any_in_any_batch`, so under a ``vmap`` over seeds the cond
+      stays a cond (skipped when no env of any seed finished). Same numbers as
+      ``"every_step"``. (Slower than it on a CPU: XLA's conditional costs more than it saves.)
+    - ``"pool"`` (default): E start states computed ahead (the state's :class:`ResetPool`)
+      and handed out in order to the envs that finish; refilled with E fresh resets (a cond
+      as above) only when a step's finished envs outnumber the states left, the leftovers
+      dropped. One reset per E finished episodes instead of one per step with any finished,
+      for one gather of the start states per step and a second copy of the env state in
+      memory. Other start states than the other two modes (other keys), drawn from the same
+      distribution; the same ones where all E episodes always end together (a time limit,
+      no termination: each refill then uses the step's E keys, as ``"every_step"`` does).
+      Measured (MJX hopper, 128 envs, random actions, H100): 1.01x raw brax's step time,
+      against ``"every_step"``'s 1.23x.
 
     Args:
         name: env name reported in ``VecEnv.name``.

@@ -54,7 +54,7 @@ def make_brax_env(
     num_envs: int,
     episode_length: int = DEFAULT_EPISODE_LENGTH,
     backend: str | None = None,
-    resets: str = "lazy",
+    resets: str = "pool",
 ) -> VecEnv:
     """E vectorised copies of brax task ``name`` on physics ``backend`` (None: brax's default
     for that env, 'generalized' in brax 0.14). The core state is the raw brax ``State``

@@ -68,7 +68,7 @@ def _step(state: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array, ja
 
 
 def make_pendulum(
-    num_envs: int, episode_length: int = DEFAULT_EPISODE_LENGTH, resets: str = "lazy"
+    num_envs: int, episode_length: int = DEFAULT_EPISODE_LENGTH, resets: str = "pool"
 ) -> VecEnv:
     """E vectorised Pendulum-v1 envs: obs_dim 3, action_dim 1, core state ``[E, 2]``."""
     return build_vec_env(

@@ -25,7 +25,7 @@ def make_pointmass(
     episode_length: int = DEFAULT_EPISODE_LENGTH,
     max_step: float = 0.1,
     goal_radius: float = 0.1,
-    resets: str = "lazy",
+    resets: str = "pool",
 ) -> VecEnv:
     """E vectorised PointMass envs: obs_dim 4, action_dim 2, core state ``[E, 4]`` (pos, goal)."""
 
