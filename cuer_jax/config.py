@@ -292,23 +292,25 @@ def validate(c: TrainConfig) -> None:
         need(not c.sampler.cer,
              "sampler.update_every=iteration with sampler.cer=true is not built (CER draws "
              "its batches one after another): use update_every=batch with CER")
-    from cuer_jax.envs import RESET_MODES, uses_host_loop
+    from cuer_jax.envs import RESET_MODES
 
     need(c.env.resets in RESET_MODES,
          f"env.resets must be one of {', '.join(RESET_MODES)}, got {c.env.resets!r}")
-    if uses_host_loop(c.env.name, c.env.backend):
-        need(c.env.resets == "pool",
-             f"env.resets={c.env.resets} is a setting of the JAX envs; Gymnasium envs reset "
-             "in the host loop (autoreset SAME_STEP, fresh seeds): drop it")
     _validate_gym_env(c.env)
 
 
 def _validate_gym_env(env: EnvConfig) -> None:
-    """A Gymnasium id must be one the host loop knows, with its extra installed."""
+    """A Gymnasium id must be one the host loop knows, with its extra installed; the JAX
+    envs' settings are left at their defaults."""
     from cuer_jax.envs import uses_host_loop
 
     if uses_host_loop(env.name, env.backend):
         from cuer_jax.envs.gym_env import GymEnvError, check_env_id
+
+        if env.resets != EnvConfig.resets:
+            raise ConfigError(f"env.resets={env.resets} is a setting of the JAX envs; "
+                              "Gymnasium envs reset in the host loop (autoreset SAME_STEP, "
+                              "fresh seeds): drop it")
 
         try:
             check_env_id(env.name)
