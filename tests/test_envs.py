@@ -540,6 +540,28 @@ def test_unknown_backend():
     assert make_env("pendulum", 2, backend="jax").name == "pendulum"
 
 
+def test_mujoco_without_geom_solmix_is_one_error_naming_the_install(monkeypatch):
+    """mujoco 4.1 dropped MjModel.geom_solmix, which brax 0.14's own pipelines read at reset:
+    the adapter refuses up front instead of an AttributeError deep in brax."""
+    import mujoco
+
+    class ModelWithoutSolmix:  # what mujoco 4.1's MjModel looks like to the check
+        pass
+
+    monkeypatch.setattr(mujoco, "MjModel", ModelWithoutSolmix)
+    monkeypatch.setattr(mujoco, "__version__", "4.1.0")
+    for backend in (None, "generalized", "positional", "spring"):
+        with pytest.raises(ValueError, match=r"mujoco 4\.1\.0 no longer has: install mujoco "
+                           r"3\.x \(pip install 'mujoco>=3\.3,<4'") as err:
+            make_env("hopper", 2, backend=backend)
+        assert f"brax's {backend or 'generalized'} pipeline" in str(err.value)
+    # MJX does not read it; brax's 'fast' env has no physics: neither is refused by the check
+    from cuer_jax.envs import brax_env
+
+    brax_env.check_mujoco("hopper", "mjx")
+    assert make_env("fast", 2).name == "fast"
+
+
 def test_unknown_reset_mode():
     with pytest.raises(ValueError,
                        match="unknown resets 'sometimes'; valid: every_step, lazy, pool"):

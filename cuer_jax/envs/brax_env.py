@@ -49,6 +49,22 @@ def action_bounds(name: str, ctrl_range: Any) -> tuple[np.ndarray, np.ndarray] |
     return low.astype(np.float32), high.astype(np.float32)
 
 
+def check_mujoco(name: str, backend: str | None) -> None:
+    """Refuse a mujoco that brax 0.14's own pipelines cannot load, before brax fails deep
+    inside ``reset`` with an AttributeError: its generalized, positional and spring
+    pipelines check ``MjModel.geom_solmix``, which mujoco 4.1 removed (MJX does not read it;
+    'fast' has no physics)."""
+    if name == "fast" or backend == "mjx":
+        return
+    import mujoco
+
+    if not hasattr(mujoco.MjModel, "geom_solmix"):
+        raise ValueError(
+            f"brax's {backend or 'generalized'} pipeline (brax 0.14) reads MjModel.geom_solmix, "
+            f"which mujoco {mujoco.__version__} no longer has: install mujoco 3.x "
+            "(pip install 'mujoco>=3.3,<4' 'mujoco-mjx>=3.3,<4', as pyproject.toml pins)")
+
+
 def make_brax_env(
     name: str,
     num_envs: int,
@@ -63,6 +79,7 @@ def make_brax_env(
         raise ValueError(f"unknown brax env {name!r}; valid: {', '.join(BRAX_TASKS)}")
     if backend is not None and backend not in BRAX_BACKENDS:
         raise ValueError(f"unknown brax backend {backend!r}; valid: {', '.join(BRAX_BACKENDS)}")
+    check_mujoco(name, backend)
     from brax import envs as brax_envs
 
     kwargs = {} if backend is None else {"backend": backend}
