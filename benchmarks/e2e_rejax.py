@@ -10,6 +10,7 @@ separate columns. Needs the ``rejax`` and ``gymnax`` packages (not a project dep
     python benchmarks/e2e_rejax.py --seeds 16 --which ours-cuer,rejax
     python benchmarks/e2e_rejax.py --which ours-cuer:pallas     # sampler.tree_kernel=pallas
     python benchmarks/e2e_rejax.py --which ours-cuer@iteration  # sampler.update_every=iteration
+    python benchmarks/e2e_rejax.py --which ours-uniform+env.resets=every_step  # any override
 """
 
 from __future__ import annotations

@@ -14,7 +14,8 @@ Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c`` (eac
 ``name[:kernel][/arity][@mode]``: ``cuer:pallas`` sets ``sampler.tree_kernel``,
 ``cuer/32`` ``sampler.arity``, ``@iteration`` ``sampler.update_every=iteration``, and
 ``@interleaved`` drops the sampler's ``sample_ahead`` and ``update_then_sample`` so each
-gradient step samples, then updates the sampler, in the update loop), ``--repeats R``,
+gradient step samples, then updates the sampler, in the update loop; ``+KEY=VALUE`` adds an
+override to that row only, e.g. ``uniform+env.resets=every_step``), ``--repeats R``,
 ``--profile`` (also trace one timed chunk per sampler and print where its device time goes,
 grouped by named scope: ``profile_step.py``; the compiled HLO is read from an XLA dump, so
 nothing is compiled twice). On a GPU ``--profile`` turns XLA's command buffers off: jax 0.11
@@ -56,20 +57,22 @@ PRESETS = {
 def sampler_overrides(spec: str) -> list[str]:
     """``"cuer"``, ``"cuer:pallas"``, ``"cuer/16"``, ``"cuer@iteration"`` (sampler, its
     ``tree_kernel``, its arity, ``sampler.update_every=iteration``; other ``@mode``
-    suffixes are ``make_train``'s) as overrides."""
+    suffixes are ``make_train``'s) as overrides; ``+KEY=VALUE`` parts are passed on as
+    they are (``"uniform+env.resets=every_step"``)."""
+    spec, *extra = spec.split("+")
     spec, _, mode = spec.partition("@")
     spec, _, arity = spec.partition("/")
     name, _, kernel = spec.partition(":")
     return [f"sampler={name}", *([f"sampler.tree_kernel={kernel}"] if kernel else []),
             *([f"sampler.arity={arity}"] if arity else []),
-            *(["sampler.update_every=iteration"] if mode == "iteration" else [])]
+            *(["sampler.update_every=iteration"] if mode == "iteration" else []), *extra]
 
 
 def make_train(cfg, spec: str):
     """``loop.make_train``; a ``@interleaved`` spec builds the sampler without
     ``sample_ahead`` and ``update_then_sample`` (the update loop then samples, then updates
     the sampler, every gradient step)."""
-    mode = spec.partition("@")[2]
+    mode = spec.split("+")[0].partition("@")[2]
     if mode not in ("", "interleaved", "iteration"):
         raise SystemExit(f"unknown sampler mode @{mode} in {spec!r}: @interleaved or "
                          "@iteration")
@@ -106,7 +109,7 @@ def dumped_hlo(dump_dir: str) -> str:
 
 def time_sampler(sampler: str, overrides: list[str], repeats: int, env_only: bool,
                  dump_dir: str | None = None):
-    cfg = C.load([*BASE, *sampler_overrides(sampler), *overrides])
+    cfg = C.load([*BASE, *overrides, *sampler_overrides(sampler)])  # the row's own win
     trainer = make_train(cfg, sampler)
     fns = loop.compile_trainer(trainer)
     state = fns.init(loop.seed_keys(0, cfg.seeds))
