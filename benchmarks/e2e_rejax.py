@@ -4,10 +4,13 @@ rejax's tuned TD3 config for brax hopper (positional backend): 128 envs, 128 gra
 iteration, batch 256, 2^20 buffer, 8192 warm-up steps, 64x64 nets, policy delay 3, evaluation
 of 128 episodes every 262,144 steps. Ours runs the same sizes (``train_step.PRESETS``) with
 uniform and CUER replay. Both are compiled ahead of time, so compile and train time are
-separate columns. Needs the ``rejax`` and ``gymnax`` packages (not a project dependency).
+separate columns. With several ``--seeds`` counts every impl runs at each, and a second table
+gives each impl's train wall at S seeds over its wall at the fewest, and the time per agent
+(issue 9's target 4: 16 vmapped seeds at most 2x one seed). Needs the ``rejax`` and
+``gymnax`` packages (not a project dependency).
 
     python benchmarks/e2e_rejax.py                          # 1 seed, ours uniform+CUER, rejax
-    python benchmarks/e2e_rejax.py --seeds 16 --which ours-cuer,rejax
+    python benchmarks/e2e_rejax.py --seeds 1 16 --which ours-cuer,rejax  # + seed-scaling table
     python benchmarks/e2e_rejax.py --which ours-cuer:pallas     # sampler.tree_kernel=pallas
     python benchmarks/e2e_rejax.py --which ours-cuer@iteration  # sampler.update_every=iteration
     python benchmarks/e2e_rejax.py --which ours-uniform+env.resets=every_step  # any override
@@ -94,10 +97,13 @@ def rejax_td3(seeds: int, total_steps: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--which", default="ours-uniform,ours-cuer,rejax")
-    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1],
+                        help="seed counts; each impl runs at each (vmapped)")
     parser.add_argument("--total-steps", type=int, default=1_048_576)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+    if min(args.seeds) < 1:
+        parser.error(f"--seeds must be >= 1, got {args.seeds}")
     device = jax.devices()[0]
     print(f"# TD3 brax hopper (positional), {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}, {time.strftime('%Y-%m-%d')}, {args.total_steps} env steps\n")
@@ -106,25 +112,51 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     rows = []
     for which in args.which.split(","):
-        row = (rejax_td3(args.seeds, args.total_steps) if which == "rejax"
-               else ours(which.removeprefix("ours-"), args.seeds, args.total_steps))
-        ret = np.asarray(row["final_return"], np.float64)
-        print(f"| {row['impl']} | {row['seeds']} | {row['compile_s']:.1f} | "
-              f"{row['train_s']:.1f} | {row['env_steps'] * row['seeds'] / row['train_s']:.0f} | "
-              f"{ret.mean():.0f} ({ret.min():.0f}..{ret.max():.0f}) |", flush=True)
-        rows.append({**row, "final_return": ret.tolist(), "device": device.device_kind})
-    rejax = next((r for r in rows if r["impl"].startswith("rejax")), None)
-    if rejax is not None and len(rows) > 1:
-        print("\n| impl | train vs rejax | compile + train vs rejax |\n|---|---|---|")
-        for r in rows:
-            if r is not rejax:
-                total = (r["compile_s"] + r["train_s"]) / (rejax["compile_s"] + rejax["train_s"])
-                print(f"| {r['impl']} | {r['train_s'] / rejax['train_s']:.3f}x | "
-                      f"{total:.3f}x |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        for seeds in args.seeds:
+            row = (rejax_td3(seeds, args.total_steps) if which == "rejax"
+                   else ours(which.removeprefix("ours-"), seeds, args.total_steps))
+            ret = np.asarray(row["final_return"], np.float64)
+            print(f"| {row['impl']} | {row['seeds']} | {row['compile_s']:.1f} | "
+                  f"{row['train_s']:.1f} | "
+                  f"{row['env_steps'] * row['seeds'] / row['train_s']:.0f} | "
+                  f"{ret.mean():.0f} ({ret.min():.0f}..{ret.max():.0f}) |", flush=True)
+            rows.append({**row, "final_return": ret.tolist(), "device": device.device_kind})
+            if args.json:  # after every row: a call cut short keeps what it measured
+                with open(args.json, "w") as f:
+                    json.dump(rows, f, indent=1)
+    print_vs_rejax(rows)
+    print_seed_scaling(rows)
 
+
+def print_vs_rejax(rows: list[dict]) -> None:
+    """Each of our rows against rejax's row with the same seed count."""
+    rejax = {r["seeds"]: r for r in rows if r["impl"].startswith("rejax")}
+    ours_rows = [r for r in rows if not r["impl"].startswith("rejax") and r["seeds"] in rejax]
+    if not ours_rows:
+        return
+    print("\n| impl | seeds | train vs rejax | compile + train vs rejax |\n|---|---|---|---|")
+    for r in ours_rows:
+        ref = rejax[r["seeds"]]
+        total = (r["compile_s"] + r["train_s"]) / (ref["compile_s"] + ref["train_s"])
+        print(f"| {r['impl']} | {r['seeds']} | {r['train_s'] / ref['train_s']:.3f}x | "
+              f"{total:.3f}x |")
+
+
+def print_seed_scaling(rows: list[dict]) -> None:
+    """Per impl run at several seed counts: train wall over the wall at its fewest seeds, and
+    train seconds per agent."""
+    impls = [i for i in dict.fromkeys(r["impl"] for r in rows)
+             if sum(r["impl"] == i for r in rows) > 1]
+    if not impls:
+        return
+    print("\n| impl | seeds | train s | vs fewest seeds | train s per agent |\n"
+          "|---|---|---|---|---|")
+    for impl in impls:
+        mine = sorted((r for r in rows if r["impl"] == impl), key=lambda r: r["seeds"])
+        for r in mine:
+            print(f"| {impl} | {r['seeds']} | {r['train_s']:.1f} | "
+                  f"{r['train_s'] / mine[0]['train_s']:.2f}x | "
+                  f"{r['train_s'] / r['seeds']:.2f} |")
 
 if __name__ == "__main__":
     main()

@@ -53,8 +53,8 @@ for stage in "$@"; do
           --json "$OUT/e2e.json" ;;
     e2e_cmdbuf) XLA_FLAGS="$CMDBUF" run e2e_cmdbuf 590 python3 benchmarks/e2e_rejax.py \
           --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_cmdbuf.json" ;;  # both sides
-    e2e_seeds) run e2e_seeds 590 python3 benchmarks/e2e_rejax.py --seeds 16 \
-          --total-steps ${STEPS:-262144} --which ${WHICH:-ours-cuer,rejax} --json "$OUT/e2e_seeds.json" ;;
+    e2e_seeds) run e2e_seeds 590 python3 benchmarks/e2e_rejax.py --seeds ${SEEDS:-1 16} \
+          --total-steps ${STEPS:-262144} --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_seeds.json" ;;  # target 4
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
 done
