@@ -158,5 +158,6 @@ def print_seed_scaling(rows: list[dict]) -> None:
                   f"{r['train_s'] / mine[0]['train_s']:.2f}x | "
                   f"{r['train_s'] / r['seeds']:.2f} |")
 
+
 if __name__ == "__main__":
     main()
