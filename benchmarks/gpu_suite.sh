@@ -14,6 +14,12 @@ if [ -d .whl ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site \
     .whl/*.whl || exit 1
   mkdir -p /tmp/site/seaborn && : > /tmp/site/seaborn/__init__.py
+  # gymnax's environment modules also import matplotlib at module level (for rendering only):
+  # where the image has none, empty modules stand in rather than ~25 MB of wheels.
+  if ! python3 -c "import matplotlib" 2>/dev/null; then
+    mkdir -p /tmp/site/matplotlib
+    for m in __init__ pyplot colors animation; do : > /tmp/site/matplotlib/$m.py; done
+  fi
   export PYTHONPATH=/tmp/site:$PWD:$PWD/benchmarks
 else
   export PYTHONPATH=$PWD:$PWD/benchmarks
@@ -31,7 +37,8 @@ CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
 for stage in "$@"; do
   case $stage in
     info) nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.mem --format=csv
-          python3 -c "import jax; print(jax.__version__, jax.devices())" ;;
+          python3 -c "import jax; print(jax.__version__, jax.devices())"
+          python3 -c "import brax, mujoco, flax, rejax; print('brax', brax.__version__, 'mujoco', mujoco.__version__, 'flax', flax.__version__, 'rejax ok')" 2>&1 | tail -1 ;;
     gputree) run gputree 300 python3 benchmarks/gpu_tree_check.py ;;  # 30 cases, ~7 s each on an H100
     drawcheck) run drawcheck 300 python3 benchmarks/gpu_tree_check.py --draw ${ARITY:-8 16 32} ;;  # CUER, PER kernels; CUER iteration draw
     sumtree) run sumtree 200 python3 benchmarks/sumtree.py --batch 256 --capacity 1048576 \
