@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Fetch into .whl/ the wheels that gpu_suite.sh installs on the device machine (its image has
+# jax 0.11.2 with CUDA, numpy, scipy, PyTorch; not brax, mujoco, flax, rejax, ...). ~47 MB: the
+# device tool carries at most 64 MiB with the working tree, so only what the benchmarks import
+# travels (no orbax/tensorstore, matplotlib or jax; gpu_suite.sh stubs gymnax's matplotlib and
+# seaborn imports). Run once per checkout, from the repo root:
+#   bash benchmarks/device_wheels.sh        then carry [".whl"] in the device call
+set -euo pipefail
+grep -qx "/.whl/" .git/info/exclude 2>/dev/null || { mkdir -p .git/info; echo /.whl/ >> .git/info/exclude; }
+tmp=$(mktemp -d)
+plat=()
+for p in manylinux_2_35_x86_64 manylinux_2_34_x86_64 manylinux_2_31_x86_64 manylinux_2_28_x86_64 \
+         manylinux_2_27_x86_64 manylinux_2_24_x86_64 manylinux_2_17_x86_64 manylinux2014_x86_64 \
+         manylinux1_x86_64; do plat+=(--platform "$p"); done
+# antlr4 4.9.3 (hydra-core 1.3's pin) is published as a source archive only: build its wheel.
+python3 -m pip wheel -q --no-deps -w "$tmp" antlr4-python3-runtime==4.9.3
+# Versions: those the CPU tests run with (jax 0.11.2 matches the device's jax, so every
+# dependency resolves against it); --no-deps below keeps one version of each.
+python3 -m pip download -q --only-binary=:all: --python-version 3.12 --implementation cp \
+  "${plat[@]}" -f "$tmp" -d "$tmp" jax==0.11.2 jaxlib==0.11.2 brax==0.14.2 mujoco==3.17.0 \
+  mujoco-mjx==3.17.0 flax==0.12.8 optax==0.2.9 chex==0.1.92 flashbax==0.1.3 rejax==0.1.3 \
+  gymnax==0.0.9 hydra-core==1.3.8 omegaconf==2.3.1 rich tqdm
+mkdir -p .whl
+for name in brax mujoco-3 mujoco_mjx flax optax chex flashbax rejax gymnax distrax tfp_nightly \
+            dm_tree gast decorator six hydra_core omegaconf antlr4 etils jaxopt trimesh msgpack \
+            glfw rich pygments markdown_it_py mdurl toolz treescope ml_collections absl_py \
+            gymnasium cloudpickle farama_notifications pyyaml typing_extensions; do
+  cp "$tmp"/"$name"*.whl .whl/
+done
+rm -rf "$tmp"
+du -sh .whl
