@@ -5,17 +5,17 @@
 #                                             off, so its kernels are named; times differ)
 #                                             trainstep_cmdbuf env (ENVS=ant, ...) e2e e2e_cmdbuf e2e_seeds
 # The device machine has jax with CUDA but not this project's other packages: wheels carried
-# in .whl/ (see BENCHMARKS.md for the list) are installed into /tmp/site first. gymnax imports
-# seaborn at module level only for rendering; an empty module stands in for it.
+# in .whl/ (benchmarks/device_wheels.sh fetches them) are installed into /tmp/site first.
 # Logs go to $OUT/<stage>.log (and JSON where a script writes it).
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 if [ -d .whl ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site \
     .whl/*.whl || exit 1
+  # gymnax imports seaborn and matplotlib at module level, for rendering only. An empty
+  # seaborn always stands in (as in the earlier device runs); empty matplotlib
+  # modules only where the image has none, rather than ~25 MB of wheels.
   mkdir -p /tmp/site/seaborn && : > /tmp/site/seaborn/__init__.py
-  # gymnax's environment modules also import matplotlib at module level (for rendering only):
-  # where the image has none, empty modules stand in rather than ~25 MB of wheels.
   if ! python3 -c "import matplotlib" 2>/dev/null; then
     mkdir -p /tmp/site/matplotlib
     for m in __init__ pyplot colors animation; do : > /tmp/site/matplotlib/$m.py; done
