@@ -2,7 +2,7 @@
 
 One iteration = E env steps + storage add + G gradient steps (sample, gather, TD3/SAC update,
 sampler update), inside the jitted, vmapped chunk the trainer uses. Reports env-steps/s,
-gradient-steps/s and each sampler's time relative to uniform (median of repeats). The
+gradient-steps/s and each sampler's time relative to the first row (median of repeats). The
 ``env+storage`` row times a warm-up chunk (random actions, same env steps and writes, no
 gradient steps): what is left of a row's time is learning and sampling.
 
@@ -157,10 +157,14 @@ def main() -> None:
           f"{time.strftime('%Y-%m-%d')}"
           f"{' (profiled: command buffers off)' if args.profile else ''}; "
           f"overrides: {' '.join(BASE + overrides)}\n")
-    print("| sampler | ms / iteration | env-steps/s | grad-steps/s | vs uniform | compile s |")
+    samplers = args.samplers.split(",")
+    # Ratios are against the first row (uniform by default; --samplers may put another first),
+    # so the header names it.
+    print(f"| sampler | ms / iteration | env-steps/s | grad-steps/s | vs {samplers[0]} "
+          "| compile s |")
     print("|---|---|---|---|---|---|")
     base, profiles = None, []
-    for i, sampler in enumerate(args.samplers.split(",")):
+    for i, sampler in enumerate(samplers):
         seconds, env_seconds, cfg, compile_s, prof = time_sampler(
             sampler, overrides, args.repeats, env_only=i == 0, dump_dir=dump_dir)
         profiles += [prof] if prof else []
