@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Fetch into .whl/ the wheels that gpu_suite.sh installs on the device machine (its image has
-# jax 0.11.2 with CUDA, numpy, scipy, PyTorch; not brax, mujoco, flax, rejax, ...). ~47 MB: the
-# device tool carries at most 64 MiB with the working tree, so only what the benchmarks import
-# travels (no orbax/tensorstore, matplotlib or jax; gpu_suite.sh stubs gymnax's matplotlib and
-# seaborn imports). Run once per checkout, from the repo root:
+# jax 0.11.2 with CUDA, numpy, scipy, pillow, packaging, matplotlib, PyTorch; not brax, mujoco,
+# rejax, gymnax, hydra; flax/optax/chex travel too, at the versions our CPU tests use). ~47 MB:
+# the device tool carries at most 64 MiB with the working tree, so only what the benchmarks
+# import travels (no orbax/tensorstore, matplotlib or jax; gpu_suite.sh stubs gymnax's
+# seaborn import, and matplotlib's where the image lacks it). Run once per checkout, from the
+# repo root:
 #   bash benchmarks/device_wheels.sh        then carry [".whl"] in the device call
 set -euo pipefail
 grep -qx "/.whl/" .git/info/exclude 2>/dev/null || { mkdir -p .git/info; echo /.whl/ >> .git/info/exclude; }
