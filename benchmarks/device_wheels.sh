@@ -3,8 +3,9 @@
 # jax 0.11.2 with CUDA, numpy, scipy, pillow, packaging, matplotlib, PyTorch; not brax, mujoco,
 # rejax, gymnax, hydra; flax/optax/chex travel too, at the versions our CPU tests use). ~47 MB:
 # the device tool carries at most 64 MiB with the working tree, so only what the benchmarks
-# import travels (no orbax/tensorstore, matplotlib or jax; gpu_suite.sh stubs gymnax's
-# seaborn import, and matplotlib's where the image lacks it). Run once per checkout, from the
+# import travels (orbax-checkpoint and tensorboardX for the training CLI, but not tensorstore,
+# matplotlib or jax, which the image has; gpu_suite.sh stubs gymnax's seaborn import, and
+# matplotlib's where the image lacks it). Run once per checkout, from the
 # repo root:
 #   bash benchmarks/device_wheels.sh        then carry [".whl"] in the device call
 set -euo pipefail
@@ -21,12 +22,14 @@ python3 -m pip wheel -q --no-deps -w "$tmp" antlr4-python3-runtime==4.9.3
 python3 -m pip download -q --only-binary=:all: --python-version 3.12 --implementation cp \
   "${plat[@]}" -f "$tmp" -d "$tmp" jax==0.11.2 jaxlib==0.11.2 brax==0.14.2 mujoco==3.17.0 \
   mujoco-mjx==3.17.0 flax==0.12.8 optax==0.2.9 chex==0.1.92 flashbax==0.1.3 rejax==0.1.3 \
-  gymnax==0.0.9 hydra-core==1.3.8 omegaconf==2.3.1 rich tqdm
+  gymnax==0.0.9 hydra-core==1.3.8 omegaconf==2.3.1 orbax-checkpoint==0.12.13 tensorboardx==2.6.5 \
+  rich tqdm
 mkdir -p .whl
 for name in brax mujoco-3 mujoco_mjx flax optax chex flashbax rejax gymnax distrax tfp_nightly \
             dm_tree gast decorator six hydra_core omegaconf antlr4 etils jaxopt trimesh msgpack \
             glfw rich pygments markdown_it_py mdurl toolz treescope ml_collections absl_py \
-            gymnasium cloudpickle farama_notifications pyyaml typing_extensions; do
+            gymnasium cloudpickle farama_notifications pyyaml typing_extensions orbax_checkpoint \
+            tensorboardx; do
   cp "$tmp"/"$name"*.whl .whl/
 done
 rm -rf "$tmp"

@@ -4,6 +4,11 @@
 #                                             profile (train_step.py --profile: command buffers
 #                                             off, so its kernels are named; times differ)
 #                                             trainstep_cmdbuf env (ENVS=ant, ...) e2e e2e_cmdbuf e2e_seeds
+#                                             fidelity (CELLS='hopper__*': cells of
+#                                             configs/experiment/brax_td3_rejax.yaml, metrics
+#                                             and summaries to $OUT/fidelity_runs.tar.gz)
+#                                             fidelity_rejax (rejax's TD3, 16 seeds, 2^20 steps)
+#                                             paper_feasibility (paper=td3_hopper, CUER, 10 seeds)
 # The device machine has jax with CUDA but not this project's other packages: wheels carried
 # in .whl/ (benchmarks/device_wheels.sh fetches them) are installed into /tmp/site first.
 # Logs go to $OUT/<stage>.log (and JSON where a script writes it).
@@ -62,6 +67,17 @@ for stage in "$@"; do
           --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_cmdbuf.json" ;;  # both sides
     e2e_seeds) run e2e_seeds 590 python3 benchmarks/e2e_rejax.py --seeds ${SEEDS:-1 16} \
           --total-steps ${STEPS:-262144} --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_seeds.json" ;;  # target 4
+    fidelity) # Cells that do not finish inside the limit are lost (a checkpoint of 16 seeds'
+          # 2^20-slot buffers is ~2 GB, too big to bring back); rerun names the next CELLS.
+          run fidelity ${LIMIT:-560} python3 -m cuer_jax.experiment experiment=brax_td3_rejax \
+          "only=${CELLS:-hopper__*}" run_root=/tmp/runs tensorboard=false
+          python3 benchmarks/pack_runs.py /tmp/runs/brax_td3_rejax "$OUT/fidelity_runs.tar.gz" ;;
+    fidelity_rejax) run fidelity_rejax 560 python3 benchmarks/e2e_rejax.py --seeds 16 \
+          --which rejax --total-steps 1048576 --json "$OUT/fidelity_rejax.json" ;;
+    paper_feasibility) run paper_feasibility ${LIMIT:-300} python3 -m cuer_jax.train \
+          paper=td3_hopper sampler=cuer seeds=10 total_steps=${STEPS:-100000} progress=false \
+          tensorboard=false checkpoint_every=0 run_root=/tmp/runs run_name=paper_feasibility
+          python3 benchmarks/pack_runs.py /tmp/runs/paper_feasibility "$OUT/paper_feasibility.tar.gz" ;;
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
 done
