@@ -3,8 +3,8 @@
 One small SAC + PER run (2 vmapped seeds, a checkpoint every 250-step chunk) is the reference;
 runs killed with SIGKILL, stopped with SIGINT or interrupted mid-write are resumed and must
 end bit-identical to it: every leaf of the final state and every metrics row (wall-clock
-fields aside). The subprocesses share a persistent XLA compilation cache so that each resume
-does not recompile for half a minute on a 2-core machine; the cache only stores executables.
+fields aside). The subprocesses share the suite's persistent XLA compilation cache
+(tests/conftest.py), so a resume does not recompile what the killed run had compiled.
 """
 
 from __future__ import annotations
@@ -41,20 +41,16 @@ TIMING = ("wall_seconds", "env_steps_per_s", "grad_steps_per_s")
 FSIZE_LIMIT_KIB = 16  # above config.yaml and a metrics file, below a checkpoint's files
 
 
-@pytest.fixture(scope="module")
-def xla_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("xla_cache")
+# The tests that read the reference run share one pytest-xdist worker, so it runs once.
+uses_reference = pytest.mark.xdist_group("checkpoint_reference")
 
 
-def cli(args: list[str], cwd: Path, cache: Path, shell_prefix: str = "") -> subprocess.Popen:
+def cli(args: list[str], cwd: Path, shell_prefix: str = "") -> subprocess.Popen:
     """``python -m cuer_jax.train ARGS`` (after ``shell_prefix`` commands in bash, if any)."""
     command = [sys.executable, "-m", "cuer_jax.train", *args]
     if shell_prefix:
         command = ["bash", "-c", f'{shell_prefix}; exec "$0" "$@"', *command]
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu",
-           "JAX_COMPILATION_CACHE_DIR": str(cache),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-           "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
     return subprocess.Popen(command, cwd=cwd, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
@@ -94,22 +90,23 @@ def assert_same_run(run: Path, reference: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory: pytest.TempPathFactory, xla_cache: Path) -> Path:
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("reference")
-    code, out = finish(cli([*ARGS, f"run_root={root}", "run_name=ref"], root, xla_cache))
+    code, out = finish(cli([*ARGS, f"run_root={root}", "run_name=ref"], root))
     assert code == 0, out[-3000:]
     return root / "ref"
 
 
+@uses_reference
 def test_sigkill_at_random_points_then_resume_is_bit_identical(
-        tmp_path: Path, reference: Path, xla_cache: Path) -> None:
+        tmp_path: Path, reference: Path) -> None:
     """Kill one run with SIGKILL at several random points (the first before any checkpoint),
     resuming after each; the final state and metrics equal the uninterrupted run's."""
     rng = random.Random(20261214)
     run = tmp_path / "chain"
     targets = [0, *sorted(rng.sample(range(1, 12), 3))]  # metric rows written before the kill
     kills, outputs = 0, []
-    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=chain"], tmp_path, xla_cache)
+    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=chain"], tmp_path)
     for target in targets:
         while proc.poll() is None and row_count(run) < target:
             time.sleep(0.01)
@@ -122,7 +119,7 @@ def test_sigkill_at_random_points_then_resume_is_bit_identical(
         if code == 0:
             break
         assert code == -signal.SIGKILL, out[-3000:]
-        proc = cli([f"resume={run}"], tmp_path, xla_cache)
+        proc = cli([f"resume={run}"], tmp_path)
     else:
         code, out = finish(proc)
         outputs.append(out)
@@ -134,12 +131,13 @@ def test_sigkill_at_random_points_then_resume_is_bit_identical(
     assert_same_run(run, reference)
 
 
+@uses_reference
 def test_checkpoint_interrupted_mid_write_is_ignored(
-        tmp_path: Path, reference: Path, xla_cache: Path) -> None:
+        tmp_path: Path, reference: Path) -> None:
     """Freeze the process (SIGSTOP) while orbax writes a checkpoint, SIGKILL it; the unfinished
     checkpoint is never used and the run resumes from the previous one, bit-identical."""
     run = tmp_path / "midwrite"
-    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=midwrite"], tmp_path, xla_cache)
+    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=midwrite"], tmp_path)
     caught = None
     while proc.poll() is None and caught is None:
         ckdir = run / "checkpoints"
@@ -160,17 +158,18 @@ def test_checkpoint_interrupted_mid_write_is_ignored(
     complete = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
     assert caught.exists() and unfinished not in complete and complete
     assert complete[-1] == unfinished - 250
-    code, out = finish(cli([f"resume={run}"], tmp_path, xla_cache))
+    code, out = finish(cli([f"resume={run}"], tmp_path))
     assert code == 0, out[-3000:]
     assert f"from env step {complete[-1]}" in out
     assert not caught.exists()  # cleaned up by the resumed run
     assert_same_run(run, reference)
 
 
+@uses_reference
 def test_sigint_finishes_the_chunk_checkpoints_and_resumes(
-        tmp_path: Path, reference: Path, xla_cache: Path) -> None:
+        tmp_path: Path, reference: Path) -> None:
     run = tmp_path / "sigint"
-    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=sigint"], tmp_path, xla_cache)
+    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=sigint"], tmp_path)
     while proc.poll() is None and row_count(run) < 3:
         time.sleep(0.01)
     proc.send_signal(signal.SIGINT)
@@ -184,18 +183,18 @@ def test_sigint_finishes_the_chunk_checkpoints_and_resumes(
     assert "Traceback" not in out
     assert (run / "checkpoints" / str(stopped)).is_dir() and stopped < 3000
     assert untimed(run)[0] == untimed(reference)[0][:stopped // 250]
-    code, out = finish(cli([f"resume={run}"], tmp_path, xla_cache))
+    code, out = finish(cli([f"resume={run}"], tmp_path))
     assert code == 0, out[-3000:]
     assert f"from env step {stopped}" in out
     assert_same_run(run, reference)
 
 
 def test_nan_stops_naming_seed_step_and_quantity_keeping_checkpoints(
-        tmp_path: Path, xla_cache: Path) -> None:
+        tmp_path: Path) -> None:
     """A learning rate of 1e30 makes the first gradient steps diverge (no test hook needed)."""
     run = tmp_path / "nan"
     code, out = finish(cli([*ARGS, "algo.critic_lr=1e30", f"run_root={tmp_path}",
-                            "run_name=nan"], tmp_path, xla_cache))
+                            "run_name=nan"], tmp_path))
     assert code == 3, out[-3000:]
     assert "Traceback" not in out
     assert ("became nan for seed 0 by env step 750: lower the learning rates or check the "
@@ -207,13 +206,14 @@ def test_nan_stops_naming_seed_step_and_quantity_keeping_checkpoints(
     assert progress.steps == 500 and ck.first_nonfinite(ck.named_leaves(state)) is None
 
 
+@uses_reference
 def test_full_disk_stops_with_one_message_and_keeps_the_metrics(
-        tmp_path: Path, reference: Path, xla_cache: Path) -> None:
+        tmp_path: Path, reference: Path) -> None:
     """A file size limit (``ulimit -f``) makes every write past it fail with EFBIG, as a full
     disk fails with ENOSPC: the first checkpoint cannot be written. (The reference run filled
     the XLA cache, so this run only reads it.)"""
     code, out = finish(cli([*ARGS, f"run_root={tmp_path}", "run_name=full"], tmp_path,
-                           xla_cache, shell_prefix=f"trap '' XFSZ; ulimit -f {FSIZE_LIMIT_KIB}"))
+                           shell_prefix=f"trap '' XFSZ; ulimit -f {FSIZE_LIMIT_KIB}"))
     assert code == 3, out[-3000:]
     assert "Traceback" not in out and "ERROR" not in out
     assert (f"training stopped: cannot write checkpoint step 250 to {tmp_path}/full/checkpoints "
@@ -253,6 +253,7 @@ def copy_run(reference: Path, dest: Path) -> Path:
     return dest
 
 
+@uses_reference
 def test_resume_refuses_a_changed_config_naming_the_keys(
         tmp_path: Path, reference: Path, capsys: pytest.CaptureFixture) -> None:
     run = copy_run(reference, tmp_path / "run")
@@ -292,6 +293,7 @@ def newest(run: Path) -> Path:
                key=lambda p: int(p.name))
 
 
+@uses_reference
 @pytest.mark.parametrize("damage", ["truncate", "flip", "delete_meta_file"])
 def test_corrupted_checkpoint_is_one_error_naming_the_fix(
         tmp_path: Path, reference: Path, capsys: pytest.CaptureFixture, damage: str) -> None:
@@ -319,6 +321,7 @@ def test_corrupted_checkpoint_is_one_error_naming_the_fix(
     assert {p.name: p.read_bytes() for p in run.glob("*.jsonl")} == before
 
 
+@uses_reference
 def test_foreign_checkpoints_are_refused(tmp_path: Path, reference: Path,
                                          capsys: pytest.CaptureFixture) -> None:
     run = copy_run(reference, tmp_path / "run")

@@ -113,6 +113,7 @@ def test_pack_roundtrip() -> None:
             np.testing.assert_array_equal(got, want[s * 3:(s + 1) * 3])
 
 
+@pytest.mark.xdist_group("gym_count_runs")  # one worker runs the module fixture
 def test_stored_transitions_never_cross_an_episode_boundary(count_runs) -> None:
     """Every env step is one stored transition; next_obs is the same episode's next state
     (the real final one at an end); terminal iff terminated; truncation stores terminal 0."""
@@ -289,6 +290,7 @@ def test_backends_share_the_learner_code(monkeypatch) -> None:
         assert getattr(jitted.learner, name).__code__ is getattr(host.learner, name).__code__
 
 
+@pytest.mark.xdist_group("gym_count_runs")  # one worker runs the module fixture
 def test_same_seed_reproduces_and_seeds_differ(count_runs) -> None:
     _, (state_a, hist_a), (state_b, hist_b) = count_runs
     for (ma, ra), (mb, rb) in zip(hist_a, hist_b, strict=True):

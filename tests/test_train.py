@@ -55,18 +55,24 @@ def test_truncation_bootstraps_and_termination_does_not() -> None:
     state = trainer.init(jax.random.PRNGKey(0))
     state, _ = jax.jit(trainer.warmup_chunk)(state)
     data = jax.device_get(state.storage.data)
-    # Replay the same actions through the env by hand (eagerly: equal up to float rounding).
+    # Replay the same actions through the env by hand (one jitted step at a time, outside the
+    # trainer's scan: equal up to float rounding).
     env = trainer.env
-    env_state, _ = env.reset(jax.random.split(jax.random.PRNGKey(0), 3)[1])
+    env_state, _ = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3)[1])
     key = jax.random.split(jax.random.PRNGKey(0), 3)[2]
-    terminated_seen = truncated_seen = 0
-    for t in range(cfg.log_every // cfg.env.num_envs):
+
+    @jax.jit
+    def replay_step(env_state, key):
         key, k_act, k_env = jax.random.split(key, 3)
         action = jax.random.uniform(k_act, (4, env.action_dim), jnp.float32, -1.0, 1.0)
+        return action, *env.step(env_state, action, k_env), key
+
+    terminated_seen = truncated_seen = 0
+    for t in range(cfg.log_every // cfg.env.num_envs):
         slots = (t * 4 + np.arange(4)) % cfg.buffer_capacity
-        np.testing.assert_allclose(data.action[slots], action, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(data.obs[slots], env_state.obs, rtol=1e-5, atol=1e-6)
-        env_state, ts = env.step(env_state, action, k_env)
+        action, env_state, ts, key = replay_step(env_state, key)
+        np.testing.assert_allclose(data.action[slots], action, rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(data.terminal[slots], ts.terminated)
         np.testing.assert_allclose(data.next_obs[slots], ts.next_obs, rtol=1e-5, atol=1e-6)
         ended = np.asarray(ts.terminated + ts.truncated) > 0
@@ -113,35 +119,45 @@ def test_chunks_are_traced_once() -> None:
         state, _ = fns.train_chunk(state)
 
 
+# The phase-schedule, draw-ahead and update_every tests below build their trainers from this
+# one config (TD3 with policy delay 3, 4 envs, 10 iterations per chunk, 2 seeds), so that the
+# trainers two tests share (the static-schedule CUER trainer at G = 1 and 4, the PER one at
+# G = 4) compile once per run: their programs are identical and come from the suite's
+# compilation cache the second time. One xdist worker runs them, in order.
+PHASE_BASE = ["algo.hidden_sizes=[16,16]", "buffer_capacity=200", "batch_size=32",
+              "algo.policy_delay=3", "env.num_envs=4", "log_every=40", "eval_every=1000",
+              "warmup_steps=120", "total_steps=1000", "seeds=2"]
+shares_trainers = pytest.mark.xdist_group("train_phase_schedules")
+
+
+@shares_trainers
 @pytest.mark.parametrize("grad_steps", [1, 4, 10, 12])
 def test_static_update_schedule_matches_the_run_time_branch(grad_steps: int) -> None:
     """The trainer hands TD3 each update's phase at trace time (loop.vmap_train_chunk): the
     same actor steps (delay 3; G = 12 a multiple of it, the others not, 1 and 4 unrolled, 10
     and 12 in a scan) and the same agent, to rounding, as branching on each seed's counter."""
-    cfg = C.load(["algo.hidden_sizes=[16,16]", "buffer_capacity=5000", "batch_size=32",
-                  f"grad_steps={grad_steps}", "algo.policy_delay=3", "env.num_envs=4",
-                  "log_every=20", "eval_every=1000", "warmup_steps=100", "total_steps=1000",
-                  "seeds=2", "sampler=cuer"])
+    cfg = C.load([*PHASE_BASE, f"grad_steps={grad_steps}", "sampler=cuer"])
     trainer = loop.make_train(cfg)
     state = jax.jit(jax.vmap(trainer.init))(loop.seed_keys(0, 2))
     state, _ = jax.jit(jax.vmap(trainer.warmup_chunk))(state)
     run_time = jax.jit(jax.vmap(trainer.train_chunk))
     static = jax.jit(loop.vmap_train_chunk(trainer.train_chunk))
     a = b = state
-    for _ in range(3):  # 3 chunks of 5 iterations: every start phase when 3 does not divide G
+    for _ in range(3):  # 3 chunks of 10 iterations: every start phase when 3 does not divide G
         a, metrics_a = run_time(a)
         b, metrics_b = static(b)
         np.testing.assert_array_equal(metrics_a["actor_updated"], metrics_b["actor_updated"])
-    steps = 15 * grad_steps
+    steps = 30 * grad_steps
     assert int(b.agent.step[0]) == steps
     np.testing.assert_allclose(np.asarray(metrics_b["actor_updated"]),
-                               sum(t % 3 == 0 for t in range(10 * grad_steps, steps))
-                               / (5 * grad_steps),
+                               sum(t % 3 == 0 for t in range(20 * grad_steps, steps))
+                               / (10 * grad_steps),
                                rtol=1e-6)
     for x, y in zip(jax.tree.leaves(a.agent), jax.tree.leaves(b.agent), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4)
 
 
+@shares_trainers
 @pytest.mark.parametrize("sampler,grad_steps,field", [
     ("cuer", 4, "sample_ahead"), ("cuer_cer", 3, "sample_ahead"),
     ("per", 4, "update_then_sample"), ("per_cer", 3, "update_then_sample")])
@@ -154,10 +170,7 @@ def test_drawing_ahead_trains_like_sampling_in_the_update_loop(monkeypatch, samp
     same agent (to rounding) and the same sampler state as sampling and updating the sampler
     inside the update loop (G = 4: TD3's run-time phase schedule; 3: unrolled, CER's scan
     over CUER's sample)."""
-    cfg = C.load(["algo.hidden_sizes=[16,16]", "buffer_capacity=200", "batch_size=32",
-                  f"grad_steps={grad_steps}", "algo.policy_delay=3", "env.num_envs=4",
-                  "log_every=40", "eval_every=1000", "warmup_steps=120", "total_steps=1000",
-                  "seeds=2", f"sampler={sampler}"])
+    cfg = C.load([*PHASE_BASE, f"grad_steps={grad_steps}", f"sampler={sampler}"])
     ahead = loop.make_train(cfg)
     build = loop.build_sampler
     monkeypatch.setattr(loop, "build_sampler",
@@ -183,6 +196,7 @@ def test_drawing_ahead_trains_like_sampling_in_the_update_loop(monkeypatch, samp
     assert int(a.sampler.stats.use_count.sum()) > 0
 
 
+@shares_trainers
 @pytest.mark.parametrize("sampler,grad_steps", [("cuer", 1), ("cuer", 4), ("per", 1),
                                                 ("per", 4)])
 def test_iteration_update_every_trains(sampler: str, grad_steps: int) -> None:
@@ -190,9 +204,7 @@ def test_iteration_update_every_trains(sampler: str, grad_steps: int) -> None:
     iteration it is the batch rule (same agent, same sampler state); with four, CUER's quotas
     are conserved (added = held + consumed + evicted), PER's tree holds the priorities of
     what it drew, and the losses stay finite."""
-    base = ["algo.hidden_sizes=[16,16]", "buffer_capacity=200", "batch_size=32",
-            f"grad_steps={grad_steps}", "env.num_envs=4", "log_every=40", "eval_every=1000",
-            "warmup_steps=120", "total_steps=1000", "seeds=2", f"sampler={sampler}"]
+    base = [*PHASE_BASE, f"grad_steps={grad_steps}", f"sampler={sampler}"]
     states = []
     for update in ("batch", "iteration"):
         trainer = loop.make_train(C.load([*base, f"sampler.update_every={update}"]))
