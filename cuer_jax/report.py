@@ -668,6 +668,20 @@ def main(argv: list[str] | None = None,
     parser.add_argument("--last", type=int, default=1,
                         help="evaluations averaged into a seed's final score (default 1)")
     args = parser.parse_args(argv)
+    if args.reps < 1 or args.last < 1:
+        bad = "--reps" if args.reps < 1 else "--last"
+        print(f"report error: {bad} must be >= 1, got {getattr(args, bad[2:])}",
+              file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    created = not out.exists()
+    try:  # before any run is read: a report that cannot be written is refused at once
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f"report error: cannot write the report directory {out} "
+              f"({err.strerror or type(err).__name__}): pass --out a writable directory",
+              file=sys.stderr)
+        return 2
     try:
         from rliable import library  # noqa: F401
     except (ImportError, TypeError) as err:  # TypeError: arch 7 under pandas 3
@@ -676,9 +690,12 @@ def main(argv: list[str] | None = None,
         return 2
     try:
         runs = [load(d) for d in run_dirs(args.run_dirs)]
-        path = build_report(runs, Path(args.out), args.reps, args.seed, max(1, args.last))
+        path = build_report(runs, out, args.reps, args.seed, args.last)
     except ConfigError as err:
         print(f"report error: {err}", file=sys.stderr)
+        if created:  # leave no empty report directory behind
+            with contextlib.suppress(OSError):
+                out.rmdir()
         return 2
     print(f"report written to {path}")
     return 0

@@ -237,6 +237,19 @@ def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     assert err.startswith("report error:") and "missing: uniform on hopper" in err
     assert "Traceback" not in err
+    assert not (tmp_path / "out").exists()  # a refused report leaves no directory behind
+    # Bad options and an unwritable --out are refused before any run is read.
+    assert R.main([str(tmp_path / "a"), "--reps", "-5"]) == 2
+    assert capsys.readouterr().err == "report error: --reps must be >= 1, got -5\n"
+    assert R.main([str(tmp_path / "a"), "--last", "0"]) == 2
+    assert capsys.readouterr().err == "report error: --last must be >= 1, got 0\n"
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    for out in (blocker, blocker / "report"):  # an existing file; a path under a file
+        assert R.main([str(tmp_path / "a"), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"report error: cannot write the report directory {out} (")
+        assert err.endswith("): pass --out a writable directory\n") and err.count("\n") == 1
 
 
 def test_random_level_falls_back_to_the_lowest_final_score() -> None:
