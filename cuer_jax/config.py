@@ -8,6 +8,7 @@ the key. :func:`validate` then refuses sizes that cannot work, naming the key to
 from __future__ import annotations
 
 import difflib
+import re
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 
@@ -160,7 +161,16 @@ def _clean_message(err: Exception) -> str:
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()
              and "HYDRA_FULL_ERROR" not in ln and "_schema" not in ln]
     message = " ".join(lines).split("Config search path")[0].strip()
-    return message.replace("Available options", "valid choices")
+    message = message.replace("Available options", "valid choices")
+    # A mistyped group option (sampler=cuerr): Hydra lists the choices; name the nearest.
+    missing = re.search(r"Could not find '(\w+)/([^']+)' valid choices in '\w+': (.*)$", message)
+    if missing:
+        group, name, choices = missing.group(1), missing.group(2), missing.group(3).split()
+        near = difflib.get_close_matches(name, choices, n=1)
+        hint = f" Did you mean {group}={near[0]}?" if near else ""
+        return (f"unknown {group} '{name}' (config group {group}=...).{hint} Valid choices: "
+                f"{', '.join(choices)}")
+    return message
 
 
 def load(overrides: list[str] | None = None, config_dir: Path | None = None) -> TrainConfig:
@@ -228,6 +238,16 @@ def validate(c: TrainConfig) -> None:
             raise ConfigError(message)
 
     need(c.algo.name in ("td3", "sac"), f"algo.name must be td3 or sac, got {c.algo.name!r}")
+    a = c.algo
+    need(len(a.hidden_sizes) >= 1 and all(h >= 1 for h in a.hidden_sizes),
+         f"algo.hidden_sizes must list one or more layer widths >= 1, got {list(a.hidden_sizes)}")
+    for key in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
+        need(getattr(a, key) > 0, f"algo.{key} must be > 0, got {getattr(a, key)}")
+    need(0 < a.gamma <= 1, f"algo.gamma must be in (0, 1], got {a.gamma}")
+    need(0 < a.tau <= 1, f"algo.tau must be in (0, 1], got {a.tau}")
+    need(a.policy_delay >= 1, f"algo.policy_delay must be >= 1, got {a.policy_delay}")
+    for key in ("policy_noise", "noise_clip", "exploration_noise"):
+        need(getattr(a, key) >= 0, f"algo.{key} must be >= 0, got {getattr(a, key)}")
     need(c.sampler.name in ("uniform", "per", "cuer"),
          f"sampler.name must be uniform, per or cuer, got {c.sampler.name!r}")
     for key in ("seeds", "total_steps", "batch_size", "grad_steps", "buffer_capacity",
