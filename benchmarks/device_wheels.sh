@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
-# Fetch into .whl/ the wheels that gpu_suite.sh installs on the device machine (its image has
-# jax 0.11.2 with CUDA, numpy, scipy, pillow, packaging, matplotlib, PyTorch; not brax, mujoco,
-# rejax, gymnax, hydra; flax/optax/chex travel too, at the versions our CPU tests use). ~47 MB:
-# the device tool carries at most 64 MiB with the working tree, so only what the benchmarks
-# import travels (orbax-checkpoint and tensorboardX for the training CLI, but not tensorstore,
-# matplotlib or jax, which the image has; gpu_suite.sh stubs gymnax's seaborn import, and
-# matplotlib's where the image lacks it). Run once per checkout, from the
-# repo root:
-#   bash benchmarks/device_wheels.sh        then carry [".whl"] in the device call
+# Fetch into .whl/ the wheels that gpu_suite.sh installs on a GPU machine without internet
+# access whose Python has jax 0.11.2 with CUDA, numpy, scipy, pillow, packaging, matplotlib and
+# PyTorch, but not brax, mujoco, rejax, gymnax or hydra (flax/optax/chex come too, at the
+# versions the CPU tests use). About 49 MB: only what the benchmarks import (orbax-checkpoint
+# and tensorboardX for the training CLI, but not tensorstore, matplotlib or jax, which that
+# machine has; gpu_suite.sh stubs gymnax's seaborn import, and matplotlib's where it is
+# missing). Run once per checkout, from the repo root, on a machine with internet access:
+#   bash benchmarks/device_wheels.sh
+# then copy the checkout with .whl/ to the GPU machine and run benchmarks/gpu_suite.sh there.
 set -euo pipefail
 grep -qx "/.whl/" .git/info/exclude 2>/dev/null || { mkdir -p .git/info; echo /.whl/ >> .git/info/exclude; }
 tmp=$(mktemp -d)
@@ -17,7 +17,7 @@ for p in manylinux_2_35_x86_64 manylinux_2_34_x86_64 manylinux_2_31_x86_64 manyl
          manylinux1_x86_64; do plat+=(--platform "$p"); done
 # antlr4 4.9.3 (hydra-core 1.3's pin) is published as a source archive only: build its wheel.
 python3 -m pip wheel -q --no-deps -w "$tmp" antlr4-python3-runtime==4.9.3
-# Versions: those the CPU tests run with (jax 0.11.2 matches the device's jax, so every
+# Versions: those the CPU tests run with (jax 0.11.2 matches the GPU machine's jax, so every
 # dependency resolves against it); --no-deps below keeps one version of each.
 python3 -m pip download -q --only-binary=:all: --python-version 3.12 --implementation cp \
   "${plat[@]}" -f "$tmp" -d "$tmp" jax==0.11.2 jaxlib==0.11.2 brax==0.14.2 mujoco==3.17.0 \

@@ -6,7 +6,7 @@ of 128 episodes every 262,144 steps. Ours runs the same sizes (``train_step.PRES
 uniform and CUER replay. Both are compiled ahead of time, so compile and train time are
 separate columns. With several ``--seeds`` counts every impl runs at each, and a second table
 gives each impl's train wall at S seeds over its wall at the fewest, and the time per agent
-(issue 9's target 4: 16 vmapped seeds at most 2x one seed). Needs the ``rejax`` and
+(the aim: 16 vmapped seeds in at most 2x one seed's wall). Needs the ``rejax`` and
 ``gymnax`` packages (not a project dependency).
 
     python benchmarks/e2e_rejax.py                          # 1 seed, ours uniform+CUER, rejax

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The GPU measurements of a session in one device call (see BENCHMARKS.md, "GPU").
+# The GPU measurements in one command, on a machine with an NVIDIA GPU (see BENCHMARKS.md,
+# "GPU").
 #   bash benchmarks/gpu_suite.sh STAGE...     stages: info gputree drawcheck sumtree sumtree_table trainstep
 #                                             profile (train_step.py --profile: command buffers
 #                                             off, so its kernels are named; times differ)
@@ -9,8 +10,10 @@
 #                                             and summaries to $OUT/fidelity_runs.tar.gz)
 #                                             fidelity_rejax (rejax's TD3, 16 seeds, 2^20 steps)
 #                                             paper_feasibility (paper=td3_hopper, CUER, 10 seeds)
-# The device machine has jax with CUDA but not this project's other packages: wheels carried
-# in .whl/ (benchmarks/device_wheels.sh fetches them) are installed into /tmp/site first.
+# For a GPU machine without internet access whose Python has jax with CUDA but not this
+# project's other packages: wheels in .whl/ (benchmarks/device_wheels.sh fetches them on a
+# machine with internet access; copy .whl/ there with the checkout) are installed into
+# /tmp/site first. Without .whl/ the installed packages are used as they are.
 # Logs go to $OUT/<stage>.log (and JSON where a script writes it).
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -18,8 +21,8 @@ if [ -d .whl ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site \
     .whl/*.whl || exit 1
   # gymnax imports seaborn and matplotlib at module level, for rendering only. An empty
-  # seaborn always stands in (as in the earlier device runs); empty matplotlib
-  # modules only where the image has none, rather than ~25 MB of wheels.
+  # seaborn always stands in; empty matplotlib modules only where the machine has none,
+  # rather than ~25 MB of wheels.
   mkdir -p /tmp/site/seaborn && : > /tmp/site/seaborn/__init__.py
   if ! python3 -c "import matplotlib" 2>/dev/null; then
     mkdir -p /tmp/site/matplotlib
@@ -66,9 +69,9 @@ for stage in "$@"; do
     e2e_cmdbuf) XLA_FLAGS="$CMDBUF" run e2e_cmdbuf 590 python3 benchmarks/e2e_rejax.py \
           --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_cmdbuf.json" ;;  # both sides
     e2e_seeds) run e2e_seeds 590 python3 benchmarks/e2e_rejax.py --seeds ${SEEDS:-1 16} \
-          --total-steps ${STEPS:-262144} --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_seeds.json" ;;  # target 4
-    fidelity) # Cells that do not finish inside the limit are lost (a checkpoint of 16 seeds'
-          # 2^20-slot buffers is ~2 GB, too big to bring back); rerun names the next CELLS.
+          --total-steps ${STEPS:-262144} --which ${WHICH:-ours-uniform,rejax} --json "$OUT/e2e_seeds.json" ;;  # 16 seeds vs 1
+    fidelity) # Cells that do not finish inside the limit are lost: the tar file leaves out
+          # checkpoints (16 seeds' 2^20-slot buffers are ~2 GB); a rerun names the next CELLS.
           run fidelity ${LIMIT:-560} python3 -m cuer_jax.experiment experiment=brax_td3_rejax \
           "only=${CELLS:-hopper__*}" run_root=/tmp/runs tensorboard=false
           python3 benchmarks/pack_runs.py /tmp/runs/brax_td3_rejax "$OUT/fidelity_runs.tar.gz" ;;

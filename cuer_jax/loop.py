@@ -241,8 +241,8 @@ def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | Non
     the devices run concurrently and a seed's numbers are bit for bit those of a one-device
     run. (Seeds never communicate, so there is nothing to partition. Compiling one SPMD
     program instead, by ``in_shardings`` or by ``shard_map``, sends it through XLA's SPMD
-    pipeline, which rewrote the float arithmetic differently, e.g. Adam's (m / c1) / d as
-    m / (c1 * d): those runs agreed with one-device runs only to rounding.)
+    pipeline, which rewrites the float arithmetic, e.g. Adam's (m / c1) / d as m / (c1 * d):
+    such runs agree with one-device runs only to rounding.)
     The program is compiled once per device; on GPU jax's persistent compilation cache
     ignores the device, so with the cache on the later devices load it.
     """

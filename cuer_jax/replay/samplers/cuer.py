@@ -1,13 +1,15 @@
 """Corrected Uniform Experience Replay (CUER) as exact integer quotas.
 
-Reading of the thesis (Eq. 3.2-3.5, Algorithm 1) in raw units: a new transition arrives with
-quota ``K`` (Eq. 3.2: the initial priority is the batch size, ``P = B / total``); each draw
-lowers its quota by one (Eq. 3.3: ``P' = (P * total - 1) / total``); the draw probability is
-quota / total (Eq. 3.4). Algorithm 1's "max(P) + eps" is the same rule, since no quota ever
-exceeds ``K``. Default ``K = B * G / E`` (batch x gradient steps per iteration / envs), so the
-quota added per iteration equals the quota consumed and every transition gets about ``K``
-uses in its life. A slot drawn twice in one batch loses two; quotas clamp at 0; with a zero
-total the batch is uniform. No importance weights. The int32 tree makes all of this exact.
+Reading of the thesis (arXiv 2406.09030, "Corrected Uniform Experience Replay for Off-Policy
+Continuous Deep Reinforcement Learning Algorithms"; Eq. 3.2-3.5, Algorithm 1) in raw units: a
+new transition arrives with quota ``K`` (Eq. 3.2: the initial priority is the batch size,
+``P = B / total``); each draw lowers its quota by one
+(Eq. 3.3: ``P' = (P * total - 1) / total``); the draw probability is quota / total (Eq. 3.4).
+Algorithm 1's "max(P) + eps" is the same rule, since no quota ever exceeds ``K``. Default
+``K = B * G / E`` (batch x gradient steps per iteration / envs), so the quota added per
+iteration equals the quota consumed and every transition gets about ``K`` uses in its life. A
+slot drawn twice in one batch loses two; quotas clamp at 0; with a zero total the batch is
+uniform. No importance weights. The int32 tree makes all of this exact.
 
 ``update_every``: when a batch's draws lower the quotas. "batch" (the thesis's rule): after
 each batch, before the next is drawn; an iteration's G batches are a chain of G dependent
@@ -17,7 +19,7 @@ as a replay buffer that samples ``[G, B]`` at once does (brax's SAC). With G = 1
 the same. With G > 1 a slot's probability within an iteration ignores its own earlier draws
 in it: with the default K each iteration consumes about 1/(mean age in iterations) of the
 total, so a slot's quota moves by a few units of K within one. On a GPU it turns G serial
-steps into one parallel descent and one update (BENCHMARKS.md, session 9).
+steps into one parallel descent and one update (BENCHMARKS.md, "GPU").
 """
 
 from __future__ import annotations
