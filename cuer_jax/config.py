@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import re
+from dataclasses import MISSING as MISSING_FIELD
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 
@@ -41,20 +42,18 @@ class EnvConfig:
 @dataclass
 class AlgoConfig:
     name: str = "td3"  # td3 | sac
-    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    # TD3
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    policy_delay: int = 2
-    exploration_noise: float = 0.1
-    # SAC
-    alpha_lr: float = 3e-4
-    init_alpha: float = 1.0
-    target_entropy: float | None = None  # None = -action_dim
+    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])  # MLP widths
+    actor_lr: float = 3e-4  # Adam learning rate of the actor
+    critic_lr: float = 3e-4  # Adam learning rate of the twin critics
+    gamma: float = 0.99  # discount
+    tau: float = 0.005  # Polyak rate of the target networks
+    policy_noise: float = 0.2  # TD3: std of the target policy smoothing noise
+    noise_clip: float = 0.5  # TD3: clip of that noise
+    policy_delay: int = 2  # TD3: critic updates per actor update
+    exploration_noise: float = 0.1  # TD3: std of the acting noise
+    alpha_lr: float = 3e-4  # SAC: learning rate of the temperature
+    init_alpha: float = 1.0  # SAC: initial temperature
+    target_entropy: float | None = None  # SAC; None = -action_dim
 
 
 @dataclass
@@ -62,19 +61,17 @@ class SamplerConfig:
     name: str = "cuer"  # uniform | per | cuer
     cer: bool = False  # add the newest transition(s) to every batch (CER)
     cer_num_recent: int | None = None  # None = num_envs (the whole newest add)
-    # PER
-    alpha: float = 0.6
-    eps: float = 1e-6
-    beta_start: float = 0.4
-    # CUER
-    initial_quota: int | None = None  # None = batch_size * grad_steps / num_envs
+    alpha: float = 0.6  # PER: priority exponent
+    eps: float = 1e-6  # PER: added to |TD error|
+    beta_start: float = 0.4  # PER: importance exponent, annealed to 1
+    initial_quota: int | None = None  # CUER: quota K; None = batch_size * grad_steps / num_envs
     # when draws change the tree (PER, CUER): batch (after each batch, the papers' rule) |
     # iteration (all grad_steps batches of an iteration drawn from the tree at its start,
     # then the TD-error priorities / quota uses written at once)
     update_every: str = "batch"
     # tree sampling (PER, CUER)
     stratified: bool | None = None  # None = PER stratified, CUER plain (as the paper's code)
-    arity: int = 8
+    arity: int = 8  # sum-tree fan-out
     # how the tree is read and written: auto (per backend) | jax | native (CPU) | pallas (GPU)
     tree_kernel: str = "auto"
 
@@ -97,7 +94,7 @@ class TrainConfig:
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
     paper: dict | None = None  # set by configs/paper/*.yaml (a record of the protocol)
-    seed: int = 0
+    seed: int = 0  # root seed (seed i of seeds gets its own split key)
     seeds: int = 1  # independent seeds run at once with jax.vmap
     devices: int | None = None  # local devices the seeds are sharded over; None = all that fit
     total_steps: int = 12_000  # env steps per seed, warm-up included
@@ -111,11 +108,42 @@ class TrainConfig:
     run_root: str = "runs"  # runs/{env}__{algo}__{sampler}__{time}/
     run_name: str | None = None  # override the generated directory name
     progress: bool = True  # progress bar on the terminal
-    tensorboard: bool = True
+    tensorboard: bool = True  # write TensorBoard events to RUN_DIR/tb/
     # env steps between checkpoints; None = eval_every; 0 = only at the end and on SIGINT/SIGTERM
     checkpoint_every: int | None = None
     keep_checkpoints: int = 3  # the newest N checkpoints are kept in RUN_DIR/checkpoints/
     resume: str | None = None  # a run directory to continue (python -m cuer_jax.train resume=DIR)
+
+
+def schema_lines() -> list[str]:
+    """``  key = default  # meaning`` for every key of the schema, the meaning read from the
+    comment beside (or the line above) its field in this file: one place documents a key."""
+    import inspect
+
+    def walk(cls: type, prefix: str) -> list[str]:
+        source = inspect.getsource(cls).splitlines()
+        out = []
+        for f in fields(cls):
+            sub = {"env": EnvConfig, "algo": AlgoConfig, "sampler": SamplerConfig,
+                   "distributed": DistributedConfig}.get(f.name) if cls is TrainConfig else None
+            if sub is not None:
+                out += walk(sub, f"{f.name}.")
+                continue
+            if f.name == "paper":
+                continue  # set by the paper group, not by hand
+            row = next(i for i, ln in enumerate(source) if ln.strip().startswith(f"{f.name}:"))
+            meaning = source[row].partition("#")[2].strip()
+            if not meaning:  # a comment block right above the field
+                above = row
+                while source[above - 1].strip().startswith("#"):
+                    above -= 1
+                meaning = " ".join(ln.strip().lstrip("# ") for ln in source[above:row])
+            default = f.default_factory() if f.default_factory is not MISSING_FIELD else (
+                f.default)
+            out.append(f"  {prefix}{f.name} = {default}" + (f"  # {meaning}" if meaning else ""))
+        return out
+
+    return walk(TrainConfig, "")
 
 
 _STORE_READY = False

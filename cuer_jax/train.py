@@ -390,15 +390,30 @@ def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: 
         f"task     {config.env.name} | {config.algo.name} | {sampler_label(config)} | "
         f"{seeds} seed(s) | {config.total_steps} env steps each",
         f"eval     first ({steps[0]} steps): {first_mean:.1f}   "
-        f"final ({steps[-1]} steps): {float(mean[0]):.1f} +- {float(half[0]):.1f} (95% CI)",
+        f"final ({steps[-1]} steps): {float(mean[0]):.1f}"
+        + (f" +- {float(half[0]):.1f} (95% t-interval over {seeds} seeds)" if seeds > 1
+           else " (one seed: no interval)"),
         f"best     {float(returns[best].mean()):.1f} at {steps[best]} steps",
         f"seeds    final returns: {per_seed}",
         f"time     {wall:.0f} s, {config.total_steps * seeds / wall:.0f} env-steps/s "
         "(compilation included)",
-        f"files    metrics_seed*.jsonl, replay_counters.npz, tb/, learning_curve.png, "
-        f"config.yaml in {run_dir}",
+        f"files    config.yaml, summary.txt, metrics_seed*.jsonl, replay_counters.npz, "
+        f"learning_curve.png{', tb/' if config.tensorboard else ''}, checkpoints/ in {run_dir}",
     ]
     return "\n".join(lines)
+
+
+def options_help() -> str:
+    """The config groups with their choices and every key with its default and meaning (read
+    from the schema in cuer_jax/config.py)."""
+    from cuer_jax.config import CONFIG_DIR, schema_lines
+
+    groups = ["Config groups (GROUP=CHOICE):"]
+    for group in ("env", "algo", "sampler", "paper"):
+        choices = sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+        groups.append(f"  {group}: {', '.join(choices)}")
+    return "\n".join([*groups, "", "Keys (KEY=VALUE; default, meaning):", *schema_lines(), "",
+                      "--cfg job prints the composed config without running anything."])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -410,7 +425,19 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
+        print(__doc__ + "\n" + options_help())
+        return 0
+    if "--cfg" in argv:  # Hydra's flag: print the composed config, run nothing
+        i = argv.index("--cfg")
+        if argv[i + 1:i + 2] != ["job"]:
+            print("config error: only --cfg job is supported (prints the composed config)",
+                  file=sys.stderr)
+            return 2
+        try:
+            print(to_yaml(load(argv[:i] + argv[i + 2:])), end="")
+        except ConfigError as err:
+            print(f"config error: {err}", file=sys.stderr)
+            return 2
         return 0
     resume_dir = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
     try:

@@ -113,3 +113,34 @@ def test_sampler_labels_tell_the_update_rules_apart() -> None:
     assert sampler_label(C.load(["sampler=cuer_cer"])) == "cuer+cer"
     assert sampler_label(C.load(["sampler=per", "sampler.update_every=iteration"])) == \
         "per@iteration"
+
+
+def test_help_lists_groups_choices_and_keys(capsys) -> None:
+    from cuer_jax import train as T
+
+    assert T.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "  sampler: cuer, cuer_cer, per, per_cer, uniform, uniform_cer" in out
+    assert "  algo: sac, td3" in out
+    assert "  sampler.initial_quota = None  # CUER: quota K;" in out
+    assert "  batch_size = 256  # B" in out
+    keys = [ln.split(" = ")[0].strip() for ln in out.splitlines() if " = " in ln]
+    for key in ("env.resets", "algo.hidden_sizes", "warmup_steps", "buffer_capacity", "seed",
+                "checkpoint_every", "distributed.coordinator_address"):
+        assert key in keys, key
+    assert all("#" in ln for ln in out.splitlines() if ln.startswith("  ") and " = " in ln)
+
+
+def test_cfg_job_prints_the_composed_config(capsys) -> None:
+    from omegaconf import OmegaConf
+
+    from cuer_jax import train as T
+
+    assert T.main(["--cfg", "job", "sampler=per", "seeds=3"]) == 0
+    printed = C.from_dict(OmegaConf.create(capsys.readouterr().out))
+    assert printed == C.load(["sampler=per", "seeds=3"])
+    assert T.main(["--cfg", "hydra"]) == 2
+    assert capsys.readouterr().err == ("config error: only --cfg job is supported (prints the "
+                                       "composed config)\n")
+    assert T.main(["--cfg", "job", "sampler=cuerr"]) == 2
+    assert "Did you mean sampler=cuer?" in capsys.readouterr().err
