@@ -345,6 +345,13 @@ def validate(c: TrainConfig) -> None:
     need(c.env.resets in RESET_MODES,
          f"env.resets must be one of {', '.join(RESET_MODES)}, got {c.env.resets!r}")
     _validate_gym_env(c.env)
+    from cuer_jax.envs import check_env, uses_host_loop
+
+    if not uses_host_loop(c.env.name, c.env.backend):
+        try:  # before anything is built or written
+            check_env(c.env.name, c.env.backend)
+        except ValueError as err:
+            raise ConfigError(f"env: {err} (config keys env.name, env.backend)") from None
 
 
 def _validate_gym_env(env: EnvConfig) -> None:

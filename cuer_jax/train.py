@@ -175,10 +175,26 @@ def train(config: TrainConfig) -> Path:
     """Run ``config`` in a new run directory with logging, progress, outputs and checkpoints.
     Returns the run directory."""
     start_distributed(config)
+    check_placement(config)
     run_dir = make_run_dir(config)
     if config.distributed.process_id == 0:
         (run_dir / "config.yaml").write_text(to_yaml(config))
     return _train(config, run_dir, resuming=False)
+
+
+def check_placement(config: TrainConfig) -> None:
+    """What needs the devices to check, checked before a run directory exists: the seeds fit
+    the devices, and the Pallas tree kernels have a GPU to run on."""
+    import jax
+
+    from cuer_jax import loop
+
+    d = config.distributed
+    loop.placement(config, d.process_id, d.num_processes)  # ConfigError naming seeds, devices
+    if config.sampler.tree_kernel == "pallas" and jax.default_backend() != "gpu":
+        raise ConfigError(f"sampler.tree_kernel=pallas needs a GPU, and JAX runs on "
+                          f"{jax.default_backend()} here (Pallas would only interpret the "
+                          "kernels, slowly): use sampler.tree_kernel=auto")
 
 
 def start_distributed(config: TrainConfig) -> None:
@@ -209,6 +225,7 @@ def resume(run_dir: Path, overrides: list[str]) -> Path:
 
     _, config = checkpoint.read_run_config(run_dir, overrides)
     start_distributed(config)
+    check_placement(config)
     return _train(config, run_dir, resuming=True)
 
 

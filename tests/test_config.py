@@ -144,3 +144,22 @@ def test_cfg_job_prints_the_composed_config(capsys) -> None:
                                        "composed config)\n")
     assert T.main(["--cfg", "job", "sampler=cuerr"]) == 2
     assert "Did you mean sampler=cuer?" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["env.name=pong"], "config error: env: unknown env 'pong'; valid: pendulum"),
+    (["env.backend=warp"], "config error: env: unknown backend 'warp' for env 'pendulum'"),
+    (["env=hopper", "env.backend=warp"],
+     "config error: env: unknown backend 'warp' for brax env 'hopper'"),
+    (["seeds=2", "devices=2"], "config error: devices=2 but only 1 cpu device(s) are visible"),
+    (["sampler.tree_kernel=pallas"], "config error: sampler.tree_kernel=pallas needs a GPU, "
+                                     "and JAX runs on cpu here"),
+])
+def test_refused_before_a_run_directory_exists(tmp_path: Path, capsys, overrides: list[str],
+                                                message: str) -> None:
+    from cuer_jax import train as T
+
+    assert T.main([*overrides, f"run_root={tmp_path}", "progress=false"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(message) and err.count("\n") == 1, err
+    assert not any(tmp_path.iterdir())  # no run directory was made

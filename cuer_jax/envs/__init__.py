@@ -49,6 +49,7 @@ __all__ = [
     "EnvStep",
     "VecEnv",
     "build_vec_env",
+    "check_env",
     "make_env",
     "make_pendulum",
     "make_pointmass",
@@ -83,26 +84,35 @@ def make_env(
     Raises:
         ValueError: unknown ``name`` or ``backend`` (the message lists the valid ones).
     """
+    check_env(name, backend)
+    if name in NATIVE_ENVS:
+        maker = make_pendulum if name == "pendulum" else make_pointmass
+        if episode_length is None:
+            return maker(num_envs, resets=resets)
+        return maker(num_envs, episode_length, resets=resets)
+    from cuer_jax.envs.brax_env import DEFAULT_EPISODE_LENGTH, make_brax_env
+
+    length = DEFAULT_EPISODE_LENGTH if episode_length is None else episode_length
+    return make_brax_env(name, num_envs, length, backend, resets=resets)
+
+
+def check_env(name: str, backend: str | None) -> None:
+    """Raise ValueError (naming the valid choices) unless ``make_env(name, ..., backend)``
+    can build a jittable env; cheap: imports and builds nothing."""
     if name in NATIVE_ENVS:
         if backend is not None and backend not in NATIVE_BACKENDS:
             raise ValueError(
                 f"unknown backend {backend!r} for env {name!r}; valid: None, "
                 f"{', '.join(NATIVE_BACKENDS)}"
             )
-        maker = make_pendulum if name == "pendulum" else make_pointmass
-        if episode_length is None:
-            return maker(num_envs, resets=resets)
-        return maker(num_envs, episode_length, resets=resets)
+        return
     if name in BRAX_TASKS:
         if backend is not None and backend not in BRAX_BACKENDS:
             raise ValueError(
                 f"unknown backend {backend!r} for brax env {name!r}; valid: None, "
                 f"{', '.join(BRAX_BACKENDS)}"
             )
-        from cuer_jax.envs.brax_env import DEFAULT_EPISODE_LENGTH, make_brax_env
-
-        length = DEFAULT_EPISODE_LENGTH if episode_length is None else episode_length
-        return make_brax_env(name, num_envs, length, backend, resets=resets)
+        return
     if uses_host_loop(name, backend):
         raise ValueError(f"{name!r} is a Gymnasium env: it runs in the host loop "
                          "(cuer_jax.host_loop.run), not as a jittable VecEnv")
