@@ -19,7 +19,11 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+# A checkout's top-level configs/ (the one a user edits); in an installed wheel, the copy
+# shipped inside the package.
+CONFIG_DIR = next((d for d in (Path(__file__).resolve().parent.parent / "configs",
+                               Path(__file__).resolve().parent / "configs")
+                   if (d / "config.yaml").is_file()), Path(__file__).resolve().parent / "configs")
 
 
 class ConfigError(ValueError):
