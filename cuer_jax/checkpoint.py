@@ -246,13 +246,14 @@ def read_run_config(run_dir: Path, overrides: list[str]) -> tuple[TrainConfig, T
     return stored, new
 
 
-def load_latest(run_dir: Path) -> tuple[TrainConfig, Any, Progress]:
+def load_latest(run_dir: Path | str) -> tuple[TrainConfig, Any, Progress]:
     """``(config, state, progress)`` of a run's newest checkpoint, read only (for analysis
     and tests); ``state`` is the vmapped TrainState with NumPy leaves."""
     import jax
 
     from cuer_jax import loop
 
+    run_dir = Path(run_dir)
     config = stored_config(run_dir)
     trainer = loop.make_train(config)
     template = jax.eval_shape(jax.vmap(trainer.init), loop.seed_keys(config.seed, config.seeds))

@@ -106,18 +106,29 @@ def check_finite(metrics: dict, seeds: int, first: int = 0) -> None:
                             f"{int(steps[s])}: the critic diverged; lower the learning rates")
 
 
+# Below this many seeds the learning curve's band is the seeds' min..max: a Student-t
+# interval over 2-4 seeds is wider than the data (t = 12.7 for 2 seeds) and leaves the
+# range a return can take.
+MIN_SEEDS_FOR_INTERVAL = 5
+
+
 def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str) -> None:
-    """``returns`` [evals, seeds]: mean and 95% CI band over seeds."""
+    """``returns`` [evals, seeds]: mean over seeds, with a band: the 95% Student-t interval
+    from ``MIN_SEEDS_FOR_INTERVAL`` seeds on, the seeds' min..max below that."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    seeds = returns.shape[1]
     mean, half = confidence_interval(returns, axis=1)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    ax.plot(steps, mean, lw=2, label=f"mean over {returns.shape[1]} seed(s)")
-    if returns.shape[1] > 1:
-        ax.fill_between(steps, mean - half, mean + half, alpha=0.25, label="95% CI")
+    ax.plot(steps, mean, lw=2, label=f"mean over {seeds} seed(s)")
+    if seeds >= MIN_SEEDS_FOR_INTERVAL:
+        ax.fill_between(steps, mean - half, mean + half, alpha=0.25, label="95% t-interval")
+    elif seeds > 1:
+        ax.fill_between(steps, returns.min(axis=1), returns.max(axis=1), alpha=0.25,
+                        label=f"min..max of {seeds} seeds")
     ax.set_xlabel("env steps")
     ax.set_ylabel("evaluation return")
     ax.set_title(title)
@@ -266,6 +277,8 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
                                          purge_step=purge) for i in range(seeds))
         bar = tqdm(total=config.total_steps, initial=progress.steps, unit="step",
                    disable=not config.progress, dynamic_ncols=True, desc=title)
+        # The bar moves once per chunk (log_every env steps); the first chunk also compiles.
+        bar.set_postfix_str(f"compiling; updates every {config.log_every} steps")
 
     def restore(template):
         nonlocal progress, start, last

@@ -271,6 +271,7 @@ def test_resume_refuses_a_changed_config_naming_the_keys(
     assert T.main([f"resume={run}", "algo=td3"]) == 2
     assert "config groups cannot be switched" in capsys.readouterr().err
     assert untimed(run) == before  # nothing was touched
+    assert ck.load_latest(str(run))[2].steps == 3000  # a str path reads like a Path
 
 
 def test_allowed_keys_on_resume_depend_on_the_sampler() -> None:
