@@ -1,5 +1,6 @@
-# A seconds-long grid to check the pipeline end to end (experiment -> report): TD3 on the
-# point-mass env, uniform vs CUER, 2 seeds, 3k env steps with tiny networks.
+# A small grid to check the pipeline end to end (experiment -> report): TD3 on the point-mass
+# env, uniform vs CUER, 2 seeds, 3k env steps with tiny networks; about a minute on 2 CPU
+# cores, mostly compiling the two trainers.
 # Run: python -m cuer_jax.experiment experiment=smoke && python -m cuer_jax.report runs/smoke/*
 name: smoke
 description: "TD3 x {uniform, CUER} on pointmass, 2 seeds, 3k steps (pipeline check)"
