@@ -58,7 +58,7 @@ def check_tree(tree: sumtree.SumTree, reference_leaves: np.ndarray, exact: bool)
 
 @functools.cache
 def _built(capacity: int, arity: int, mode: str):
-    """Samplers and (jitted) functions, cached so each shape compiles once per session."""
+    """Samplers and (jitted) functions, cached so each shape compiles once per test process."""
     batch = min(BATCH, capacity)
     per = replay.per(capacity, batch, alpha=ALPHA, eps=EPS, arity=arity)
     cuer = replay.cuer(capacity, batch, initial_quota=3, arity=arity, stratified=arity == 3)
