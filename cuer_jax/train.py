@@ -8,7 +8,7 @@ files and the terminal.
     python -m cuer_jax.train resume=runs/NAME [total_steps=N]   # continue a run
 
 Writes ``runs/{env}__{algo}__{sampler}__{time}/``: ``config.yaml`` (resolved),
-``metrics_seed{i}.jsonl`` (one row per chunk, fields documented in README.md),
+``metrics_seed{i}.jsonl`` (one row per chunk, fields in docs/run-directory.md),
 ``replay_counters.npz`` (the sampler's final per-slot use counts and insertion steps),
 ``tb/seed{i}/`` TensorBoard events, ``checkpoints/<env_step>/`` (the whole training state,
 see ``cuer_jax/checkpoint.py``), ``learning_curve.png`` and ``summary.txt``.
@@ -231,7 +231,7 @@ def start_distributed(config: TrainConfig) -> None:
 
 
 def resume(run_dir: Path, overrides: list[str]) -> Path:
-    """Continue the run in ``run_dir`` from its latest checkpoint (see README.md)."""
+    """Continue the run in ``run_dir`` from its latest checkpoint (see docs/checkpoints.md)."""
     from cuer_jax import checkpoint
 
     _, config = checkpoint.read_run_config(run_dir, overrides)
