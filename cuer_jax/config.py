@@ -21,9 +21,9 @@ from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBase
 
 # A checkout's top-level configs/ (the one a user edits); in an installed wheel, the copy
 # shipped inside the package.
-CONFIG_DIR = next((d for d in (Path(__file__).resolve().parent.parent / "configs",
-                               Path(__file__).resolve().parent / "configs")
-                   if (d / "config.yaml").is_file()), Path(__file__).resolve().parent / "configs")
+_CHECKOUT_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_DIR = (_CHECKOUT_CONFIGS if (_CHECKOUT_CONFIGS / "config.yaml").is_file()
+              else Path(__file__).resolve().parent / "configs")
 
 
 class ConfigError(ValueError):
@@ -119,6 +119,11 @@ class TrainConfig:
     resume: str | None = None  # a run directory to continue (python -m cuer_jax.train resume=DIR)
 
 
+# TrainConfig's nested sections, by key.
+_SECTIONS = {"env": EnvConfig, "algo": AlgoConfig, "sampler": SamplerConfig,
+             "distributed": DistributedConfig}
+
+
 def schema_lines() -> list[str]:
     """``  key = default  # meaning`` for every key of the schema, the meaning read from the
     comment beside (or the line above) its field in this file: one place documents a key."""
@@ -128,8 +133,7 @@ def schema_lines() -> list[str]:
         source = inspect.getsource(cls).splitlines()
         out = []
         for f in fields(cls):
-            sub = {"env": EnvConfig, "algo": AlgoConfig, "sampler": SamplerConfig,
-                   "distributed": DistributedConfig}.get(f.name) if cls is TrainConfig else None
+            sub = _SECTIONS.get(f.name) if cls is TrainConfig else None
             if sub is not None:
                 out += walk(sub, f"{f.name}.")
                 continue
@@ -171,8 +175,7 @@ def _valid_keys(full_key: str) -> list[str]:
         hint = {f.name: f for f in fields(node)}.get(part) if is_dataclass(node) else None
         if hint is None:
             return []
-        node = {"env": EnvConfig, "algo": AlgoConfig, "sampler": SamplerConfig,
-                "distributed": DistributedConfig}.get(part)
+        node = _SECTIONS.get(part)
     return [f.name for f in fields(node)] if is_dataclass(node) else []
 
 
