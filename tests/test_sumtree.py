@@ -261,6 +261,23 @@ def test_sampling_law_int32_exact(stratified: bool) -> None:
     assert _chi_square(counts, expected) > 1e-3
 
 
+def test_stratified_int_law_is_exact_when_batch_does_not_divide_total() -> None:
+    """Total 7716, B = 1000 (7716 = 7 B + 716): every unit's marginal rate is B / total.
+    Strata of whole units (widths 7 and 8) drew units at 1/8 and 1/7 per batch, -3.5% and
+    +10.2% off; 2 x 10^6 draws over 643 leaves of 12 units see that at p ~ 0."""
+    weights = np.full(643, 12, np.int32)
+    tree = sumtree.from_leaves(jnp.asarray(weights), arity=8)
+    keys = jax.random.split(jax.random.PRNGKey(5), 2000)
+    idx = jax.jit(jax.vmap(lambda k: sumtree.sample(tree, k, 1000, True)))(keys)
+    counts = np.bincount(np.asarray(idx).ravel(), minlength=643)
+    expected = weights / weights.sum() * idx.size
+    assert _chi_square(counts, expected) > 1e-3
+    # Still stratified: one draw per stratum of 7.716 units, so a leaf of 12 units (it meets
+    # at most 3 strata) gets at most 3 draws of a batch.
+    per_batch = np.stack([np.bincount(row, minlength=643) for row in np.asarray(idx)[:50]])
+    assert per_batch.max() <= 3
+
+
 def test_stratified_int_with_fewer_units_than_draws() -> None:
     tree = sumtree.from_leaves(jnp.array([0, 2, 0, 1], jnp.int32))
     idx = np.asarray(sumtree.sample(tree, jax.random.PRNGKey(0), 64, stratified=True))

@@ -194,22 +194,36 @@ def from_leaves(values: Array, arity: int = DEFAULT_ARITY) -> SumTree:
     return SumTree(tuple(reversed(levels)))
 
 
+# Above this batch size the int32 stratified points' arithmetic (see draw_points) overflows.
+STRATIFIED_INT_MAX_BATCH = 2**16
+
+
 def draw_points(tree: SumTree, key: Array, batch_size: int, stratified: bool = False) -> Array:
-    """``batch_size`` points in ``[0, total)``: float32 (float trees) or exact int32 (int trees)."""
+    """``batch_size`` points in ``[0, total)``: float32 (float trees) or exact int32 (int trees).
+
+    ``stratified``: point i lies in the i-th of B equal strata of ``[0, total)``; for an int32
+    tree each unit of the total is drawn with rate exactly B / total."""
     tot = total(tree)
     if jnp.issubdtype(tot.dtype, jnp.integer):
         if not stratified:
             return jax.random.randint(key, (batch_size,), 0, jnp.maximum(tot, 1), jnp.int32)
-        # Exact integer strata: total = q*B + r; stratum i is [q*i + min(i, r), +q + (i < r)).
-        q, r = tot // batch_size, tot % batch_size
+        # Stratum i is [i*T/B, (i+1)*T/B) with real-valued edges, so every unit has
+        # marginal rate exactly B/T: the point is floor((i*T + v) / B), v uniform in [0, T),
+        # and over the B strata each unit gets B of the B*T equally likely values of
+        # i*T + v. (Integer-width strata, q or q+1 units each, drew a unit with rate 1/q or
+        # 1/(q+1) instead.) In int32: with T = q*B + r and v = a*B + b the point is
+        # i*q + a + (i*r + b) // B, and i*r + b < B**2 fits uint32 for B < 2**16.
+        if batch_size >= STRATIFIED_INT_MAX_BATCH:
+            raise ValueError(f"stratified draws from an int32 tree need batch_size < "
+                             f"{STRATIFIED_INT_MAX_BATCH}, got {batch_size}")
+        span = jnp.maximum(tot, 1)
+        words = points.draw_words(key, (batch_size,))
+        v = points.below(words[0], words[1], span)
         i = jnp.arange(batch_size, dtype=jnp.int32)
-        lo = q * i + jnp.minimum(i, r)
-        width = q + (i < r).astype(jnp.int32)
-        strat = lo + jax.random.randint(key, (batch_size,), 0, jnp.maximum(width, 1), jnp.int32)
-        # With fewer units than draws some strata are empty; plain draws keep the law exact.
-        plain = jax.random.randint(jax.random.fold_in(key, 1), (batch_size,), 0,
-                                   jnp.maximum(tot, 1), jnp.int32)
-        return jnp.where(tot >= batch_size, strat, plain)
+        q, r = span // batch_size, span % batch_size
+        low = (i.astype(jnp.uint32) * r.astype(jnp.uint32)
+               + (v % batch_size).astype(jnp.uint32)) // batch_size
+        return i * q + v // batch_size + low.astype(jnp.int32)
     return _fractions(key, batch_size, stratified) * tot
 
 

@@ -76,6 +76,10 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
     if grad_steps < 1 or num_envs < 1:
         raise ReplayConfigError(f"grad_steps and num_envs must be >= 1, got {grad_steps}, "
                                 f"{num_envs}")
+    if stratified and batch_size >= sumtree.STRATIFIED_INT_MAX_BATCH:
+        raise ReplayConfigError(f"stratified CUER draws need batch_size < "
+                                f"{sumtree.STRATIFIED_INT_MAX_BATCH}, got {batch_size}: lower "
+                                "batch_size or set stratified=false")
     quota = default_quota(batch_size, grad_steps, num_envs) if initial_quota is None \
         else initial_quota
     if not isinstance(quota, int) or quota < 1:
