@@ -77,7 +77,7 @@ class Run(NamedTuple):
 
 def mean_ci(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean and half-width of the 95% Student-t interval over axis 0 (``values`` [S, ...])."""
-    from cuer_jax.train import confidence_interval
+    from cuer_jax.results import confidence_interval
 
     return confidence_interval(values, axis=0)
 
@@ -300,8 +300,7 @@ def run_dirs(paths: Sequence[str]) -> list[Path]:
 def load_run(run_dir: Path) -> Run:
     """Read one run directory's config, metrics rows and replay counters."""
     from cuer_jax.checkpoint import stored_config
-    from cuer_jax.results import load_metrics
-    from cuer_jax.train import sampler_label
+    from cuer_jax.results import load_metrics, sampler_label
 
     config = stored_config(run_dir)
     metrics = load_metrics(run_dir)

@@ -1,11 +1,19 @@
 """Reading a run directory's outputs back: every ``metrics_seed{i}.jsonl``, whichever process
-of a multi-process run wrote it."""
+of a multi-process run wrote it; and the statistics and labels that the run's own summary and
+the reports share."""
 
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from cuer_jax.config import TrainConfig
 
 # Host-side timings: they differ between any two runs, so comparisons skip them.
 TIMING_KEYS = ("wall_seconds", "env_steps_per_s", "grad_steps_per_s")
@@ -24,3 +32,23 @@ def load_metrics(run_dir: Path | str) -> dict[int, list[dict]]:
 
 def without_timings(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in row.items() if k not in TIMING_KEYS} for row in rows]
+
+
+def sampler_label(config: TrainConfig) -> str:
+    """``cuer``, ``cuer+cer``, ``per@iteration`` (``sampler.update_every=iteration``): runs
+    of different rules never share a label in run names and reports."""
+    s = config.sampler
+    return s.name + ("+cer" if s.cer else "") + ("" if s.update_every == "batch"
+                                                  else f"@{s.update_every}")
+
+
+def confidence_interval(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and half-width of the 95% Student-t interval over ``axis`` (0 for one seed)."""
+    from scipy import stats as sps
+
+    n = values.shape[axis]
+    mean = np.nanmean(values, axis=axis)
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    sem = np.nanstd(values, axis=axis, ddof=1) / math.sqrt(n)
+    return mean, sem * sps.t.ppf(0.975, n - 1)

@@ -108,7 +108,7 @@ def test_unwritable_output_dir_is_a_clear_error(tmp_path: Path) -> None:
 
 
 def test_sampler_labels_tell_the_update_rules_apart() -> None:
-    from cuer_jax.train import sampler_label
+    from cuer_jax.results import sampler_label
 
     assert sampler_label(C.load(["sampler=cuer_cer"])) == "cuer+cer"
     assert sampler_label(C.load(["sampler=per", "sampler.update_every=iteration"])) == \

@@ -100,7 +100,7 @@ def test_runner_skips_complete_cells_resumes_and_extends(tmp_path: Path, monkeyp
     uniform, cuer = root / "tiny" / "pointmass__uniform", root / "tiny" / "pointmass__cuer"
     assert (cuer / "summary.txt").is_file() and (cuer / "replay_counters.npz").is_file()
     assert not uniform.exists()
-    # The final per-slot counters (train.write_replay_counters): 500 learning steps x B = 16
+    # The final per-slot counters (run_writer.write_replay_counters): 500 learning steps x B = 16
     # draws per seed, 1000 transitions written in order into a 2000-slot buffer.
     counters = np.load(cuer / "replay_counters.npz")
     assert counters["use_count"].shape == counters["insert_step"].shape == (2, 2000)

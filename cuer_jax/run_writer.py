@@ -1,0 +1,298 @@
+"""The run directory's outputs (names and fields in docs/run-directory.md): a
+:class:`RunWriter` writes the metrics files, the TensorBoard events, the progress bar and the
+checkpoints as ``loop.run`` hands it each chunk, and the replay counters, the learning curve
+and the summary at the end. The progress bar aside, it prints nothing: messages and the
+summary are the entry point's (``cuer_jax/train.py``).
+
+jax, tqdm, TensorBoard and matplotlib are imported inside the functions that need them, so
+that the CLI can report a config error without importing them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from cuer_jax import checkpoint
+from cuer_jax.config import TrainConfig
+from cuer_jax.results import confidence_interval, sampler_label
+
+if TYPE_CHECKING:
+    from cuer_jax.sharding import SeedPlacement
+
+# Below this many seeds the learning curve's band is the seeds' min..max: a Student-t
+# interval over 2-4 seeds is wider than the data (t = 12.7 for 2 seeds) and leaves the
+# range a return can take.
+MIN_SEEDS_FOR_INTERVAL = 5
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite losses or priorities); the message says where."""
+
+
+class Stopped(Exception):
+    """SIGINT/SIGTERM arrived; the chunk in flight finished and a checkpoint was written."""
+
+    def __init__(self, signal_name: str, steps: int, run_dir: Path):
+        super().__init__(f"stopped by {signal_name} after env step {steps}; checkpoint "
+                         f"written to {run_dir / 'checkpoints' / str(steps)}. Resume with: "
+                         f"python -m cuer_jax.train resume={run_dir}")
+
+
+class RunWriter:
+    """This process's outputs in ``run_dir`` for the seeds of ``where``.
+
+    ``open`` starts the metrics files, TensorBoard writers and progress bar (continuing a
+    restored :class:`~cuer_jax.checkpoint.Progress`), ``on_chunk`` is ``loop.run``'s callback,
+    ``close`` ends the files and the bar (also on leaving a ``with`` block), and ``finish``
+    writes the end-of-run files. ``stop_signal()`` names a pending SIGINT/SIGTERM, or is None.
+    """
+
+    def __init__(self, config: TrainConfig, run_dir: Path, where: SeedPlacement,
+                 ckpts: checkpoint.Checkpoints, stop_signal: Callable[[], str | None], *,
+                 resuming: bool) -> None:
+        self.config, self.run_dir, self.ckpts = config, run_dir, ckpts
+        self.stop_signal, self.resuming = stop_signal, resuming
+        # Files are named by the global seed index.
+        self.seeds, self.first = where.num_seeds, where.first_seed
+        self.progress = checkpoint.Progress.empty(self.seeds)
+        self.title = f"{config.env.name} / {config.algo.name} / {sampler_label(config)}"
+        self._files: list = []
+        self._writers: list = []
+        self._bar: Any = None
+        self._start = self._last = time.perf_counter()
+
+    def __enter__(self) -> RunWriter:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    def open(self, restored: checkpoint.Progress | None = None) -> None:
+        """Metrics files, TensorBoard writers and the progress bar, continuing ``restored``
+        (its rows are rewritten and its wall time goes on)."""
+        from tqdm import tqdm
+
+        if restored is not None:
+            self.progress = restored
+            self._start = self._last = time.perf_counter() - restored.wall_seconds
+        progress, config = self.progress, self.config
+        for i in range(self.seeds):
+            path = self.run_dir / f"metrics_seed{self.first + i}.jsonl"
+            checkpoint.write_rows(path, progress.rows[i])
+            self._files.append(open(path, "a"))  # noqa: SIM115
+        if config.tensorboard:
+            from tensorboardX import SummaryWriter
+
+            # purge_step hides events a killed run logged after the checkpoint.
+            purge = progress.steps + 1 if self.resuming else None
+            self._writers.extend(
+                SummaryWriter(str(self.run_dir / "tb" / f"seed{self.first + i}"),
+                              purge_step=purge) for i in range(self.seeds))
+        self._bar = tqdm(total=config.total_steps, initial=progress.steps, unit="step",
+                         disable=not config.progress, dynamic_ncols=True, desc=self.title)
+        # The bar moves once per chunk (log_every env steps); the first chunk also compiles.
+        self._bar.set_postfix_str(f"compiling; updates every {config.log_every} steps")
+
+    def on_chunk(self, state: Any, metrics: dict, returns: Any) -> None:
+        """Check, log and (when due) checkpoint one chunk; raises :class:`TrainingError` on
+        non-finite values and :class:`Stopped` once a signal's checkpoint is written."""
+        now = time.perf_counter()
+        try:
+            check_finite(metrics, self.seeds, self.first)
+        except TrainingError as err:
+            raise TrainingError(f"{err}; {self.ckpts.last_good()}") from None
+        steps = int(np.asarray(metrics["env_steps"])[0])
+        extra = self._timings(now, steps)
+        self._write_rows(metrics, returns, extra, steps)
+        self.progress = self.progress._replace(steps=steps, wall_seconds=now - self._start)
+        if checkpoint_due(self.config, steps) or self.stop_signal():
+            self._save_checkpoint(state, steps)
+        postfix = {"sps": f"{extra['env_steps_per_s']:.0f}"}
+        if self.progress.eval_returns:
+            postfix["eval"] = f"{float(np.mean(self.progress.eval_returns[-1])):.1f}"
+        self._bar.set_postfix(postfix)
+        self._bar.update(self.config.log_every)
+        signal_name = self.stop_signal()
+        if signal_name and steps < self.config.total_steps:  # at the end: just finish
+            raise Stopped(signal_name, steps, self.run_dir)
+
+    def _timings(self, now: float, steps: int) -> dict:
+        config, seeds = self.config, self.seeds
+        chunk_seconds = now - self._last
+        self._last = now
+        return {"wall_seconds": now - self._start,
+                "env_steps_per_s": config.log_every * seeds / chunk_seconds,
+                "grad_steps_per_s": (config.log_every // config.env.num_envs
+                                     * config.grad_steps * seeds / chunk_seconds
+                                     if steps > config.warmup_steps else 0.0)}
+
+    def _write_rows(self, metrics: dict, returns: Any, extra: dict, steps: int) -> None:
+        """One row per seed into its metrics file, its TensorBoard events and ``progress``."""
+        progress = self.progress
+        if returns is not None:
+            returns = np.asarray(returns)
+            progress.eval_steps.append(steps)
+            progress.eval_returns.append(np.nanmean(returns, axis=1).tolist())
+        for i in range(self.seeds):
+            row = _row(metrics, i, extra)
+            row["seed"] = self.first + i
+            if returns is not None:
+                row["eval_return_mean"] = float(np.nanmean(returns[i]))
+                row["eval_return_std"] = float(np.nanstd(returns[i]))
+            progress.rows[i].append(row)
+            self._files[i].write(json.dumps(row) + "\n")
+            self._files[i].flush()
+            for w in self._writers[i:i + 1]:
+                for key, value in row.items():
+                    if isinstance(value, float) and math.isfinite(value):
+                        w.add_scalar(key, value, steps)
+
+    def _save_checkpoint(self, state: Any, steps: int) -> None:
+        """Save the state with ``progress``, refusing an agent with non-finite parameters."""
+        import jax
+
+        bad = checkpoint.first_nonfinite(checkpoint.named_leaves(jax.device_get(state.agent)))
+        if bad is not None:
+            raise TrainingError(f"agent parameter {bad[1]} became non-finite for seed "
+                                f"{self.first + bad[0]} by env step {steps}: lower the "
+                                "learning rates; "
+                                f"{self.ckpts.last_good()}")
+        self.ckpts.save(state, self.progress, self.config)
+
+    def close(self) -> None:
+        """Close the progress bar, the metrics files and the TensorBoard writers."""
+        if self._bar is not None:
+            self._bar.close()
+        for f in self._files:
+            f.close()
+        for w in self._writers:
+            w.close()
+
+    def finish(self, final_state: Any) -> str:
+        """Write the replay counters, the learning curve and the summary; returns the
+        summary's text."""
+        wall = time.perf_counter() - self._start
+        config, progress, run_dir = self.config, self.progress, self.run_dir
+        returns = np.asarray(progress.eval_returns)  # [evals, seeds]
+        # Each process of a multi-process run summarises its own seeds (the report merges them).
+        dist = config.distributed
+        suffix = f"_process{dist.process_id}" if dist.num_processes > 1 else ""
+        write_replay_counters(run_dir / f"replay_counters{suffix}.npz", final_state.sampler,
+                              self.first)
+        plot_curve(run_dir / f"learning_curve{suffix}.png", progress.eval_steps, returns,
+                   self.title)
+        summary = summarise(config, progress.eval_steps, returns, wall, run_dir, self.seeds)
+        (run_dir / f"summary{suffix}.txt").write_text(summary + "\n")
+        return summary
+
+
+def checkpoint_due(config: TrainConfig, steps: int) -> bool:
+    every = config.eval_every if config.checkpoint_every is None else config.checkpoint_every
+    return steps >= config.total_steps or (every > 0 and steps % every == 0)
+
+
+def _row(metrics: dict, seed: int, extra: dict) -> dict:
+    row = {}
+    for key, value in metrics.items():
+        v = np.asarray(value)[seed]
+        row[key] = int(v) if np.issubdtype(v.dtype, np.integer) else float(v)
+    row.update(extra)
+    return row
+
+
+def check_finite(metrics: dict, seeds: int, first: int = 0) -> None:
+    """Stop at the first NaN/inf loss, Q value or priority, naming seed, step and quantity
+    (``first``: the global index of this process's first seed)."""
+    watched = [k for k in metrics if k.endswith("_loss") or k in ("q_mean", "alpha")]
+    steps = np.asarray(metrics["env_steps"])
+    for key in watched:
+        values = np.asarray(metrics[key])
+        bad = np.nonzero(~np.isfinite(values))[0]
+        if bad.size:
+            s = int(bad[0])
+            raise TrainingError(f"{key} became {values[s]} for seed {first + s} by env step "
+                                f"{int(steps[s])}: lower the learning rates or check the env's "
+                                "rewards/observations")
+    bad_priorities = np.asarray(metrics.get("replay/nonfinite_priorities", np.zeros(seeds)))
+    if (bad_priorities > 0).any():
+        s = int(np.nonzero(bad_priorities > 0)[0][0])
+        raise TrainingError(f"PER received NaN/inf TD errors for seed {first + s} by env step "
+                            f"{int(steps[s])}: the critic diverged; lower the learning rates")
+
+
+def write_replay_counters(path: Path, sampler_state: Any, first_seed: int) -> None:
+    """The sampler's final per-slot counters (for the thesis's sample-count figures 3.1/3.14).
+
+    ``sampler_state.stats`` is a :class:`~cuer_jax.replay.stats.SlotStats` with a leading seed
+    axis S. Writes ``use_count`` int32 [S, M], ``insert_step`` int32 [S, M] (-1: never
+    written), ``num_added`` int32 [S], ``size`` int32 [S] (filled slots), ``lifetime_hist``
+    int32 [S, H] and ``seed`` int32 [S] (global seed indices).
+    """
+    import jax
+
+    stats = jax.device_get(sampler_state.stats)
+    use_count = np.asarray(stats.use_count, np.int32)
+    num_added = np.asarray(stats.num_added, np.int32)
+    np.savez_compressed(
+        path, use_count=use_count, insert_step=np.asarray(stats.insert_step, np.int32),
+        num_added=num_added, size=np.minimum(num_added, use_count.shape[1]).astype(np.int32),
+        lifetime_hist=np.asarray(stats.lifetime_hist, np.int32),
+        seed=np.arange(first_seed, first_seed + use_count.shape[0], dtype=np.int32))
+
+
+def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str) -> None:
+    """``returns`` [evals, seeds]: mean over seeds, with a band: the 95% Student-t interval
+    from ``MIN_SEEDS_FOR_INTERVAL`` seeds on, the seeds' min..max below that."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    seeds = returns.shape[1]
+    mean, half = confidence_interval(returns, axis=1)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    ax.plot(steps, mean, lw=2, label=f"mean over {seeds} seed(s)")
+    if seeds >= MIN_SEEDS_FOR_INTERVAL:
+        ax.fill_between(steps, mean - half, mean + half, alpha=0.25, label="95% t-interval")
+    elif seeds > 1:
+        ax.fill_between(steps, returns.min(axis=1), returns.max(axis=1), alpha=0.25,
+                        label=f"min..max of {seeds} seeds")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("evaluation return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: float,
+              run_dir: Path, seeds: int) -> str:
+    mean, half = confidence_interval(returns[-1:], axis=1)
+    first_mean = float(np.mean(returns[0]))
+    best = int(np.argmax(returns.mean(axis=1)))
+    per_seed = ", ".join(f"{r:.1f}" for r in returns[-1])
+    lines = [
+        f"run      {run_dir}",
+        f"task     {config.env.name} | {config.algo.name} | {sampler_label(config)} | "
+        f"{seeds} seed(s) | {config.total_steps} env steps each",
+        f"eval     first ({steps[0]} steps): {first_mean:.1f}   "
+        f"final ({steps[-1]} steps): {float(mean[0]):.1f}"
+        + (f" +- {float(half[0]):.1f} (95% t-interval over {seeds} seeds)" if seeds > 1
+           else " (one seed: no interval)"),
+        f"best     {float(returns[best].mean()):.1f} at {steps[best]} steps",
+        f"seeds    final returns: {per_seed}",
+        f"time     {wall:.0f} s, {config.total_steps * seeds / wall:.0f} env-steps/s "
+        "(compilation included)",
+        f"files    config.yaml, summary.txt, metrics_seed*.jsonl, replay_counters.npz, "
+        f"learning_curve.png{', tb/' if config.tensorboard else ''}, checkpoints/ in {run_dir}",
+    ]
+    return "\n".join(lines)
