@@ -13,7 +13,7 @@ gradient steps): what is left of a row's time is learning and sampling.
 Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c`` (each
 ``name[:kernel][/arity][@mode]``: ``cuer:pallas`` sets ``sampler.tree_kernel``,
 ``cuer/32`` ``sampler.arity``, ``@iteration`` ``sampler.update_every=iteration``, and
-``@interleaved`` drops the sampler's ``sample_ahead`` and ``update_then_sample`` so each
+``@interleaved`` gives the sampler the sequential step plan, so each
 gradient step samples, then updates the sampler, in the update loop; ``+KEY=VALUE`` adds an
 override to that row only, e.g. ``uniform+env.resets=every_step``), ``--repeats R``,
 ``--profile`` (also trace one timed chunk per sampler and print where its device time goes,
@@ -69,9 +69,9 @@ def sampler_overrides(spec: str) -> list[str]:
 
 
 def make_train(cfg, spec: str):
-    """``loop.make_train``; a ``@interleaved`` spec builds the sampler without
-    ``sample_ahead`` and ``update_then_sample`` (the update loop then samples, then updates
-    the sampler, every gradient step)."""
+    """``loop.make_train``; a ``@interleaved`` spec builds the sampler with the sequential
+    step plan (the update loop then samples, then updates the sampler, every gradient
+    step)."""
     mode = spec.split("+")[0].partition("@")[2]
     if mode not in ("", "interleaved", "iteration"):
         raise SystemExit(f"unknown sampler mode @{mode} in {spec!r}: @interleaved or "
@@ -79,8 +79,7 @@ def make_train(cfg, spec: str):
     if mode != "interleaved":
         return loop.make_train(cfg)
     build = loop.build_sampler
-    loop.build_sampler = lambda config: build(config)._replace(sample_ahead=None,
-                                                               update_then_sample=None)
+    loop.build_sampler = lambda config: build(config)._replace(plan=None)
     try:
         return loop.make_train(cfg)
     finally:

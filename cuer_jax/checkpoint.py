@@ -2,7 +2,7 @@
 
 A checkpoint is one orbax step directory ``RUN_DIR/checkpoints/<env_step>/`` with two items:
 
-* ``state``: every leaf of the vmapped :class:`~cuer_jax.loop.TrainState` (networks, targets,
+* ``state``: every leaf of the vmapped :class:`~cuer_jax.build.TrainState` (networks, targets,
   optimiser states, SAC's temperature, the replay storage, the sum-tree and the sampler's
   counters, the env state, the RNG keys and the step counters), saved under names built from
   its pytree path (``agent/critic_params/params/...``, ``storage/data/obs``, ``key``);

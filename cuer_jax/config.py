@@ -2,7 +2,9 @@
 
 ``configs/config.yaml`` picks one file from each group (``env``, ``algo``, ``sampler``) and
 these dataclasses type-check the result: an unknown key or a wrong type is an error that names
-the key. :func:`validate` then refuses sizes that cannot work, naming the key to change.
+the key. The ``algo`` and ``sampler`` sections are typed by the config dataclass of the agent
+or sampler their ``name`` picks (``cuer_jax.registry``: each component owns its schema and
+its checks). :func:`validate` then refuses sizes that cannot work, naming the key to change.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import re
 from dataclasses import MISSING as MISSING_FIELD
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
+from typing import Any
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
@@ -44,43 +47,6 @@ class EnvConfig:
 
 
 @dataclass
-class AlgoConfig:
-    name: str = "td3"  # td3 | sac
-    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])  # MLP widths
-    actor_lr: float = 3e-4  # Adam learning rate of the actor
-    critic_lr: float = 3e-4  # Adam learning rate of the twin critics
-    gamma: float = 0.99  # discount
-    tau: float = 0.005  # Polyak rate of the target networks
-    policy_noise: float = 0.2  # TD3: std of the target policy smoothing noise
-    noise_clip: float = 0.5  # TD3: clip of that noise
-    policy_delay: int = 2  # TD3: critic updates per actor update
-    exploration_noise: float = 0.1  # TD3: std of the acting noise
-    alpha_lr: float = 3e-4  # SAC: learning rate of the temperature
-    init_alpha: float = 1.0  # SAC: initial temperature
-    target_entropy: float | None = None  # SAC; None = -action_dim
-
-
-@dataclass
-class SamplerConfig:
-    name: str = "cuer"  # uniform | per | cuer
-    cer: bool = False  # add the newest transition(s) to every batch (CER)
-    cer_num_recent: int | None = None  # None = num_envs (the whole newest add)
-    alpha: float = 0.6  # PER: priority exponent
-    eps: float = 1e-6  # PER: added to |TD error|
-    beta_start: float = 0.4  # PER: importance exponent, annealed to 1
-    initial_quota: int | None = None  # CUER: quota K; None = batch_size * grad_steps / num_envs
-    # when draws change the tree (PER, CUER): batch (after each batch, the papers' rule) |
-    # iteration (all grad_steps batches of an iteration drawn from the tree at its start,
-    # then the TD-error priorities / quota uses written at once)
-    update_every: str = "batch"
-    # tree sampling (PER, CUER)
-    stratified: bool | None = None  # None = PER stratified, CUER plain (as the paper's code)
-    arity: int = 8  # sum-tree fan-out
-    # how the tree is read and written: auto (per backend) | jax | native (CPU) | pallas (GPU)
-    tree_kernel: str = "auto"
-
-
-@dataclass
 class DistributedConfig:
     """Several processes (hosts) sharing one run: each runs a block of the seeds."""
 
@@ -94,8 +60,10 @@ class DistributedConfig:
 @dataclass
 class TrainConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
-    algo: AlgoConfig = field(default_factory=AlgoConfig)
-    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    # The agent's and the sampler's own config dataclasses (TD3Config, CUERConfig, ...),
+    # chosen by their name when a config is loaded (see _typed).
+    algo: Any = None
+    sampler: Any = None
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
     paper: dict | None = None  # set by configs/paper/*.yaml (a record of the protocol)
     seed: int = 0  # root seed (seed i of seeds gets its own split key)
@@ -119,39 +87,78 @@ class TrainConfig:
     resume: str | None = None  # a run directory to continue (python -m cuer_jax.train resume=DIR)
 
 
-# TrainConfig's nested sections, by key.
-_SECTIONS = {"env": EnvConfig, "algo": AlgoConfig, "sampler": SamplerConfig,
-             "distributed": DistributedConfig}
+# TrainConfig's nested sections of a fixed schema, by key (algo, sampler: see _components).
+_SECTIONS = {"env": EnvConfig, "distributed": DistributedConfig}
+# The component sections: the registry's lookup by name, and the name when none is given.
+_COMPONENTS = {"algo": ("agent", "td3"), "sampler": ("sampler", "cuer")}
+
+
+def _components(section: str) -> dict[str, type]:
+    """Name -> config dataclass of every registered agent (``algo``) or sampler."""
+    from cuer_jax import registry
+
+    kind, default = _COMPONENTS[section]
+    table = registry.agents() if kind == "agent" else registry.samplers()
+    # The default component first: its defaults are the ones --help shows.
+    return {name: table[name].config for name in sorted(table, key=lambda n: (n != default, n))}
+
+
+def _component_config(section: str, name: str | None) -> type:
+    from cuer_jax import registry
+
+    kind, default = _COMPONENTS[section]
+    try:
+        return getattr(registry, kind)(default if name is None else name).config
+    except registry.UnknownComponent as err:
+        raise ConfigError(str(err)) from None
+
+
+def _typed(data: Any) -> DictConfig:
+    """``data`` (a dict or DictConfig of a whole config) merged onto the schema whose
+    ``algo`` and ``sampler`` sections are the config dataclasses their names pick."""
+    data = data if isinstance(data, DictConfig) else OmegaConf.create(data)
+    sections = {key: _component_config(key, OmegaConf.select(data, f"{key}.name"))
+                for key in _COMPONENTS}
+    schema = OmegaConf.structured(TrainConfig(**{k: cls() for k, cls in sections.items()}))
+    return OmegaConf.merge(schema, data)
 
 
 def schema_lines() -> list[str]:
     """``  key = default  # meaning`` for every key of the schema, the meaning read from the
-    comment beside (or the line above) its field in this file: one place documents a key."""
+    comment beside (or the line above) its field where it is declared: one place documents a
+    key. The ``algo`` and ``sampler`` keys are those of every registered agent and sampler."""
     import inspect
 
-    def walk(cls: type, prefix: str) -> list[str]:
-        source = inspect.getsource(cls).splitlines()
-        out = []
-        for f in fields(cls):
-            sub = _SECTIONS.get(f.name) if cls is TrainConfig else None
-            if sub is not None:
-                out += walk(sub, f"{f.name}.")
-                continue
-            if f.name == "paper":
-                continue  # set by the paper group, not by hand
-            row = next(i for i, ln in enumerate(source) if ln.strip().startswith(f"{f.name}:"))
-            meaning = source[row].partition("#")[2].strip()
-            if not meaning:  # a comment block right above the field
-                above = row
-                while source[above - 1].strip().startswith("#"):
-                    above -= 1
-                meaning = " ".join(ln.strip().lstrip("# ") for ln in source[above:row])
-            default = f.default_factory() if f.default_factory is not MISSING_FIELD else (
-                f.default)
-            out.append(f"  {prefix}{f.name} = {default}" + (f"  # {meaning}" if meaning else ""))
-        return out
+    def declared_in(cls: type, name: str) -> type:
+        return next(c for c in reversed(cls.__mro__) if name in c.__dict__.get(
+            "__annotations__", {}))
 
-    return walk(TrainConfig, "")
+    def line(cls: type, f, prefix: str) -> str:
+        source = inspect.getsource(declared_in(cls, f.name)).splitlines()
+        row = next(i for i, ln in enumerate(source) if ln.strip().startswith(f"{f.name}:"))
+        meaning = source[row].partition("#")[2].strip()
+        if not meaning:  # a comment block right above the field
+            above = row
+            while source[above - 1].strip().startswith("#"):
+                above -= 1
+            meaning = " ".join(ln.strip().lstrip("# ") for ln in source[above:row])
+        default = f.default_factory() if f.default_factory is not MISSING_FIELD else f.default
+        return f"  {prefix}{f.name} = {default}" + (f"  # {meaning}" if meaning else "")
+
+    out = []
+    for f in fields(TrainConfig):
+        if f.name in _COMPONENTS:
+            seen: set[str] = set()
+            for cls in _components(f.name).values():
+                for g in fields(cls):
+                    if g.name not in seen:
+                        seen.add(g.name)
+                        out.append(line(cls, g, f"{f.name}."))
+        elif f.name in _SECTIONS:
+            out += [line(_SECTIONS[f.name], g, f"{f.name}.") for g in fields(_SECTIONS[f.name])]
+        elif f.name != "paper":  # set by the paper group, not by hand
+            out.append(line(TrainConfig, f, ""))
+    return out
 
 
 _STORE_READY = False
@@ -163,8 +170,13 @@ def _register() -> None:
         store = ConfigStore.instance()
         store.store(name="train_schema", node=TrainConfig)
         store.store(group="env", name="env_schema", node=EnvConfig)
-        store.store(group="algo", name="algo_schema", node=AlgoConfig)
-        store.store(group="sampler", name="sampler_schema", node=SamplerConfig)
+        for section in _COMPONENTS:
+            for name, cls in _components(section).items():
+                # configs/<section>/<name>.yaml starts from <name>_schema; a component without
+                # a YAML is an option of the group as it is (its dataclass defaults).
+                store.store(group=section, name=f"{name}_schema", node=cls)
+                if not (CONFIG_DIR / section / f"{name}.yaml").exists():
+                    store.store(group=section, name=name, node=cls)
         _STORE_READY = True
 
 
@@ -185,7 +197,10 @@ def _clean_message(err: Exception) -> str:
     text = str(cause).strip()
     full_key = getattr(cause, "full_key", None)
     if isinstance(cause, (ConfigAttributeError, ConfigKeyError)) and full_key:
-        valid = _valid_keys(full_key)
+        # The node's own dataclass (an agent's or sampler's section) knows its keys.
+        node_type = getattr(cause, "object_type", None)
+        valid = ([f.name for f in fields(node_type)] if is_dataclass(node_type)
+                 else _valid_keys(full_key))
         near = difflib.get_close_matches(full_key.split(".")[-1], valid, n=1)
         hint = f" Did you mean '{near[0]}'?" if near else ""
         return (f"unknown config key '{full_key}'.{hint} Valid keys here: "
@@ -220,8 +235,7 @@ def load(overrides: list[str] | None = None, config_dir: Path | None = None) -> 
             cfg = compose(config_name="config", overrides=list(overrides or []))
         # Re-merge as a plain dict: a '+key=value' override must not slip past the schema.
         plain = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-        typed = OmegaConf.merge(OmegaConf.structured(TrainConfig), plain)
-        result = OmegaConf.to_object(typed)
+        result = OmegaConf.to_object(_typed(plain))
     except (HydraException, OmegaConfBaseException) as err:
         raise ConfigError(_clean_message(err)) from None
     validate(result)
@@ -234,7 +248,7 @@ def load_over(base: str, overrides: list[str]) -> TrainConfig:
     Config groups (``algo=sac``) cannot be switched here: the stored config is the reference.
     """
     try:
-        stored = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.create(base))
+        stored = _typed(upgrade(OmegaConf.to_container(OmegaConf.create(base))))
     except OmegaConfBaseException as err:
         raise ConfigError(f"the stored config is not a valid cuer_jax config: "
                           f"{_clean_message(err)}") from None
@@ -263,7 +277,42 @@ def as_dict(config: TrainConfig) -> dict:
 
 
 def from_dict(data: dict | DictConfig) -> TrainConfig:
-    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TrainConfig), data))
+    return OmegaConf.to_object(_typed(data))
+
+
+# Keys every sampler / agent section had when one schema held them all, with their
+# defaults then: a stored config (config.yaml, a checkpoint's record) that carries one the
+# component has no more, at that default, is read without it.
+_SHARED_KEYS_BEFORE = {
+    "sampler": {"cer": False, "cer_num_recent": None, "alpha": 0.6, "eps": 1e-6,
+                "beta_start": 0.4, "initial_quota": None, "update_every": "batch",
+                "stratified": None, "arity": 8, "tree_kernel": "auto"},
+    "algo": {"policy_noise": 0.2, "noise_clip": 0.5, "policy_delay": 2,
+             "exploration_noise": 0.1, "alpha_lr": 3e-4, "init_alpha": 1.0,
+             "target_entropy": None},
+}
+
+
+def upgrade(data: dict) -> dict:
+    """A stored config of the one-schema layout in today's: each ``algo`` / ``sampler`` key
+    its component lacks is dropped when it holds that layout's default (anything else is
+    left for the schema to refuse); ``sampler.stratified: null`` meant the sampler's own
+    default."""
+    data = dict(data)
+    for section, before in _SHARED_KEYS_BEFORE.items():
+        part = data.get(section)
+        if not isinstance(part, dict):
+            continue
+        try:
+            cls = _component_config(section, part.get("name"))
+        except ConfigError:
+            continue
+        own = {f.name for f in fields(cls)}
+        data[section] = {k: v for k, v in part.items() if k in own or k not in before
+                         or v != before[k]}
+        if data[section].get("stratified", 0) is None:
+            del data[section]["stratified"]
+    return data
 
 
 def validate(c: TrainConfig) -> None:
@@ -272,19 +321,11 @@ def validate(c: TrainConfig) -> None:
         if not ok:
             raise ConfigError(message)
 
-    need(c.algo.name in ("td3", "sac"), f"algo.name must be td3 or sac, got {c.algo.name!r}")
-    a = c.algo
-    need(len(a.hidden_sizes) >= 1 and all(h >= 1 for h in a.hidden_sizes),
-         f"algo.hidden_sizes must list one or more layer widths >= 1, got {list(a.hidden_sizes)}")
-    for key in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
-        need(getattr(a, key) > 0, f"algo.{key} must be > 0, got {getattr(a, key)}")
-    need(0 < a.gamma <= 1, f"algo.gamma must be in (0, 1], got {a.gamma}")
-    need(0 < a.tau <= 1, f"algo.tau must be in (0, 1], got {a.tau}")
-    need(a.policy_delay >= 1, f"algo.policy_delay must be >= 1, got {a.policy_delay}")
-    for key in ("policy_noise", "noise_clip", "exploration_noise"):
-        need(getattr(a, key) >= 0, f"algo.{key} must be >= 0, got {getattr(a, key)}")
-    need(c.sampler.name in ("uniform", "per", "cuer"),
-         f"sampler.name must be uniform, per or cuer, got {c.sampler.name!r}")
+    try:  # each component checks its own section
+        c.algo.validate()
+        c.sampler.validate(c.batch_size)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     for key in ("seeds", "total_steps", "batch_size", "grad_steps", "buffer_capacity",
                 "eval_every", "eval_episodes", "log_every"):
         need(getattr(c, key) >= 1, f"{key} must be >= 1, got {getattr(c, key)}")
@@ -314,14 +355,6 @@ def validate(c: TrainConfig) -> None:
              f"checkpoint_every ({c.checkpoint_every}) must be 0 (only at the end) or a "
              f"multiple of log_every ({c.log_every})")
     need(c.keep_checkpoints >= 1, f"keep_checkpoints must be >= 1, got {c.keep_checkpoints}")
-    need(c.sampler.arity >= 2, f"sampler.arity must be >= 2, got {c.sampler.arity}")
-    kernels = ("auto", "jax", "native", "pallas")  # sumtree.KERNELS (config imports no jax)
-    need(c.sampler.tree_kernel in kernels,
-         f"sampler.tree_kernel must be one of {kernels}, got {c.sampler.tree_kernel!r}")
-    if c.sampler.tree_kernel == "pallas":
-        need(c.sampler.arity & (c.sampler.arity - 1) == 0,
-             f"sampler.tree_kernel=pallas needs a power-of-two sampler.arity, got "
-             f"{c.sampler.arity}")
     d = c.distributed
     need(d.num_processes >= 1, f"distributed.num_processes must be >= 1, got {d.num_processes}")
     need(0 <= d.process_id < d.num_processes,
@@ -332,21 +365,6 @@ def validate(c: TrainConfig) -> None:
          "set seeds to a multiple of it")
     need(d.num_processes == 1 or c.run_name is not None,
          "several processes write one run directory: set run_name (the same on every process)")
-    if c.sampler.cer_num_recent is not None:
-        need(1 <= c.sampler.cer_num_recent <= c.batch_size,
-             f"sampler.cer_num_recent must be in [1, batch_size={c.batch_size}]")
-    if c.sampler.initial_quota is not None:
-        need(c.sampler.initial_quota >= 1,
-             f"sampler.initial_quota must be >= 1, got {c.sampler.initial_quota}")
-    need(c.sampler.update_every in ("batch", "iteration"),
-         f"sampler.update_every must be batch or iteration, got {c.sampler.update_every!r}")
-    if c.sampler.update_every != "batch":
-        need(c.sampler.name in ("per", "cuer"),
-             f"sampler.update_every={c.sampler.update_every} is a PER / CUER setting; "
-             f"sampler.name is {c.sampler.name}: drop it or pick per or cuer")
-        need(not c.sampler.cer,
-             "sampler.update_every=iteration with sampler.cer=true is not built (CER draws "
-             "its batches one after another): use update_every=batch with CER")
     from cuer_jax.envs import RESET_MODES
 
     need(c.env.resets in RESET_MODES,

@@ -29,12 +29,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from cuer_jax import learner as shared
-from cuer_jax import replay
 from cuer_jax.agents import Agent, Transition
+from cuer_jax.build import TrainState, build_agent, build_sampler, seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import gym_env
 from cuer_jax.learner import Learner, episode_stats
-from cuer_jax.loop import TrainState, build_agent, build_sampler, seed_keys
 
 Array = jax.Array
 EPISODE_KEYS = ("episode_return_sum", "episodes", "reward_mean")
@@ -88,11 +87,7 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         raise ConfigError(f"env: {err} (config key env.name)") from None
     e, d, a = config.env.num_envs, spec.obs_dim, spec.action_dim
     agent = build_agent(config, d, a)
-    try:
-        sampler = build_sampler(config)
-    except replay.ReplayConfigError as err:
-        raise ConfigError(f"sampler: {err} (config keys: capacity is buffer_capacity; "
-                          "initial_quota is sampler.initial_quota)") from None
+    sampler = build_sampler(config)
     learner = shared.make_learner(agent, sampler, d, a, e, config.grad_steps,
                                   config.buffer_capacity)
     bounds = gym_env.Bounds(jnp.asarray(spec.bounds.low), jnp.asarray(spec.bounds.high))
@@ -267,13 +262,20 @@ def start(config: TrainConfig, fns: CompiledHost, envs: gym_env.TrainEnvs
     return state, np.asarray(action).reshape(s * e, spec.action_dim)
 
 
-def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None):
+def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None,
+        resume_from: Callable | None = None, where: Any = None):
     """Train all seeds on a Gymnasium env to ``total_steps``; same contract as ``loop.run``.
 
     Each chunk's metrics also carry the host's wall time split, per seed axis:
     ``host/env_seconds`` (env steps + packing) and ``host/device_seconds`` (the jitted calls,
     including the wait for the action) and ``host/eval_seconds``.
     """
+    if resume_from is not None:
+        raise ConfigError("resume is not supported for Gymnasium envs yet (their env state "
+                          "lives on the host, outside the checkpoint): start a new run")
+    if where is not None and where.num_seeds != config.seeds:
+        raise ConfigError("Gymnasium envs run in one process: leave "
+                          "distributed.num_processes at 1")
     trainer = make_host_train(config)
     fns = compile_host(trainer)
     s, e = config.seeds, config.env.num_envs

@@ -24,25 +24,13 @@ import jax.numpy as jnp
 from cuer_jax import learner as shared
 from cuer_jax import replay
 from cuer_jax import sharding as seed_sharding
-from cuer_jax.agents import Agent, SACConfig, TD3Config, Transition, make_sac, make_td3
+from cuer_jax.agents import Agent, Transition
+from cuer_jax.build import TrainState, build_agent, build_sampler, seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import VecEnv, make_env, uses_host_loop
 from cuer_jax.learner import Learner, episode_stats
-from cuer_jax.replay import storage as replay_storage
 
 Array = jax.Array
-
-
-class TrainState(NamedTuple):
-    """One seed's whole training state (every leaf gets a leading seed axis under vmap)."""
-
-    agent: Any
-    sampler: Any
-    storage: replay_storage.Storage
-    env: Any
-    key: Array
-    env_steps: Array  # int32 []
-    grad_steps: Array  # int32 []
 
 
 class Trainer(NamedTuple):
@@ -60,44 +48,6 @@ class Trainer(NamedTuple):
     learner: Learner  # the post-env-step code shared with the host loop (learner.py)
 
 
-def build_agent(config: TrainConfig, obs_dim: int, action_dim: int) -> Agent:
-    a = config.algo
-    if a.name == "td3":
-        return make_td3(obs_dim, action_dim, TD3Config(
-            hidden_sizes=tuple(a.hidden_sizes), actor_lr=a.actor_lr, critic_lr=a.critic_lr,
-            gamma=a.gamma, tau=a.tau, policy_noise=a.policy_noise, noise_clip=a.noise_clip,
-            policy_delay=a.policy_delay, exploration_noise=a.exploration_noise))
-    return make_sac(obs_dim, action_dim, SACConfig(
-        hidden_sizes=tuple(a.hidden_sizes), actor_lr=a.actor_lr, critic_lr=a.critic_lr,
-        alpha_lr=a.alpha_lr, gamma=a.gamma, tau=a.tau, init_alpha=a.init_alpha,
-        target_entropy=a.target_entropy))
-
-
-def total_grad_steps(config: TrainConfig) -> int:
-    return (config.total_steps - config.warmup_steps) // config.env.num_envs * config.grad_steps
-
-
-def build_sampler(config: TrainConfig) -> replay.Sampler:
-    s, e = config.sampler, config.env.num_envs
-    capacity, batch = config.buffer_capacity, config.batch_size
-    if s.name == "uniform":
-        sampler = replay.uniform(capacity, batch)
-    elif s.name == "per":
-        sampler = replay.per(capacity, batch, alpha=s.alpha, eps=s.eps, beta_start=s.beta_start,
-                             beta_steps=max(1, total_grad_steps(config)),
-                             stratified=True if s.stratified is None else s.stratified,
-                             arity=s.arity, tree_kernel=s.tree_kernel,
-                             update_every=s.update_every)
-    else:
-        sampler = replay.cuer(capacity, batch, initial_quota=s.initial_quota,
-                              grad_steps=config.grad_steps, num_envs=e,
-                              stratified=bool(s.stratified), arity=s.arity,
-                              tree_kernel=s.tree_kernel, update_every=s.update_every)
-    if s.cer:
-        sampler = replay.cer(sampler, num_recent=s.cer_num_recent or min(e, batch))
-    return sampler
-
-
 def make_train(config: TrainConfig) -> Trainer:
     """Build the single-seed functions for ``config`` (static); state is all traced."""
     e = config.env.num_envs
@@ -111,11 +61,7 @@ def make_train(config: TrainConfig) -> Trainer:
         raise ConfigError(f"env: {err} (config keys env.name, env.backend, "
                           "env.episode_length)") from None
     agent = build_agent(config, env.obs_dim, env.action_dim)
-    try:
-        sampler = build_sampler(config)
-    except replay.ReplayConfigError as err:
-        raise ConfigError(f"sampler: {err} (config keys: capacity is buffer_capacity; "
-                          "initial_quota is sampler.initial_quota)") from None
+    sampler = build_sampler(config)
     iters = config.log_every // e
     learner = shared.make_learner(agent, sampler, env.obs_dim, env.action_dim, e,
                                   config.grad_steps, config.buffer_capacity)
@@ -282,16 +228,6 @@ def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | Non
     )
 
 
-def seed_keys(seed: int, seeds: int, first: int = 0, count: int | None = None) -> Array:
-    """Independent per-seed keys: split of one root key (never the same key twice).
-
-    ``first``/``count`` select a block of the global seeds (a process's share): seed i gets
-    the same key wherever it runs.
-    """
-    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-    return keys[first:first + (seeds - first if count is None else count)]
-
-
 def eval_keys(root: Array, seeds: int, env_steps: int, first: int = 0) -> Array:
     """Per-seed evaluation keys for the evaluation at ``env_steps`` (a separate stream);
     global seed indices ``first .. first + seeds - 1``."""
@@ -321,15 +257,8 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
     host metrics of this call.
     """
     if uses_host_loop(config.env.name, config.env.backend):
-        from cuer_jax import host_loop  # Gymnasium envs: stepped on the host
-
-        if resume_from is not None:
-            raise ConfigError("resume is not supported for Gymnasium envs yet (their env state "
-                              "lives on the host, outside the checkpoint): start a new run")
-        if where is not None and where.num_seeds != config.seeds:
-            raise ConfigError("Gymnasium envs run in one process: leave "
-                              "distributed.num_processes at 1")
-        return host_loop.run(config, on_chunk)
+        raise ConfigError(f"env.name={config.env.name} is a Gymnasium env: it trains in the "
+                          "host loop (cuer_jax.runner.run picks the trainer for a config)")
     where = where or placement(config)
     trainer = make_train(config)
     fns = compile_trainer(trainer, where.sharding)

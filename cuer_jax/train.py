@@ -145,7 +145,7 @@ def resume(run_dir: Path, overrides: list[str]) -> Path:
 def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
     """Train ``config`` into ``run_dir`` (continuing its latest checkpoint when ``resuming``),
     turning interrupts and failed writes into the CLI's errors."""
-    from cuer_jax import checkpoint, loop
+    from cuer_jax import checkpoint, loop, runner
 
     checkpoint.quiet_orbax_logging()
     dist = config.distributed
@@ -159,7 +159,7 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
             if not resuming:
                 writer.open()
             restore = _restorer(config, run_dir, ckpts, writer) if resuming else None
-            final_state, _ = loop.run(config, writer.on_chunk, restore, where)
+            final_state, _ = runner.run(config, writer.on_chunk, restore, where)
         except KeyboardInterrupt:
             kept = ckpts.last_good()
             ckpts.close(raise_errors=False)
@@ -181,7 +181,7 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
 
 def _restorer(config: TrainConfig, run_dir: Path, ckpts: Checkpoints, writer: RunWriter
               ) -> Callable[[Any], tuple[Any, int] | None]:
-    """``loop.run``'s ``resume_from``: the latest checkpoint's state, or None to start from the
+    """The trainer's ``resume_from``: the latest checkpoint's state, or None to start from the
     beginning; either way it opens ``writer`` where the run left off."""
     from cuer_jax.checkpoint import write_text_atomic
 

@@ -72,7 +72,10 @@ def _built(capacity: int, arity: int, mode: str):
         "per_add": per.on_add, "cuer_add": cuer.on_add,
         "per_update": per.on_sampled, "cuer_update": cuer.on_sampled,
         "per_sample": per.sample, "cuer_sample": cuer.sample,
-        "per_write_many": per_it.record_sampled, "cuer_draw_many": cuer_it.sample_ahead,
+        # update_every="iteration" plans: PER's write after the updates, CUER's draws before.
+        "per_write_many": lambda state, idx, td: replay.step_plan(per_it).end(
+            state, None, (idx, td)),
+        "cuer_draw_many": lambda state, keys: replay.step_plan(cuer_it).begin(state, keys)[::2],
     }
     if mode == "vmap":
         fns = {k: jax.jit(jax.vmap(f)) for k, f in fns.items()}

@@ -6,7 +6,6 @@ config) and shared between tests; every test uses a small network except where s
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
@@ -39,13 +38,15 @@ def _agent(algo: str, cfg=None):
     """(agent, jit(init), jit(update), jit(act, static deterministic)) for a config, cached."""
     if cfg is None:
         cfg = SMALL_TD3 if algo == "td3" else SMALL_SAC
-    return _agent_cached(algo, cfg)
+    key = (algo, repr(cfg))  # configs are mutable dataclasses (unhashable): keyed by repr
+    if key not in _AGENTS:
+        agent = (make_td3 if algo == "td3" else make_sac)(OBS_DIM, ACT_DIM, cfg)
+        _AGENTS[key] = (agent, jax.jit(agent.init), jax.jit(agent.update),
+                        jax.jit(agent.act, static_argnums=3))
+    return _AGENTS[key]
 
 
-@functools.cache
-def _agent_cached(algo: str, cfg):
-    agent = (make_td3 if algo == "td3" else make_sac)(OBS_DIM, ACT_DIM, cfg)
-    return agent, jax.jit(agent.init), jax.jit(agent.update), jax.jit(agent.act, static_argnums=3)
+_AGENTS: dict = {}
 
 
 def _batch(seed: int, n: int = B) -> Transition:

@@ -39,7 +39,12 @@ def test_every_paper_config_loads(paper: str) -> None:
 @pytest.mark.parametrize("overrides,message", [
     (["foo=1"], "unknown config key 'foo'"),
     (["+foo=1"], "unknown config key 'foo'"),
-    (["sampler.alphax=1"], "unknown config key 'sampler.alphax'. Did you mean 'alpha'?"),
+    (["sampler=per", "sampler.alphax=1"],
+     "unknown config key 'sampler.alphax'. Did you mean 'alpha'?"),
+    (["sampler.initial_quotaa=1"],
+     "unknown config key 'sampler.initial_quotaa'. Did you mean 'initial_quota'?"),
+    (["sampler.alpha=0.5"], "unknown config key 'sampler.alpha'."),
+    (["sampler.name=foo"], "sampler.name must be one of cuer, per, uniform, got 'foo'"),
     (["seeds=abc"], "bad value for config key 'seeds'"),
     (["algo.policy_delay=1.5"], "bad value for config key 'algo.policy_delay'"),
     (["algo=ppo"], "unknown algo 'ppo' (config group algo=...). Valid choices: sac, td3"),

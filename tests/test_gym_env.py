@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import host_loop, loop
+from cuer_jax import host_loop, loop, runner
 from cuer_jax import learner as shared
 from cuer_jax.envs import gym_env
 
@@ -218,7 +218,7 @@ def test_every_listed_env_builds_steps_and_rescales() -> None:
 ])
 def test_unknown_env_id_lists_the_valid_ones(overrides, message) -> None:
     with pytest.raises(C.ConfigError) as err:
-        loop.run(C.load([*overrides, *TINY]))
+        runner.run(C.load([*overrides, *TINY]))
     assert message in str(err.value)
     assert "LunarLanderContinuous-v3" in str(err.value)
 
@@ -321,7 +321,8 @@ PENDULUM_THRESHOLD = -600.0
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 def test_host_loop_learns_gymnasium_pendulum(algo: str) -> None:
-    _, history = loop.run(C.load(["env=pendulum_v1", f"algo={algo}", "sampler=cuer", *FAST]))
+    _, history = runner.run(C.load(["env=pendulum_v1", f"algo={algo}", "sampler=cuer",
+                                    *FAST]))
     evals = np.stack([np.nanmean(r, axis=1) for _, r in history if r is not None])
     assert np.isfinite(evals).all()
     assert evals[0].mean() < -900  # starts like a random policy

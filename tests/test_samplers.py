@@ -433,13 +433,29 @@ def test_no_retracing_and_vmapped_seeds_differ(name: str) -> None:
         np.testing.assert_array_equal(idx, all_idx[t])
 
 
+def run_plan(sampler: replay.Sampler, state, keys, td_error):
+    """The G steps of an iteration as the trainer runs them, through the sampler's plan:
+    TD errors ``td_error`` [G, B] given in place of the agent's. Returns (state, batches)."""
+    plan = replay.step_plan(sampler)
+    held, carry, inputs = plan.begin(state, keys)
+    batches, records = [], []
+    for t in range(keys.shape[0]):
+        step_input = jax.tree.map(lambda x, t=t: x[t], inputs)
+        batch = plan.draw(carry, step_input)
+        carry, record = plan.feed(carry, step_input, batch, td_error[t])
+        batches.append(batch)
+        records.append(record)
+    stack = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)  # noqa: E731
+    return plan.end(held, carry, stack(records)), stack(batches)
+
+
 @pytest.mark.parametrize("name", ["uniform", "cuer", "cuer_stratified", "cuer_pallas",
                                   "uniform+cer", "cuer+cer"])
-def test_sample_ahead_equals_sample_then_on_sampled(name: str) -> None:
-    """``sample_ahead`` (the trainer's path for samplers that ignore TD errors) gives the
-    batches and state of G calls of ``sample`` then ``on_sampled`` with the same keys: while
-    filling, once full (overwrites), and after the quota total ran dry (CUER's uniform
-    fallback; the Pallas draw kernel interpreted). PER has none."""
+def test_step_plan_equals_sample_then_on_sampled(name: str) -> None:
+    """The sampler's plan (uniform and CUER: the G batches drawn before the updates, on a
+    GPU one kernel) gives the batches and state of G calls of ``sample`` then ``on_sampled``
+    with the same keys: while filling, once full (overwrites), and after the quota total ran
+    dry (CUER's uniform fallback; the Pallas draw kernel interpreted)."""
     base, _, extra = name.partition("+")
     kernel = "pallas" if base == "cuer_pallas" else "auto"
     sampler = (replay.uniform(64, 8) if base == "uniform" else
@@ -447,7 +463,6 @@ def test_sample_ahead_equals_sample_then_on_sampled(name: str) -> None:
                            tree_kernel=kernel))
     if extra:
         sampler = replay.cer(sampler, 2)
-    assert replay.per(64, 8).sample_ahead is None
 
     sample, on_sampled = jax.jit(sampler.sample), jax.jit(sampler.on_sampled)
 
@@ -459,7 +474,8 @@ def test_sample_ahead_equals_sample_then_on_sampled(name: str) -> None:
             batches.append(batch)
         return state, jax.tree.map(lambda *x: jnp.stack(x), *batches)
 
-    ahead = jax.jit(sampler.sample_ahead)
+    ahead = jax.jit(lambda state, keys: run_plan(sampler, state, keys,
+                                                 jnp.ones((keys.shape[0], 8))))
     state = sampler.init()
     on_add = jax.jit(sampler.on_add)
     for t in range(8):  # 8 x 16 adds: fills, then overwrites the 64 slots
@@ -483,18 +499,21 @@ def test_sample_ahead_equals_sample_then_on_sampled(name: str) -> None:
 @pytest.mark.parametrize("name", ["plain", "stratified", "pallas", "pallas_big"])
 def test_cuer_iteration_update_every_draws_from_the_start_then_consumes(monkeypatch,
                                                                          name: str) -> None:
-    """``update_every="iteration"``: batch t is ``sample(state, keys[t])`` of the iteration's
-    starting state for every t; then each slot loses its count over all G batches, clamped
-    at 0 (the quota removed, the use counts and the fallback counter follow); with G = 1 it
-    is the batch rule exactly. Pallas interpreted; "pallas_big": the consume has more entries
-    than the Pallas update takes, so it goes through XLA's scatter."""
+    """``update_every="iteration"`` (its plan): batch t is ``sample(state, keys[t])`` of the
+    iteration's starting state for every t; then each slot loses its count over all G
+    batches, clamped at 0 (the quota removed, the use counts and the fallback counter
+    follow); with G = 1 it is the batch rule exactly. Pallas interpreted; "pallas_big": the
+    consume has more entries than the Pallas update takes, so it goes through XLA's
+    scatter."""
     if name == "pallas_big":
         monkeypatch.setattr(sumtree, "PALLAS_MAX_UPDATE", 16)
     kernel = "pallas" if name.startswith("pallas") else "auto"
     make = lambda update: replay.cuer(64, 8, initial_quota=3, stratified=name == "stratified",
                                       tree_kernel=kernel, update_every=update)
     sampler, per_batch = make("iteration"), make("batch")
-    ahead, sample = jax.jit(sampler.sample_ahead), jax.jit(sampler.sample)
+    ahead = jax.jit(lambda state, keys: run_plan(sampler, state, keys,
+                                                 jnp.zeros((keys.shape[0], 8))))
+    sample = jax.jit(sampler.sample)
     on_add = jax.jit(sampler.on_add)
     state = sampler.init()
     for t in range(8):
@@ -516,7 +535,7 @@ def test_cuer_iteration_update_every_draws_from_the_start_then_consumes(monkeypa
         assert int(new_state.fallback_batches - state.fallback_batches) == (g if dry else 0)
         np.testing.assert_array_equal(new_state.stats.use_count - state.stats.use_count, counts)
         if g == 1:  # one batch per iteration: the two rules are one
-            b_state, b = jax.jit(per_batch.sample_ahead)(state, keys)
+            b_state, b = run_plan(per_batch, state, keys, jnp.zeros((1, 8)))
             np.testing.assert_array_equal(b.indices, batches.indices)
             chex.assert_trees_all_close(b_state, new_state)
         state = new_state
@@ -542,7 +561,8 @@ def test_cuer_iteration_update_every_keeps_the_sample_age_and_fairness() -> None
 
         def iteration(state, t, cuer=cuer, add=add):
             state = add(state, t)
-            state, _ = cuer.sample_ahead(state, jax.random.split(jax.random.PRNGKey(t), g))
+            state, _ = run_plan(cuer, state, jax.random.split(jax.random.PRNGKey(t), g),
+                                jnp.zeros((g, batch)))
             return jax.lax.cond(t == warmup + iters // 2, replay.reset_window, lambda s: s,
                                 state), None
 
@@ -565,7 +585,7 @@ def test_cuer_iteration_update_every_keeps_the_sample_age_and_fairness() -> None
 def test_per_iteration_update_draws_from_the_start_then_writes_in_step_order(name: str
                                                                              ) -> None:
     """PER's ``update_every="iteration"``: batch t is ``sample(state, keys[t])`` of the
-    iteration's starting tree with beta at ``num_batches + t``; ``record_sampled`` then leaves
+    iteration's starting tree with beta at ``num_batches + t``; the write after the updates leaves
     the tree as G ``on_sampled`` calls in step order would (a slot's last step wins, the
     largest duplicate within it, NaN entries keep the leaf), with the same running max, NaN
     count and use counts; with G = 1 the whole state equals the batch rule's."""
@@ -573,10 +593,12 @@ def test_per_iteration_update_draws_from_the_start_then_writes_in_step_order(nam
     make = lambda update: replay.per(64, 8, stratified=name != "plain", tree_kernel=kernel,
                                      beta_steps=50, update_every=update)
     sampler, per_batch = make("iteration"), make("batch")
-    assert sampler.update_then_sample is None and per_batch.sample_ahead is None
     with pytest.raises(replay.ReplayConfigError, match="update_every='batch'"):
         replay.cer(sampler, 2)
-    ahead, record = jax.jit(sampler.sample_ahead), jax.jit(sampler.record_sampled)
+    plan = replay.step_plan(sampler)
+    # The plan's two halves: the draws before the updates, the write after them.
+    ahead = jax.jit(lambda state, keys: (lambda held, _, b: (held, b))(*plan.begin(state, keys)))
+    record = jax.jit(lambda state, idx, td: plan.end(state, None, (idx, td)))
     sample, on_sampled = jax.jit(per_batch.sample), jax.jit(per_batch.on_sampled)
     state = jax.jit(sampler.on_add)(sampler.init(), jnp.arange(40, dtype=jnp.int32))
     rng = np.random.default_rng(0)
@@ -619,42 +641,31 @@ def test_per_iteration_update_draws_from_the_start_then_writes_in_step_order(nam
 
 
 @pytest.mark.parametrize("name", ["per", "per_pallas", "per_uniform_draws", "per+cer"])
-def test_update_then_sample_equals_on_sampled_then_sample(name: str) -> None:
-    """PER's path in the trainer: ``update_then_sample`` (one step's priority write and the
-    next step's draw, one GPU kernel) at every step, then ``record_sampled`` once for all
-    the steps' batches, gives the batches and state of ``on_sampled`` then ``sample`` with
-    the same keys, NaN TD errors included (their leaves keep their value); the Pallas kernel
-    interpreted; CER's newest entries on top."""
+def test_per_plan_equals_on_sampled_then_sample(name: str) -> None:
+    """PER's plan in the trainer (each step's priority write fused with the next step's
+    draw, one GPU kernel; the counters and stats once after the G steps) gives the batches
+    and state of ``sample`` then ``on_sampled`` with the same keys, NaN TD errors included
+    (their leaves keep their value); the Pallas kernel interpreted; CER's newest entries on
+    top (CER runs the sequential plan)."""
     base, _, extra = name.partition("+")
     sampler = replay.per(64, 8, tree_kernel="pallas" if base == "per_pallas" else "auto",
                          stratified=base != "per_uniform_draws")
     if extra:
         sampler = replay.cer(sampler, 2)
-    assert replay.uniform(64, 8).update_then_sample is None
     sample, on_sampled = jax.jit(sampler.sample), jax.jit(sampler.on_sampled)
-    fused, record = jax.jit(sampler.update_then_sample), jax.jit(sampler.record_sampled)
     state = jax.jit(sampler.on_add)(sampler.init(), jnp.arange(40, dtype=jnp.int32))
     rng = np.random.default_rng(0)
-    a_state = b_state = state
-    batch = sample(state, jax.random.PRNGKey(0))
-    indices, tds = [], []
+    tds = jnp.asarray(rng.normal(size=(12, 8)) * 3, jnp.float32)
+    tds = tds.at[5, 2].set(jnp.nan)  # under jit: counted, the leaf keeps its priority
+    tds = tds.at[7].multiply(10)  # a new running max priority
+    keys = jax.random.split(jax.random.PRNGKey(0), 12)
+    b_state, b = jax.jit(lambda s, k, td: run_plan(sampler, s, k, td))(state, keys, tds)
+    a_state = state
     for t in range(12):
-        td = jnp.asarray(rng.normal(size=8) * 3, jnp.float32)
-        if t == 5:
-            td = td.at[2].set(jnp.nan)  # under jit: counted, the leaf keeps its priority
-        if t == 7:
-            td = td * 10  # a new running max priority
-        key = jax.random.PRNGKey(t + 1)
-        a_state = on_sampled(a_state, batch.indices, td)
-        a = sample(a_state, key)
-        b_state, b = fused(b_state, batch.indices, td, key)
-        np.testing.assert_array_equal(a.indices, b.indices, err_msg=f"step {t}")
-        np.testing.assert_allclose(a.weights, b.weights, rtol=1e-6)
-        np.testing.assert_array_equal(a_state.tree.levels[-1], b_state.tree.levels[-1])
-        indices.append(batch.indices)
-        tds.append(td)
-        batch = b
-    b_state = record(b_state, jnp.stack(indices), jnp.stack(tds))
+        a = sample(a_state, keys[t])
+        np.testing.assert_array_equal(a.indices, b.indices[t], err_msg=f"step {t}")
+        np.testing.assert_allclose(a.weights, b.weights[t], rtol=1e-6)
+        a_state = on_sampled(a_state, a.indices, tds[t])
     for path, x in jax.tree_util.tree_flatten_with_path(a_state)[0]:
         y = dict(jax.tree_util.tree_flatten_with_path(b_state)[0])[path]
         np.testing.assert_allclose(x, y, rtol=1e-6, err_msg=str(path))

@@ -158,23 +158,20 @@ def test_static_update_schedule_matches_the_run_time_branch(grad_steps: int) -> 
 
 
 @shares_trainers
-@pytest.mark.parametrize("sampler,grad_steps,field", [
-    ("cuer", 4, "sample_ahead"), ("cuer_cer", 3, "sample_ahead"),
-    ("per", 4, "update_then_sample"), ("per_cer", 3, "update_then_sample")])
-def test_drawing_ahead_trains_like_sampling_in_the_update_loop(monkeypatch, sampler: str,
-                                                              grad_steps: int,
-                                                              field: str) -> None:
-    """Samplers that ignore TD errors draw an iteration's G batches before its G updates
-    (``Sampler.sample_ahead``); PER draws each step's batch at the end of the step before
-    (``Sampler.update_then_sample``, the loop rotated). Either way: the same batches, so the
-    same agent (to rounding) and the same sampler state as sampling and updating the sampler
-    inside the update loop (G = 4: TD3's run-time phase schedule; 3: unrolled, CER's scan
-    over CUER's sample)."""
+@pytest.mark.parametrize("sampler,grad_steps", [
+    ("cuer", 4), ("cuer_cer", 3), ("per", 4), ("per_cer", 3)])
+def test_sampler_plans_train_like_sampling_in_the_update_loop(monkeypatch, sampler: str,
+                                                              grad_steps: int) -> None:
+    """Each sampler's step plan (CUER: an iteration's G batches drawn before its G updates;
+    PER: each step's batch drawn at the end of the step before, fused with its priority
+    write) trains with the same batches, so the same agent (to rounding) and the same
+    sampler state, as the sequential plan, sampling and updating the sampler inside the
+    update loop (G = 4: TD3's run-time phase schedule; 3: unrolled; CER: sequential)."""
     cfg = C.load([*PHASE_BASE, f"grad_steps={grad_steps}", f"sampler={sampler}"])
     ahead = loop.make_train(cfg)
     build = loop.build_sampler
     monkeypatch.setattr(loop, "build_sampler",
-                        lambda config: build(config)._replace(**{field: None}))
+                        lambda config: build(config)._replace(plan=None))
     interleaved = loop.make_train(cfg)
     results = []
     for trainer in (ahead, interleaved):

@@ -1,5 +1,5 @@
 # SAC (Haarnoja et al. 2018) with automatic entropy tuning, target entropy -|A|.
-defaults: [algo_schema]
+defaults: [sac_schema]
 name: sac
 hidden_sizes: [256, 256]
 actor_lr: 3.0e-4

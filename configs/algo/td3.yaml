@@ -1,5 +1,5 @@
 # TD3 (Fujimoto et al. 2018) with the thesis's settings (section 3.2.2).
-defaults: [algo_schema]
+defaults: [td3_schema]
 name: td3
 hidden_sizes: [256, 256]
 actor_lr: 3.0e-4

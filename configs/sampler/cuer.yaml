@@ -1,4 +1,4 @@
 # CUER as integer quotas: K = batch_size * grad_steps / num_envs unless initial_quota is set.
-defaults: [sampler_schema]
+defaults: [cuer_schema]
 name: cuer
 initial_quota: null

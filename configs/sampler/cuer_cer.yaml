@@ -1,4 +1,4 @@
 # CUER with CER: the newest transition(s) replace the last entries of every batch.
-defaults: [sampler_schema]
+defaults: [cuer_schema]
 name: cuer
 cer: true

@@ -1,3 +1,3 @@
-defaults: [sampler_schema]
+defaults: [per_schema]
 name: per
 cer: true

@@ -1,2 +1,2 @@
-defaults: [sampler_schema]
+defaults: [uniform_schema]
 name: uniform

@@ -1,3 +1,3 @@
-defaults: [sampler_schema]
+defaults: [uniform_schema]
 name: uniform
 cer: true

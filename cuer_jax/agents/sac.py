@@ -9,14 +9,15 @@ alpha), one ``log_alpha`` step, and a Polyak update of the target critics.
 
 from __future__ import annotations
 
-import dataclasses
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import optax
 
+from cuer_jax import registry
 from cuer_jax.agents.networks import (
     DoubleCritic,
     GaussianActor,
@@ -24,25 +25,22 @@ from cuer_jax.agents.networks import (
     polyak,
     tanh_gaussian_sample,
 )
-from cuer_jax.agents.types import Agent, SACState, Transition
+from cuer_jax.agents.types import Agent, AgentConfig, SACState, Transition, need
 
 
-@dataclasses.dataclass(frozen=True)
-class SACConfig:
-    """SAC hyperparameters (defaults from the paper). ``target_entropy=None`` -> ``-action_dim``."""
+@dataclass
+class SACConfig(AgentConfig):
+    """SAC hyperparameters (defaults from the paper); the ``algo`` section for algo=sac."""
 
-    hidden_sizes: tuple[int, ...] = (256, 256)
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    alpha_lr: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    init_alpha: float = 1.0
-    target_entropy: float | None = None
+    name: str = "sac"
+    alpha_lr: float = 3e-4  # SAC: learning rate of the temperature
+    init_alpha: float = 1.0  # SAC: initial temperature
+    target_entropy: float | None = None  # SAC; None = -action_dim
 
-    def __post_init__(self) -> None:
-        if self.init_alpha <= 0:
-            raise ValueError(f"init_alpha must be > 0, got {self.init_alpha}")
+    def validate(self) -> None:
+        super().validate()
+        for key in ("alpha_lr", "init_alpha"):
+            need(getattr(self, key) > 0, f"algo.{key} must be > 0, got {getattr(self, key)}")
 
 
 def sac_target(
@@ -69,9 +67,10 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
     ``static_argnums=3``), ``jax.vmap`` or ``lax.scan`` as needed. State: :class:`SACState`.
     """
     cfg = SACConfig() if config is None else config
+    cfg.validate()
     target_entropy = -float(action_dim) if cfg.target_entropy is None else float(cfg.target_entropy)
-    actor = GaussianActor(action_dim, cfg.hidden_sizes)
-    critic = DoubleCritic(cfg.hidden_sizes)
+    actor = GaussianActor(action_dim, tuple(cfg.hidden_sizes))
+    critic = DoubleCritic(tuple(cfg.hidden_sizes))
     # Flattened: one vector per network, so one Adam kernel each on a GPU (see td3.py).
     actor_opt = optax.flatten(optax.adam(cfg.actor_lr))
     critic_opt = optax.flatten(optax.adam(cfg.critic_lr))
@@ -187,3 +186,7 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
         return new_state, info
 
     return Agent(init=init, act=act, update=update)
+
+
+registry.register_agent("sac", SACConfig,
+                        lambda config, obs_dim, action_dim: make_sac(obs_dim, action_dim, config))

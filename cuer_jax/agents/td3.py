@@ -14,34 +14,33 @@ branches computed), still correct.
 
 from __future__ import annotations
 
-import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import optax
 
+from cuer_jax import registry
 from cuer_jax.agents.networks import DeterministicActor, DoubleCritic, critic_step, polyak
-from cuer_jax.agents.types import Agent, TD3State, Transition
+from cuer_jax.agents.types import Agent, AgentConfig, TD3State, Transition, need
 
 
-@dataclasses.dataclass(frozen=True)
-class TD3Config:
-    """TD3 hyperparameters (defaults from the paper)."""
+@dataclass
+class TD3Config(AgentConfig):
+    """TD3 hyperparameters (defaults from the paper); the ``algo`` section for algo=td3."""
 
-    hidden_sizes: tuple[int, ...] = (256, 256)
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    policy_delay: int = 2
-    exploration_noise: float = 0.1
+    name: str = "td3"
+    policy_noise: float = 0.2  # TD3: std of the target policy smoothing noise
+    noise_clip: float = 0.5  # TD3: clip of that noise
+    policy_delay: int = 2  # TD3: critic updates per actor update
+    exploration_noise: float = 0.1  # TD3: std of the acting noise
 
-    def __post_init__(self) -> None:
-        if self.policy_delay < 1:
-            raise ValueError(f"policy_delay must be >= 1, got {self.policy_delay}")
+    def validate(self) -> None:
+        super().validate()
+        need(self.policy_delay >= 1, f"algo.policy_delay must be >= 1, got {self.policy_delay}")
+        for key in ("policy_noise", "noise_clip", "exploration_noise"):
+            need(getattr(self, key) >= 0, f"algo.{key} must be >= 0, got {getattr(self, key)}")
 
 
 def td3_target(
@@ -66,8 +65,9 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
     ``static_argnums=3``), ``jax.vmap`` or ``lax.scan`` as needed. State: :class:`TD3State`.
     """
     cfg = TD3Config() if config is None else config
-    actor = DeterministicActor(action_dim, cfg.hidden_sizes)
-    critic = DoubleCritic(cfg.hidden_sizes)
+    cfg.validate()
+    actor = DeterministicActor(action_dim, tuple(cfg.hidden_sizes))
+    critic = DoubleCritic(tuple(cfg.hidden_sizes))
     actor_opt = optax.flatten(optax.adam(cfg.actor_lr))
     critic_opt = optax.flatten(optax.adam(cfg.critic_lr))
 
@@ -189,3 +189,7 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
         return new_state, info
 
     return Agent(init=init, act=act, update=update, update_period=cfg.policy_delay)
+
+
+registry.register_agent("td3", TD3Config,
+                        lambda config, obs_dim, action_dim: make_td3(obs_dim, action_dim, config))

@@ -7,6 +7,7 @@ stacked along a leading seed axis with ``jax.vmap`` and carried through ``jax.la
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import jax
@@ -101,3 +102,34 @@ class Agent(NamedTuple):
     act: Callable[[Any, jax.Array, jax.Array, bool], jax.Array]
     update: Callable[..., tuple[Any, dict[str, jax.Array]]]
     update_period: int = 1
+
+
+@dataclass
+class AgentConfig:
+    """The keys every agent has (the ``algo`` config section); an agent's own config
+    subclasses it. ``validate`` refuses values that cannot work, naming the key."""
+
+    name: str = "td3"  # a registered agent: td3 | sac (cuer_jax.registry)
+    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])  # MLP widths
+    actor_lr: float = 3e-4  # Adam learning rate of the actor
+    critic_lr: float = 3e-4  # Adam learning rate of the twin critics
+    gamma: float = 0.99  # discount
+    tau: float = 0.005  # Polyak rate of the target networks
+
+    def validate(self) -> None:
+        need(len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),
+             f"algo.hidden_sizes must list one or more layer widths >= 1, got "
+             f"{list(self.hidden_sizes)}")
+        for key in ("actor_lr", "critic_lr"):
+            need(getattr(self, key) > 0, f"algo.{key} must be > 0, got {getattr(self, key)}")
+        need(0 < self.gamma <= 1, f"algo.gamma must be in (0, 1], got {self.gamma}")
+        need(0 < self.tau <= 1, f"algo.tau must be in (0, 1], got {self.tau}")
+
+
+class AgentConfigError(ValueError):
+    """An agent setting that cannot work; the message names the key to change."""
+
+
+def need(ok: bool, message: str) -> None:
+    if not ok:
+        raise AgentConfigError(message)

@@ -4,9 +4,14 @@ from cuer_jax.replay import storage, sumtree
 from cuer_jax.replay.base import (
     NonFinitePriorityError,
     ReplayConfigError,
+    ReplaySizes,
     SampleBatch,
     Sampler,
+    StepPlan,
+    drawn_ahead,
     raise_if_unhealthy,
+    sequential,
+    step_plan,
 )
 from cuer_jax.replay.samplers.cer import cer
 from cuer_jax.replay.samplers.cuer import cuer, default_quota
@@ -17,15 +22,20 @@ from cuer_jax.replay.stats import SlotStats, reset_window
 __all__ = [
     "NonFinitePriorityError",
     "ReplayConfigError",
+    "ReplaySizes",
     "SampleBatch",
     "Sampler",
+    "StepPlan",
     "SlotStats",
     "cer",
     "cuer",
     "default_quota",
+    "drawn_ahead",
     "per",
     "raise_if_unhealthy",
     "reset_window",
+    "sequential",
+    "step_plan",
     "storage",
     "sumtree",
     "uniform",

@@ -1,8 +1,9 @@
-"""The sampler interface: an optax-style NamedTuple of pure functions over a state pytree.
+"""The sampler contract: an optax-style NamedTuple of pure functions over a state pytree.
 
 Every sampler state is a NamedTuple with a ``stats`` field (:class:`SlotStats`), so the
 diagnostics and the CER combinator work on any of them. Static sizes are closed over when
-the sampler is built; the state holds only arrays.
+the sampler is built (kernels chosen then, for the default backend); the state holds only
+arrays.
 
 Data flow per gradient step::
 
@@ -11,21 +12,17 @@ Data flow per gradient step::
     td_error = agent.update(data, batch.weights)
     state = sampler.on_sampled(state, batch.indices, td_error)
 
-A sampler whose ``on_sampled`` ignores the TD errors (uniform, CUER) also has
-``sample_ahead``: the G batches of an iteration drawn (and consumed) before the G agent
-updates, with the same results; the trainer then leaves the sampler out of the update loop.
-A sampler that needs the TD errors (PER) may have ``update_then_sample``: the part of one
-step's ``on_sampled`` that the next draw depends on and the next step's ``sample`` in one
-call, which the trainer's update loop makes once per step (each step's batch drawn at the
-end of the step before), and ``record_sampled``: the rest of the G steps' ``on_sampled``
-(counters, stats), once after the loop. A sampler may also pair ``sample_ahead`` with
-``record_sampled`` (PER with ``update_every="iteration"``): the G batches drawn first, their
-TD errors all written after the G updates.
+The trainer runs an iteration's G gradient steps through the sampler's :class:`StepPlan`
+(``Sampler.plan``); the default, :func:`sequential`, is exactly the loop above. A sampler
+whose batches can be drawn before their TD errors exist (uniform, CUER: one GPU kernel for
+all G draws), or whose priority write can be fused with the next draw (PER), gives a plan
+of its own with the same results.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import jax
@@ -41,6 +38,29 @@ class SampleBatch(NamedTuple):
     weights: Array  # float32 [B] importance weights (ones unless the sampler corrects bias)
 
 
+class StepPlan(NamedTuple):
+    """How a sampler serves an iteration's G gradient steps, run by the trainer as::
+
+        held, carry, inputs = begin(state, keys)              # keys [G]: one per step
+        for t in range(G):
+            batch = draw(carry, inputs[t])                    # SampleBatch [B]
+            ...  agent update on batch -> td_error [B]  ...
+            carry, record = feed(carry, inputs[t], batch, td_error)
+        state = end(held, carry, records)                     # records: feed's, stacked [G]
+
+    ``held`` stays outside the update loop, ``carry`` goes through it; ``record`` is a
+    pytree of arrays (``()`` when ``end`` needs nothing of the steps). ``sequential``: True
+    when the batches are those of G calls of ``sample`` then ``on_sampled`` (a wrapper that
+    changes batches, such as CER, can then run its own sequential plan instead).
+    """
+
+    begin: Callable[[SamplerState, Array], tuple[Any, Any, Any]]
+    draw: Callable[[Any, Any], SampleBatch]
+    feed: Callable[[Any, Any, SampleBatch, Array], tuple[Any, Any]]
+    end: Callable[[Any, Any, Any], SamplerState]
+    sequential: bool = True
+
+
 class Sampler(NamedTuple):
     """Pure functions; all of them jit, vmap over a leading seed axis, and scan."""
 
@@ -52,33 +72,121 @@ class Sampler(NamedTuple):
     batch_size: int
     capacity: int
     name: str
-    # (state, keys [G]) -> (state, SampleBatch [G, B]): G x (sample(keys[t]), on_sampled) in
-    # one call (or, with record_sampled, G draws whose TD errors record_sampled takes after
-    # the updates). None when each draw depends on the TD errors before it (PER's default).
-    sample_ahead: Callable[[SamplerState, Array], tuple[SamplerState, SampleBatch]] | None = None
-    # (state, idx [B], td [B], key) -> (state, SampleBatch): what the next draw needs of
-    # on_sampled, then sample(key) of the new state (PER: one GPU kernel for both); with
-    # record_sampled (state, idx [G, B], td [G, B]) -> state, the rest of G on_sampled calls
-    # (counters and stats), once after G such steps. Both or neither (record_sampled may
-    # also follow sample_ahead, see above); None: the trainer calls on_sampled and sample.
-    update_then_sample: Callable[[SamplerState, Array, Array, Array],
-                                 tuple[SamplerState, SampleBatch]] | None = None
-    record_sampled: Callable[[SamplerState, Array, Array], SamplerState] | None = None
+    plan: StepPlan | None = None  # None: sequential(sample, on_sampled)
+
+
+def step_plan(sampler: Sampler) -> StepPlan:
+    """The sampler's plan for an iteration's G steps (its own, or the sequential default)."""
+    return sampler.plan or sequential(sampler.sample, sampler.on_sampled)
+
+
+def sequential(sample: Callable[[SamplerState, Array], SampleBatch],
+               on_sampled: Callable[[SamplerState, Array, Array], SamplerState]) -> StepPlan:
+    """Each step draws with its key, then gives the batch's TD errors back."""
+    return StepPlan(
+        begin=lambda state, keys: (None, state, keys),
+        draw=sample,
+        feed=lambda state, key, batch, td_error: (on_sampled(state, batch.indices, td_error),
+                                                   ()),
+        end=lambda held, state, records: state)
+
+
+def drawn_ahead(draw_all: Callable[[SamplerState, Array], tuple[SamplerState, SampleBatch]],
+                write: Callable[[SamplerState, Array, Array], SamplerState] | None = None,
+                sequential: bool = True) -> StepPlan:
+    """All G batches drawn before the first update (``draw_all(state, keys [G]) -> (state,
+    batches [G, B])``), so the update loop carries no sampler state; ``write(state,
+    indices [G, B], td_error [G, B])``, if given, takes their TD errors after the last."""
+    def feed(carry, batch_in, batch, td_error):
+        return carry, (() if write is None else (batch.indices, td_error))
+
+    def end(held, carry, records):
+        return held if write is None else write(held, *records)
+
+    def begin(state, keys):
+        state, batches = draw_all(state, keys)
+        return state, None, batches
+
+    return StepPlan(begin=begin, draw=lambda carry, batch: batch, feed=feed, end=end,
+                    sequential=sequential)
 
 
 def scan_ahead(sample: Callable[[SamplerState, Array], SampleBatch],
                on_sampled: Callable[[SamplerState, Array, Array], SamplerState]
                ) -> Callable[[SamplerState, Array], tuple[SamplerState, SampleBatch]]:
-    """``sample_ahead`` as a scan of ``sample`` then ``on_sampled`` (TD errors of zero) for a
-    sampler that ignores them; batches ``[G, B]``."""
-    def sample_ahead(state: SamplerState, keys: Array) -> tuple[SamplerState, SampleBatch]:
+    """A ``draw_all`` for :func:`drawn_ahead`: a scan of ``sample`` then ``on_sampled`` (TD
+    errors of zero) for a sampler that ignores them; batches ``[G, B]``."""
+    def draw_all(state: SamplerState, keys: Array) -> tuple[SamplerState, SampleBatch]:
         def step(state, key):
             batch = sample(state, key)
             return on_sampled(state, batch.indices, jnp.zeros(batch.weights.shape)), batch
 
         return jax.lax.scan(step, state, keys)
 
-    return sample_ahead
+    return draw_all
+
+
+class ReplaySizes(NamedTuple):
+    """What the trainer tells a sampler's builder (all static)."""
+
+    capacity: int  # storage slots M
+    batch_size: int  # B
+    num_envs: int  # E: transitions added per iteration
+    grad_steps: int  # G: batches drawn per iteration
+    total_grad_steps: int  # gradient steps the whole run takes (PER's beta schedule)
+
+
+@dataclass
+class SamplerConfig:
+    """The keys every sampler has (the ``sampler`` config section); a sampler's own config
+    subclasses it. ``validate`` refuses values that cannot work, naming the key."""
+
+    name: str = "uniform"  # a registered sampler: cuer | per | uniform (cuer_jax.registry)
+    cer: bool = False  # add the newest transition(s) to every batch (CER)
+    cer_num_recent: int | None = None  # None = num_envs (the whole newest add)
+    # when draws change the tree (PER, CUER): batch (after each batch, the papers' rule) |
+    # iteration (all grad_steps batches of an iteration drawn from the tree at its start,
+    # then the TD-error priorities / quota uses written at once)
+    update_every: str = "batch"
+
+    def validate(self, batch_size: int) -> None:
+        if self.cer_num_recent is not None and not 1 <= self.cer_num_recent <= batch_size:
+            raise ReplayConfigError(f"sampler.cer_num_recent must be in [1, batch_size="
+                                    f"{batch_size}]")
+        if self.update_every not in UPDATE_EVERY:
+            raise ReplayConfigError(f"sampler.update_every must be batch or iteration, got "
+                                    f"{self.update_every!r}")
+        if self.update_every != "batch" and self.cer:
+            raise ReplayConfigError(
+                "sampler.update_every=iteration with sampler.cer=true is not built (CER draws "
+                "its batches one after another): use update_every=batch with CER")
+
+
+UPDATE_EVERY = ("batch", "iteration")
+# How a tree is read and written (the sum-tree's KERNELS; listed here so configs import no jax).
+TREE_KERNELS = ("auto", "jax", "native", "pallas")
+
+
+@dataclass
+class TreeSamplerConfig(SamplerConfig):
+    """The keys of samplers over a sum-tree (PER, CUER)."""
+
+    # one draw per equal stratum of the tree's total (default true for PER, false for CUER)
+    stratified: bool = False
+    arity: int = 8  # sum-tree fan-out
+    # how the tree is read and written: auto (per backend) | jax | native (CPU) | pallas (GPU)
+    tree_kernel: str = "auto"
+
+    def validate(self, batch_size: int) -> None:
+        super().validate(batch_size)
+        if self.arity < 2:
+            raise ReplayConfigError(f"sampler.arity must be >= 2, got {self.arity}")
+        if self.tree_kernel not in TREE_KERNELS:
+            raise ReplayConfigError(f"sampler.tree_kernel must be one of {TREE_KERNELS}, got "
+                                    f"{self.tree_kernel!r}")
+        if self.tree_kernel == "pallas" and self.arity & (self.arity - 1):
+            raise ReplayConfigError(f"sampler.tree_kernel=pallas needs a power-of-two "
+                                    f"sampler.arity, got {self.arity}")
 
 
 class ReplayConfigError(ValueError):

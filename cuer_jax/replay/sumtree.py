@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from cuer_jax.replay import gpu_tree, native, points
+from cuer_jax.replay.base import TREE_KERNELS
 
 Array = jax.Array
 
@@ -252,16 +253,26 @@ PREFIX_METHODS = ("auto", "native", "matmul", "masked", "cumsum", "pallas")
 UPDATE_METHODS = ("auto", "native", "pallas", "jax")
 # A sampler's one knob for both halves (``tree_kernel``): "jax" is the pure-JAX descent (the
 # backend's prefix-sum choice) and update; the others name the same method for both.
-KERNELS = ("auto", "jax", "native", "pallas")
+KERNELS = TREE_KERNELS
 
 
-def kernel_methods(kernel: str) -> tuple[str, str]:
-    """``(prefix method, update method)`` for a sampler's ``tree_kernel`` (resolved when
-    traced, since "jax"'s prefix sums depend on the backend)."""
+def kernel_methods(kernel: str, arity: int = DEFAULT_ARITY, backend: str | None = None
+                   ) -> tuple[str, str]:
+    """``(prefix method, update method)`` for a sampler's ``tree_kernel`` on ``backend``
+    (default: ``jax.default_backend()``), no "auto" left: a sampler resolves them once, when
+    it is built, so its traced code never asks which backend it runs on."""
     if kernel not in KERNELS:
         raise ValueError(f"tree kernel must be one of {KERNELS}, got {kernel!r}")
+    backend = backend or jax.default_backend()
+    cpu = backend == "cpu"
     if kernel == "jax":
-        return ("matmul" if jax.default_backend() == "cpu" else "masked"), "jax"
+        return ("matmul" if cpu else "masked"), "jax"
+    if kernel == "auto":
+        if backend == "gpu" and arity & (arity - 1) == 0:
+            return "pallas", "pallas"
+        if cpu and native.available():
+            return "native", "native"
+        return ("matmul" if cpu else "masked"), "jax"
     return kernel, kernel
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from cuer_jax.replay.base import Array, ReplayConfigError, SampleBatch, Sampler, scan_ahead
+from cuer_jax.replay.base import Array, ReplayConfigError, SampleBatch, Sampler, step_plan
 
 
 def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
@@ -17,7 +17,7 @@ def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
     if not 1 <= num_recent <= inner.batch_size:
         raise ReplayConfigError(f"cer num_recent must be in [1, batch_size={inner.batch_size}], "
                                 f"got {num_recent}")
-    if inner.sample_ahead is not None and inner.record_sampled is not None:
+    if not step_plan(inner).sequential:
         raise ReplayConfigError(f"cer over {inner.name!r} with its batches drawn ahead of their "
                                 "TD errors (update_every='iteration') is not built: use "
                                 "update_every='batch'")
@@ -34,13 +34,6 @@ def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
     def sample(state, key: Array) -> SampleBatch:
         return with_recent(state, inner.sample(state, key))
 
-    def update_then_sample(state, indices: Array, td_error: Array, key: Array):
-        state, batch = inner.update_then_sample(state, indices, td_error, key)
-        return state, with_recent(state, batch)
-
-    # The inner sampler consumes the whole batch, the newest included: the fused kernels
-    # of an inner sample_ahead do not know about them, so CER draws ahead by a scan.
-    ahead = None if inner.sample_ahead is None else scan_ahead(sample, inner.on_sampled)
-    return inner._replace(sample=sample, name=f"{inner.name}+cer", sample_ahead=ahead,
-                          update_then_sample=None if inner.update_then_sample is None
-                          else update_then_sample)  # record_sampled: the inner one
+    # The inner sampler consumes the whole batch, the newest included, one batch at a time
+    # (the default plan): the inner plan's fused kernels do not know about the newest.
+    return inner._replace(sample=sample, name=f"{inner.name}+cer", plan=None)

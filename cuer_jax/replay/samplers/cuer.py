@@ -25,24 +25,29 @@ steps into one parallel descent and one update (BENCHMARKS.md, "GPU").
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from cuer_jax import registry
 from cuer_jax.replay import points, sumtree
 from cuer_jax.replay import stats as slot_stats
 from cuer_jax.replay.base import (
+    UPDATE_EVERY,
     Array,
     ReplayConfigError,
+    ReplaySizes,
     SampleBatch,
     Sampler,
+    TreeSamplerConfig,
+    drawn_ahead,
     scan_ahead,
     validate_sizes,
 )
 
 INT32_MAX = 2**31 - 1
-UPDATE_EVERY = ("batch", "iteration")
 
 
 class CUERState(NamedTuple):
@@ -90,6 +95,9 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
             f"the int32 quota total (max {INT32_MAX}): lower initial_quota (or batch_size) or "
             f"capacity to at most {INT32_MAX // quota}")
 
+    # Kernels chosen now, for the default backend (traced code never asks).
+    prefix, update = sumtree.kernel_methods(tree_kernel, arity)
+
     def init() -> CUERState:
         zero = jnp.zeros((), jnp.int32)
         return CUERState(sumtree.init(capacity, jnp.int32, arity), zero, zero, zero, zero,
@@ -101,7 +109,7 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
         # A delta from what was just read (slots are distinct): exact in int32, and the data
         # dependency lets XLA update the leaves in place.
         tree = sumtree.add_to_leaves(state.tree, index, (quota - left) * real, floor=None,
-                                     method=sumtree.kernel_methods(tree_kernel)[1])
+                                     method=update)
         evicted = left.sum()
         return state._replace(
             tree=tree,
@@ -127,7 +135,7 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
 
     def sample(state: CUERState, key: Array) -> SampleBatch:
         point, fallback = draw_points(state, key)
-        drawn = sumtree.descend(state.tree, point, sumtree.kernel_methods(tree_kernel)[0])
+        drawn = sumtree.descend(state.tree, point, prefix)
         indices = jnp.where(sumtree.total(state.tree) > 0, drawn, fallback)
         return SampleBatch(indices, jnp.ones((batch_size,), jnp.float32))
 
@@ -136,7 +144,7 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
         before = sumtree.total(state.tree)
         # A Python -1: the GPU kernel compiles it in instead of reading a [B] operand.
         tree = sumtree.add_to_leaves(state.tree, indices, -1, floor=0,
-                                     method=sumtree.kernel_methods(tree_kernel)[1])
+                                     method=update)
         return state._replace(
             tree=tree,
             quota_consumed=state.quota_consumed + (before - sumtree.total(tree)),
@@ -150,7 +158,6 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
             return scan_ahead(sample, on_sampled)(state, keys)
         before_all = sumtree.total(state.tree)
         words = jax.vmap(lambda k: points.draw_words(k, (batch_size,)))(keys)
-        prefix, update = sumtree.kernel_methods(tree_kernel)
         tree, indices, before = sumtree.draw_and_consume(
             state.tree, words, jnp.maximum(slot_stats.size(state.stats), 1), prefix, update)
         state = state._replace(
@@ -164,7 +171,6 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
         """``update_every="iteration"``: ``G = keys.shape[0]`` batches ``sample(keys[t])`` of
         the same state, then one consume of all of them (a slot drawn m times loses m)."""
         point, fallback = jax.vmap(draw_points, in_axes=(None, 0))(state, keys)  # [G, B]
-        prefix, update = sumtree.kernel_methods(tree_kernel)
         before = sumtree.total(state.tree)
         indices = jnp.where(before > 0, sumtree.descend(state.tree, point, prefix), fallback)
         # Above sumtree.PALLAS_MAX_UPDATE entries even "pallas" writes with XLA's scatter.
@@ -189,5 +195,32 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
             "fallback_batches": state.fallback_batches,
         }
 
+    # The quotas ignore TD errors, so an iteration's G batches are all drawn (and consumed)
+    # before its updates: on a GPU one kernel for the G draws.
+    plan = (drawn_ahead(sample_from_start, sequential=False) if update_every == "iteration"
+            else drawn_ahead(sample_ahead))
     return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "cuer",
-                   sample_from_start if update_every == "iteration" else sample_ahead)
+                   plan)
+
+
+@dataclass
+class CUERConfig(TreeSamplerConfig):
+    name: str = "cuer"
+    initial_quota: int | None = None  # CUER: quota K; None = batch_size * grad_steps / num_envs
+    stratified: bool = False  # plain draws, as the thesis's code
+
+    def validate(self, batch_size: int) -> None:
+        super().validate(batch_size)
+        if self.initial_quota is not None and self.initial_quota < 1:
+            raise ReplayConfigError(f"sampler.initial_quota must be >= 1, got "
+                                    f"{self.initial_quota}")
+
+
+def build(config: CUERConfig, sizes: ReplaySizes) -> Sampler:
+    return cuer(sizes.capacity, sizes.batch_size, initial_quota=config.initial_quota,
+                grad_steps=sizes.grad_steps, num_envs=sizes.num_envs,
+                stratified=config.stratified, arity=config.arity,
+                tree_kernel=config.tree_kernel, update_every=config.update_every)
+
+
+registry.register_sampler("cuer", CUERConfig, build)

@@ -18,20 +18,27 @@ priority slot can be drawn again within the iteration before its TD error has be
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cuer_jax import registry
 from cuer_jax.replay import stats as slot_stats
 from cuer_jax.replay import sumtree
 from cuer_jax.replay.base import (
+    UPDATE_EVERY,
     Array,
     NonFinitePriorityError,
     ReplayConfigError,
+    ReplaySizes,
     SampleBatch,
     Sampler,
+    StepPlan,
+    TreeSamplerConfig,
+    drawn_ahead,
     is_concrete,
     validate_sizes,
 )
@@ -59,7 +66,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
     ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``);
     ``update_every``: "batch" or "iteration" (module docstring)."""
     validate_sizes(capacity, batch_size)
-    if update_every not in ("batch", "iteration"):
+    if update_every not in UPDATE_EVERY:
         raise ReplayConfigError(f"update_every must be 'batch' or 'iteration', got "
                                 f"{update_every!r}")
     if tree_kernel not in sumtree.KERNELS:
@@ -74,6 +81,9 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
     if beta_steps < 1:
         raise ReplayConfigError(f"beta_steps must be >= 1, got {beta_steps}")
 
+    # Kernels chosen now, for the default backend (traced code never asks).
+    prefix, update = sumtree.kernel_methods(tree_kernel, arity)
+
     def init() -> PERState:
         return PERState(sumtree.init(capacity, jnp.float32, arity), jnp.ones((), jnp.float32),
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
@@ -81,7 +91,6 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
 
     def on_add(state: PERState, slots: Array) -> PERState:
         value = jnp.broadcast_to(state.max_priority, slots.shape)
-        update = sumtree.kernel_methods(tree_kernel)[1]
         return state._replace(tree=sumtree.set_leaves(state.tree, slots, value, update),
                               stats=slot_stats.on_add(state.stats, slots))
 
@@ -98,7 +107,6 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         return jnp.exp(log_w - log_w.max())
 
     def sample(state: PERState, key: Array) -> SampleBatch:
-        prefix = sumtree.kernel_methods(tree_kernel)[0]
         indices = sumtree.sample(state.tree, key, batch_size, stratified, prefix)
         return SampleBatch(indices, weights(state, sumtree.get(state.tree, indices),
                                             sumtree.total(state.tree)))
@@ -120,8 +128,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
 
     def on_sampled(state: PERState, indices: Array, td_error: Array) -> PERState:
         priority = priorities(state, indices, td_error)
-        tree = sumtree.set_leaves(state.tree, indices, priority,
-                                  sumtree.kernel_methods(tree_kernel)[1])
+        tree = sumtree.set_leaves(state.tree, indices, priority, update)
         state = state._replace(tree=tree, num_batches=state.num_batches + 1)
         return record_sampled(state, indices[None], td_error[None])
 
@@ -132,8 +139,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         are one kernel (``sumtree.set_then_sample``). ``record_sampled`` does the rest."""
         priority = priorities(state, indices, td_error)
         tree, drawn, mass, tot = sumtree.set_then_sample(
-            state.tree, indices, priority, key, batch_size, stratified,
-            *sumtree.kernel_methods(tree_kernel))
+            state.tree, indices, priority, key, batch_size, stratified, prefix, update)
         state = state._replace(tree=tree, num_batches=state.num_batches + 1)
         return state, SampleBatch(drawn, weights(state, mass, tot))
 
@@ -157,7 +163,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         g = keys.shape[0]
         point = jax.vmap(lambda k: sumtree.draw_points(state.tree, k, batch_size, stratified))(
             keys)  # [G, B]
-        indices = sumtree.descend(state.tree, point, sumtree.kernel_methods(tree_kernel)[0])
+        indices = sumtree.descend(state.tree, point, prefix)
         counts = state.num_batches + jnp.arange(g, dtype=jnp.int32)
         w = jax.vmap(lambda m, c: weights(state, m, sumtree.total(state.tree), c))(
             sumtree.get(state.tree, indices), counts)
@@ -177,7 +183,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
             jnp.where(finite, step, -1), mode="promise_in_bounds")[flat]
         # Entries other than the last finite step's lose under the write's max rule.
         value = jnp.where(jnp.where(finite, step == last, last < 0), priority, -jnp.inf)
-        tree = sumtree.set_leaves(state.tree, flat, value, sumtree.kernel_methods(tree_kernel)[1])
+        tree = sumtree.set_leaves(state.tree, flat, value, update)
         return record_sampled(state._replace(tree=tree), indices, td_error)
 
     def diagnostics(state: PERState) -> dict[str, Array]:
@@ -192,8 +198,56 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
             "nonfinite_priorities": state.nonfinite,
         }
 
-    if update_every == "iteration":
-        return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity,
-                       "per", sample_ahead=sample_from_start, record_sampled=write_priorities)
+    def fused_plan() -> StepPlan:
+        """Each step's batch drawn at the end of the step before, by ``update_then_sample``
+        (on a GPU the priority write and the next draw are one kernel); the rest of the G
+        ``on_sampled`` calls (``record_sampled``) once after the last step."""
+        def begin(state, keys):
+            # Step t draws step t + 1's batch with its key; the last step's draw (with a key
+            # of its own) is discarded, so every step runs the same fused call.
+            next_keys = jnp.concatenate([keys[1:], jax.random.fold_in(keys[-1], 1)[None]])
+            return None, (state, sample(state, keys[0])), next_keys
+
+        def feed(carry, next_key, batch, td_error):
+            carry = update_then_sample(carry[0], batch.indices, td_error, next_key)
+            return carry, (batch.indices, td_error)
+
+        return StepPlan(begin=begin, draw=lambda carry, key: carry[1], feed=feed,
+                        end=lambda held, carry, records: record_sampled(carry[0], *records))
+
+    # "iteration": the G batches drawn from the tree at the iteration's start, their
+    # priorities written after the G updates.
+    plan = (drawn_ahead(sample_from_start, write=write_priorities, sequential=False)
+            if update_every == "iteration" else fused_plan())
     return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "per",
-                   update_then_sample=update_then_sample, record_sampled=record_sampled)
+                   plan)
+
+
+@dataclass
+class PERConfig(TreeSamplerConfig):
+    name: str = "per"
+    alpha: float = 0.6  # PER: priority exponent
+    eps: float = 1e-6  # PER: added to |TD error|
+    beta_start: float = 0.4  # PER: importance exponent, annealed to 1 over training
+    stratified: bool = True  # one draw per stratum, as the LAP/PAL code
+
+    def validate(self, batch_size: int) -> None:
+        super().validate(batch_size)
+        if not self.alpha >= 0:
+            raise ReplayConfigError(f"sampler.alpha must be >= 0, got {self.alpha}")
+        if not self.eps > 0:
+            raise ReplayConfigError(f"sampler.eps must be > 0 (it keeps every priority "
+                                    f"positive), got {self.eps}")
+        if not 0.0 <= self.beta_start <= 1.0:
+            raise ReplayConfigError(f"sampler.beta_start must be in [0, 1], got "
+                                    f"{self.beta_start}")
+
+
+def build(config: PERConfig, sizes: ReplaySizes) -> Sampler:
+    return per(sizes.capacity, sizes.batch_size, alpha=config.alpha, eps=config.eps,
+               beta_start=config.beta_start, beta_steps=max(1, sizes.total_grad_steps),
+               stratified=config.stratified, arity=config.arity,
+               tree_kernel=config.tree_kernel, update_every=config.update_every)
+
+
+registry.register_sampler("per", PERConfig, build)

@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from cuer_jax import registry
 from cuer_jax.replay import stats as slot_stats
-from cuer_jax.replay.base import Array, SampleBatch, Sampler, validate_sizes
+from cuer_jax.replay.base import (
+    Array,
+    ReplayConfigError,
+    ReplaySizes,
+    SampleBatch,
+    Sampler,
+    SamplerConfig,
+    drawn_ahead,
+    validate_sizes,
+)
 
 
 class UniformState(NamedTuple):
@@ -42,5 +53,25 @@ def uniform(capacity: int, batch_size: int, hist_bins: int = 4096) -> Sampler:
     def diagnostics(state: UniformState) -> dict[str, Array]:
         return slot_stats.diagnostics(state.stats)
 
+    # The G batches of an iteration do not depend on each other: all drawn before the updates.
     return Sampler(init, on_add, sample, on_sampled, diagnostics, batch_size, capacity, "uniform",
-                   sample_ahead)
+                   drawn_ahead(sample_ahead))
+
+
+@dataclass
+class UniformConfig(SamplerConfig):
+    name: str = "uniform"
+
+    def validate(self, batch_size: int) -> None:
+        super().validate(batch_size)
+        if self.update_every != "batch":
+            raise ReplayConfigError(
+                f"sampler.update_every={self.update_every} is a PER / CUER setting; "
+                f"sampler.name is {self.name}: drop it or pick per or cuer")
+
+
+def build(config: UniformConfig, sizes: ReplaySizes) -> Sampler:
+    return uniform(sizes.capacity, sizes.batch_size)
+
+
+registry.register_sampler("uniform", UniformConfig, build)

@@ -1,0 +1,124 @@
+"""The loop over an iteration's G gradient steps, shaped by the agent's update schedule.
+
+``run(step, carry, inputs, g, period, phase)`` calls ``step(carry, inputs[t], phase_t) ->
+(carry, row)`` for t = 0 .. G-1 and returns the carry and the rows ``[G, k]`` (float32).
+``phase_t`` is the update's phase (``Agent.update``: ``step % update_period``) as a Python
+int whenever it can be known while tracing, so TD3's delayed actor update is compiled only
+into the steps that take it; None where each update must branch at run time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+Step = Callable[[Any, Any, "int | None"], tuple[Any, Array]]
+
+# Up to this many gradient steps per iteration are unrolled; beyond, a scan keeps compile
+# time bounded and amortises its buffer copy over the steps.
+UNROLL_GRAD_STEPS = 8
+
+
+def run(step: Step, carry: Any, inputs: Any, g: int, period: int, phase: Array | None
+        ) -> tuple[Any, Array]:
+    """G steps from ``phase`` (int32 ``[]``, unbatched: every seed's phase; None: unknown)."""
+    if period == 1 or (phase is not None and g % period == 0):
+        # Every iteration starts at phase 0: the agent's step advances by G from 0.
+        return static_schedule(step, carry, inputs, g, period, 0)
+    if phase is None:
+        return static_schedule(step, carry, inputs, g, period, None)
+    with jax.named_scope("update_schedule"):
+        return run_time_schedule(step, carry, inputs, g, period, phase)
+
+
+def static_schedule(step: Step, carry: Any, inputs: Any, g: int, period: int,
+                    start_phase: int | None) -> tuple[Any, Array]:
+    """G steps whose phases are known while tracing (``start_phase`` an int: step i has
+    phase ``(start_phase + i) % period``; None: each update branches at run time)."""
+    def phase_of(i: int) -> int | None:
+        return None if start_phase is None else (start_phase + i) % period
+
+    def unrolled(carry, step_inputs, first: int):
+        rows = []
+        for j in range(_length(step_inputs)):
+            carry, row = step(carry, _row(step_inputs, j), phase_of(first + j))
+            rows.append(row)
+        return carry, rows
+
+    if g <= UNROLL_GRAD_STEPS:
+        # Unrolled: a nested while loop that reads the storage made XLA copy the whole
+        # buffer into it every iteration.
+        carry, rows = unrolled(carry, inputs, 0)
+        return carry, jnp.stack(rows)
+    # A scan whose body is one period of steps, so every step's phase is static; the steps
+    # before the first phase-0 step and after the last whole period unrolled.
+    lead = 0 if start_phase is None else min(g, (period - start_phase) % period)
+    cycle = 1 if start_phase is None else period
+    trips = (g - lead) // cycle
+    tail = lead + trips * cycle
+    carry, rows = unrolled(carry, _rows(inputs, 0, lead), 0)
+    parts = [jnp.stack(rows)] if rows else []
+    if trips:
+        def scan_body(carry, cycle_inputs):
+            carry, cycle_rows = unrolled(carry, cycle_inputs, lead)
+            return carry, jnp.stack(cycle_rows)
+
+        carry, cycles = jax.lax.scan(scan_body, carry, jax.tree.map(
+            lambda x: x.reshape(trips, cycle, *x.shape[1:]), _rows(inputs, lead, tail)))
+        parts.append(cycles.reshape(trips * cycle, -1))
+    carry, rows = unrolled(carry, _rows(inputs, tail, g), tail)
+    parts.extend([jnp.stack(rows)] if rows else [])
+    return carry, parts[0] if len(parts) == 1 else jnp.concatenate(parts)
+
+
+def run_time_schedule(step: Step, carry: Any, inputs: Any, g: int, period: int,
+                      start_phase: Array) -> tuple[Any, Array]:
+    """G steps from ``start_phase`` (int32 ``[]``, unbatched), every update compiled with a
+    static phase: while loops whose trip counts the phase sets run, in order, the steps
+    before the first phase-0 step, whole periods, and the steps after the last whole period
+    (its phase-0 step, then the others). (A ``lax.switch`` over the start phases made XLA
+    copy the sampler's capacity-sized arrays into its branches every iteration.)"""
+    width = jax.eval_shape(lambda c, x: step(c, x, 0)[1], carry, _row(inputs, 0)).shape[0]
+
+    def loop(state, first, count, phases):
+        """``count`` repetitions of steps with static ``phases``, from step ``first``."""
+        def body(t, state):
+            carry, rows = state
+            for j, phase in enumerate(phases):
+                i = first + t * len(phases) + j
+                carry, row = step(carry, _row(inputs, i), phase)
+                rows = rows.at[i].set(row)
+            return carry, rows
+
+        return jax.lax.fori_loop(0, count.astype(jnp.int32), body, state)
+
+    # Phases 1 .. period - 1 are one update (Agent.update_period's contract), so every step
+    # off phase 0 outside whole periods runs in one loop per place, traced with phase 1: the
+    # gradient step is traced period + 3 times.
+    lead = jnp.minimum((period - start_phase) % period, g)
+    trips, rest = (g - lead) // period, (g - lead) % period
+    tail = lead + trips * period
+    state = (carry, jnp.zeros((g, width), jnp.float32))
+    state = loop(state, 0, lead, (1,))  # the steps before the first phase-0 step
+    state = loop(state, lead, trips, tuple(range(period)))
+    state = loop(state, tail, rest > 0, (0,))  # the rest: a phase-0 step, then phases >= 1
+    if period > 2:
+        state = loop(state, tail + 1, jnp.maximum(rest - 1, 0), (1,))
+    return state
+
+
+def _length(inputs: Any) -> int:
+    return jax.tree.leaves(inputs)[0].shape[0]
+
+
+def _row(inputs: Any, i: int | Array) -> Any:
+    """Step ``i``'s input (each leaf's row ``i``)."""
+    return jax.tree.map(lambda x: x[i], inputs)
+
+
+def _rows(inputs: Any, start: int, stop: int) -> Any:
+    return jax.tree.map(lambda x: x[start:stop], inputs)
