@@ -41,7 +41,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from cuer_jax.config import ConfigError, TrainConfig, as_dict, load_over
+from cuer_jax.config import ConfigError, TrainConfig, as_dict, load_over, upgrade
 
 CHECKPOINTS = "checkpoints"
 FORMAT = "cuer_jax.train_state"
@@ -188,6 +188,19 @@ def allowed_on_resume(config: TrainConfig) -> tuple[str, ...]:
     if config.sampler.name == "per":
         return tuple(k for k in RESUME_ALLOWED if k != "total_steps")
     return RESUME_ALLOWED
+
+
+def upgraded_record(record: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's dotted config record in today's layout (``config.upgrade``): the
+    record of a checkpoint written when one schema held every agent and sampler key."""
+    nested: dict = {}
+    for key, value in record.items():
+        *parents, last = key.split(".")
+        node = nested
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[last] = value
+    return _flat(upgrade(nested))
 
 
 def differing_keys(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
@@ -480,8 +493,9 @@ class Checkpoints:
         missing = {"fingerprint", "config", "layout", "checksums", "progress"} - set(meta)
         if missing:
             raise self._corrupted(step, f"its metadata lacks {', '.join(sorted(missing))}")
-        if meta["fingerprint"] != fingerprint(config):
-            diff = differing_keys(meta["config"], relevant_config(config))
+        if meta["fingerprint"] != fingerprint(config) and (
+                upgraded_record(meta["config"]) != relevant_config(config)):
+            diff = differing_keys(upgraded_record(meta["config"]), relevant_config(config))
             raise CheckpointError(f"{where} was written by a different run: its config differs "
                                   f"from {self.run_dir / 'config.yaml'} in "
                                   f"{', '.join(diff) or 'the fingerprint'}; it does not belong "

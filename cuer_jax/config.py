@@ -161,23 +161,26 @@ def schema_lines() -> list[str]:
     return out
 
 
-_STORE_READY = False
+_STORED: set[tuple[str, str]] = set()  # (group, component) already in Hydra's ConfigStore
 
 
-def _register() -> None:
-    global _STORE_READY
-    if not _STORE_READY:
-        store = ConfigStore.instance()
+def _register(config_dir: Path = CONFIG_DIR) -> None:
+    """The schemas into Hydra's ConfigStore, including components registered since."""
+    store = ConfigStore.instance()
+    if not _STORED:
         store.store(name="train_schema", node=TrainConfig)
         store.store(group="env", name="env_schema", node=EnvConfig)
-        for section in _COMPONENTS:
-            for name, cls in _components(section).items():
-                # configs/<section>/<name>.yaml starts from <name>_schema; a component without
-                # a YAML is an option of the group as it is (its dataclass defaults).
-                store.store(group=section, name=f"{name}_schema", node=cls)
-                if not (CONFIG_DIR / section / f"{name}.yaml").exists():
-                    store.store(group=section, name=name, node=cls)
-        _STORE_READY = True
+        _STORED.add(("", ""))
+    for section in _COMPONENTS:
+        for name, cls in _components(section).items():
+            if (section, name) in _STORED:
+                continue
+            # configs/<section>/<name>.yaml starts from <name>_schema; a component without
+            # a YAML is an option of the group as it is (its dataclass defaults).
+            store.store(group=section, name=f"{name}_schema", node=cls)
+            if not (config_dir / section / f"{name}.yaml").exists():
+                store.store(group=section, name=name, node=cls)
+            _STORED.add((section, name))
 
 
 def _valid_keys(full_key: str) -> list[str]:
@@ -225,8 +228,8 @@ def _clean_message(err: Exception) -> str:
 
 def load(overrides: list[str] | None = None, config_dir: Path | None = None) -> TrainConfig:
     """Compose ``configs/config.yaml`` with ``key=value`` overrides into a typed config."""
-    _register()
     config_dir = Path(config_dir or CONFIG_DIR)
+    _register(config_dir)
     if not (config_dir / "config.yaml").exists():
         raise ConfigError(f"no config.yaml in {config_dir}: run from a checkout of cuer_jax "
                           "(pip install -e .) so that configs/ sits next to the package")
@@ -280,38 +283,33 @@ def from_dict(data: dict | DictConfig) -> TrainConfig:
     return OmegaConf.to_object(_typed(data))
 
 
-# Keys every sampler / agent section had when one schema held them all, with their
-# defaults then: a stored config (config.yaml, a checkpoint's record) that carries one the
-# component has no more, at that default, is read without it.
+# Keys every sampler / agent section had when one schema held them all. A stored config
+# (config.yaml, a checkpoint's record) of that layout carries them for every component,
+# where those the component does not have changed nothing.
 _SHARED_KEYS_BEFORE = {
-    "sampler": {"cer": False, "cer_num_recent": None, "alpha": 0.6, "eps": 1e-6,
-                "beta_start": 0.4, "initial_quota": None, "update_every": "batch",
-                "stratified": None, "arity": 8, "tree_kernel": "auto"},
-    "algo": {"policy_noise": 0.2, "noise_clip": 0.5, "policy_delay": 2,
-             "exploration_noise": 0.1, "alpha_lr": 3e-4, "init_alpha": 1.0,
-             "target_entropy": None},
+    "sampler": {"cer", "cer_num_recent", "alpha", "eps", "beta_start", "initial_quota",
+                "update_every", "stratified", "arity", "tree_kernel"},
+    "algo": {"policy_noise", "noise_clip", "policy_delay", "exploration_noise", "alpha_lr",
+             "init_alpha", "target_entropy"},
 }
 
 
 def upgrade(data: dict) -> dict:
-    """A stored config of the one-schema layout in today's: each ``algo`` / ``sampler`` key
-    its component lacks is dropped when it holds that layout's default (anything else is
-    left for the schema to refuse); ``sampler.stratified: null`` meant the sampler's own
-    default."""
+    """A stored config of the one-schema layout in today's: the ``algo`` / ``sampler`` keys
+    of that layout the named component lacks are dropped (they had no effect on it), and
+    ``sampler.stratified: null`` meant the sampler's own default."""
     data = dict(data)
     for section, before in _SHARED_KEYS_BEFORE.items():
         part = data.get(section)
         if not isinstance(part, dict):
             continue
         try:
-            cls = _component_config(section, part.get("name"))
+            own = {f.name: f for f in fields(_component_config(section, part.get("name")))}
         except ConfigError:
-            continue
-        own = {f.name for f in fields(cls)}
-        data[section] = {k: v for k, v in part.items() if k in own or k not in before
-                         or v != before[k]}
-        if data[section].get("stratified", 0) is None:
-            del data[section]["stratified"]
+            continue  # an unknown name: reported when the config is typed
+        data[section] = {k: v for k, v in part.items() if k in own or k not in before}
+        if "stratified" in own and data[section].get("stratified", False) is None:
+            data[section]["stratified"] = own["stratified"].default
     return data
 
 

@@ -313,16 +313,17 @@ def test_same_seed_reproduces_and_seeds_differ(count_runs) -> None:
 # about -900, a learned one -150..-250.
 FAST = ["total_steps=12000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
         "algo.hidden_sizes=[64,64]", "algo.actor_lr=1e-3", "algo.critic_lr=1e-3",
-        "algo.alpha_lr=1e-3", "eval_episodes=5", "buffer_capacity=20000", "batch_size=128",
-        "seeds=2", "progress=false", "tensorboard=false"]
+        "eval_episodes=5", "buffer_capacity=20000", "batch_size=128", "seeds=2",
+        "progress=false", "tensorboard=false"]
+# SAC's temperature learns at the networks' rate (a key only SAC's config has).
+ALGO = {"td3": ["algo=td3"], "sac": ["algo=sac", "algo.alpha_lr=1e-3"]}
 PENDULUM_THRESHOLD = -600.0
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 def test_host_loop_learns_gymnasium_pendulum(algo: str) -> None:
-    _, history = runner.run(C.load(["env=pendulum_v1", f"algo={algo}", "sampler=cuer",
-                                    *FAST]))
+    _, history = runner.run(C.load(["env=pendulum_v1", *ALGO[algo], "sampler=cuer", *FAST]))
     evals = np.stack([np.nanmean(r, axis=1) for _, r in history if r is not None])
     assert np.isfinite(evals).all()
     assert evals[0].mean() < -900  # starts like a random policy

@@ -22,8 +22,10 @@ ROOT = Path(__file__).resolve().parent.parent
 # Small, fast settings for Pendulum: 64x64 nets, lr 1e-3, 12k env steps, 2 seeds vmapped.
 FAST = ["total_steps=12000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
         "algo.hidden_sizes=[64,64]", "algo.actor_lr=1e-3", "algo.critic_lr=1e-3",
-        "algo.alpha_lr=1e-3", "eval_episodes=5", "buffer_capacity=20000", "batch_size=128",
-        "seeds=2", "progress=false", "tensorboard=false"]
+        "eval_episodes=5", "buffer_capacity=20000", "batch_size=128", "seeds=2",
+        "progress=false", "tensorboard=false"]
+# SAC's temperature learns at the networks' rate (a key only SAC's config has).
+ALGO = {"td3": ["algo=td3"], "sac": ["algo=sac", "algo.alpha_lr=1e-3"]}
 
 # Pendulum-v1: a uniformly random policy scores about -1200..-1500 per 200-step episode and a
 # policy that never swings up stays below about -900; a policy that swings up and balances
@@ -41,7 +43,7 @@ def final_returns(config: C.TrainConfig) -> np.ndarray:
 @pytest.mark.parametrize("sampler", ["uniform", "per", "cuer"])
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 def test_learns_pendulum(algo: str, sampler: str) -> None:
-    returns = final_returns(C.load([f"algo={algo}", f"sampler={sampler}", *FAST]))
+    returns = final_returns(C.load([*ALGO[algo], f"sampler={sampler}", *FAST]))
     assert np.isfinite(returns).all()
     assert returns.mean() > PENDULUM_THRESHOLD, returns
 
