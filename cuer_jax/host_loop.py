@@ -33,7 +33,8 @@ from cuer_jax.agents import Agent, Transition
 from cuer_jax.build import TrainState, build_agent, build_sampler, seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import gym_env
-from cuer_jax.learner import Learner, episode_stats
+from cuer_jax.learner import Learner
+from cuer_jax.metrics import episode_stats
 
 Array = jax.Array
 EPISODE_KEYS = ("episode_return_sum", "episodes", "reward_mean")

@@ -28,7 +28,8 @@ from cuer_jax.agents import Agent, Transition
 from cuer_jax.build import TrainState, build_agent, build_sampler, seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import VecEnv, make_env, uses_host_loop
-from cuer_jax.learner import Learner, episode_stats
+from cuer_jax.learner import Learner
+from cuer_jax.metrics import episode_stats
 
 Array = jax.Array
 

@@ -9,8 +9,9 @@ into the steps that take it; None where each update must branch at run time.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -109,6 +110,46 @@ def run_time_schedule(step: Step, carry: Any, inputs: Any, g: int, period: int,
     if period > 2:
         state = loop(state, tail + 1, jnp.maximum(rest - 1, 0), (1,))
     return state
+
+
+class RowLayout(NamedTuple):
+    """What a step's row holds: its scalars' names, then a record's leaves (see pack_row)."""
+
+    names: list[str]
+    record: Any  # the record's treedef
+    leaves: list[tuple[tuple[int, ...], Any]]  # (shape, dtype) per record leaf
+
+
+def pack_row(scalars: dict[str, Array], record: Any) -> tuple[Array, RowLayout]:
+    """One float32 row per step: ``scalars`` (float32 ``[]`` each), then every leaf of
+    ``record`` flattened (int32 bit-cast, exact). A scan writes each output once per step,
+    and on a GPU every write is a kernel launch, so one row beats many outputs."""
+    leaves = jax.tree.leaves(record)
+    row = jnp.concatenate([jnp.stack([v.astype(jnp.float32) for v in scalars.values()]),
+                           *(_to_float32(x).reshape(-1) for x in leaves)])
+    return row, RowLayout(list(scalars), jax.tree.structure(record),
+                          [(x.shape, x.dtype) for x in leaves])
+
+
+def unpack_rows(rows: Array, layout: RowLayout) -> tuple[dict[str, Array], Any]:
+    """Rows ``[G, k]`` of :func:`pack_row` -> (scalars ``[G]`` by name, records ``[G, ...]``)."""
+    g, n = rows.shape[0], len(layout.names)
+    scalars = {k: rows[:, i] for i, k in enumerate(layout.names)}
+    records, offset = [], n
+    for shape, dtype in layout.leaves:
+        size = math.prod(shape)
+        records.append(_from_float32(rows[:, offset:offset + size].reshape(g, *shape), dtype))
+        offset += size
+    return scalars, jax.tree.unflatten(layout.record, records)
+
+
+def _to_float32(x: Array) -> Array:
+    return jax.lax.bitcast_convert_type(x, jnp.float32) if x.dtype == jnp.int32 \
+        else x.astype(jnp.float32)
+
+
+def _from_float32(x: Array, dtype: Any) -> Array:
+    return jax.lax.bitcast_convert_type(x, jnp.int32) if dtype == jnp.int32 else x.astype(dtype)
 
 
 def _length(inputs: Any) -> int:

@@ -85,3 +85,20 @@ def gather_pending(storage: Storage, indices: Array, pending: PyTree) -> PyTree:
         return jnp.where(mask, new[jnp.minimum(offset, num - 1)].astype(old.dtype), old)
 
     return jax.tree_util.tree_map(patch, gathered, pending)
+
+
+def read_token(data: PyTree) -> Array:
+    """An int32 zero computed from every leaf of a gathered batch (``|x|`` summed is never
+    below -1, NaN included), which XLA cannot fold to a constant.
+
+    :func:`add_after` adds it to the cursor, so the write depends on the batch reads. Without
+    that dependency XLA:CPU cannot order "gather, then update in place" and copies each
+    storage array every iteration (five [capacity, ...] copies per step: HalfCheetah-v4 at 1M
+    capacity spent ~160 ms per step in them; an ``optimization_barrier`` did not help)."""
+    return sum((jnp.abs(x).sum() < -1.0).astype(jnp.int32) for x in jax.tree.leaves(data))
+
+
+def add_after(storage: Storage, batch: PyTree, token: Array) -> tuple[Storage, Array]:
+    """:func:`add`, ordered after the reads whose :func:`read_token` (summed) is ``token``
+    (cursor + 0 == cursor: nothing else changes)."""
+    return add(storage._replace(cursor=storage.cursor + token), batch)
