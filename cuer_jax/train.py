@@ -104,7 +104,7 @@ def check_placement(config: TrainConfig) -> None:
 
     d = config.distributed
     loop.placement(config, d.process_id, d.num_processes)  # ConfigError naming seeds, devices
-    if config.sampler.tree_kernel == "pallas" and jax.default_backend() != "gpu":
+    if getattr(config.sampler, "tree_kernel", None) == "pallas" and jax.default_backend() != "gpu":
         raise ConfigError(f"sampler.tree_kernel=pallas needs a GPU, and JAX runs on "
                           f"{jax.default_backend()} here (Pallas would only interpret the "
                           "kernels, slowly): use sampler.tree_kernel=auto")

@@ -286,8 +286,11 @@ def test_backends_share_the_learner_code(monkeypatch) -> None:
     jax.eval_shape(host.train_step, state, packed)
     assert calls["store"] == 2 and calls["learn"] == n_learn + 1
     # The very same functions (code objects), closed over each backend's sizes.
+    def code(fn):
+        return getattr(fn, "func", fn).__code__  # summarise: metrics.summarise, partial
+
     for name in ("init", "summarise"):
-        assert getattr(jitted.learner, name).__code__ is getattr(host.learner, name).__code__
+        assert code(getattr(jitted.learner, name)) is code(getattr(host.learner, name))
 
 
 @pytest.mark.xdist_group("gym_count_runs")  # one worker runs the module fixture
