@@ -646,7 +646,7 @@ def test_per_plan_equals_on_sampled_then_sample(name: str) -> None:
     draw, one GPU kernel; the counters and stats once after the G steps) gives the batches
     and state of ``sample`` then ``on_sampled`` with the same keys, NaN TD errors included
     (their leaves keep their value); the Pallas kernel interpreted; CER's newest entries on
-    top (CER runs the sequential plan)."""
+    top (CER wraps PER's plan)."""
     base, _, extra = name.partition("+")
     sampler = replay.per(64, 8, tree_kernel="pallas" if base == "per_pallas" else "auto",
                          stratified=base != "per_uniform_draws")

@@ -168,7 +168,7 @@ def test_sampler_plans_train_like_sampling_in_the_update_loop(monkeypatch, sampl
     PER: each step's batch drawn at the end of the step before, fused with its priority
     write) trains with the same batches, so the same agent (to rounding) and the same
     sampler state, as the sequential plan, sampling and updating the sampler inside the
-    update loop (G = 4: TD3's run-time phase schedule; 3: unrolled; CER: sequential)."""
+    update loop (G = 4: TD3's run-time phase schedule; 3: unrolled; CER over both)."""
     cfg = C.load([*PHASE_BASE, f"grad_steps={grad_steps}", f"sampler={sampler}"])
     ahead = loop.make_train(cfg)
     build = loop.build_sampler

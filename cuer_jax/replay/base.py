@@ -50,8 +50,9 @@ class StepPlan(NamedTuple):
 
     ``held`` stays outside the update loop, ``carry`` goes through it; ``record`` is a
     pytree of arrays (``()`` when ``end`` needs nothing of the steps). ``sequential``: True
-    when the batches are those of G calls of ``sample`` then ``on_sampled`` (a wrapper that
-    changes batches, such as CER, can then run its own sequential plan instead).
+    when the batches are those of G calls of ``sample`` then ``on_sampled``;
+    ``draws_at_begin``: True when ``begin`` draws and consumes every batch (``draw`` only
+    hands them out), so a wrapper that changes batches (CER) cannot reuse the plan.
     """
 
     begin: Callable[[SamplerState, Array], tuple[Any, Any, Any]]
@@ -59,6 +60,7 @@ class StepPlan(NamedTuple):
     feed: Callable[[Any, Any, SampleBatch, Array], tuple[Any, Any]]
     end: Callable[[Any, Any, Any], SamplerState]
     sequential: bool = True
+    draws_at_begin: bool = False
 
 
 class Sampler(NamedTuple):
@@ -108,7 +110,7 @@ def drawn_ahead(draw_all: Callable[[SamplerState, Array], tuple[SamplerState, Sa
         return state, None, batches
 
     return StepPlan(begin=begin, draw=lambda carry, batch: batch, feed=feed, end=end,
-                    sequential=sequential)
+                    sequential=sequential, draws_at_begin=True)
 
 
 def scan_ahead(sample: Callable[[SamplerState, Array], SampleBatch],

@@ -9,7 +9,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from cuer_jax.replay.base import Array, ReplayConfigError, SampleBatch, Sampler, step_plan
+from cuer_jax.replay.base import (
+    Array,
+    ReplayConfigError,
+    SampleBatch,
+    Sampler,
+    StepPlan,
+    step_plan,
+)
 
 
 def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
@@ -23,17 +30,42 @@ def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
                                 "update_every='batch'")
     capacity, batch_size = inner.capacity, inner.batch_size
 
-    def with_recent(state, batch: SampleBatch) -> SampleBatch:
-        newest = state.stats.num_added - 1 - jnp.arange(num_recent, dtype=jnp.int32)
-        # Before num_recent transitions exist, repeat the oldest one rather than read empty slots.
-        newest = jnp.maximum(newest, 0) % capacity
-        indices = batch.indices.at[batch_size - num_recent:].set(newest)
+    def newest(state) -> Array:
+        """The newest ``num_recent`` slots [num_recent], newest first; before that many
+        transitions exist, the oldest one repeated rather than empty slots."""
+        slots = state.stats.num_added - 1 - jnp.arange(num_recent, dtype=jnp.int32)
+        return jnp.maximum(slots, 0) % capacity
+
+    def with_recent(slots: Array, batch: SampleBatch) -> SampleBatch:
+        indices = batch.indices.at[batch_size - num_recent:].set(slots)
         weights = batch.weights.at[batch_size - num_recent:].set(1.0)
         return SampleBatch(indices, weights)
 
     def sample(state, key: Array) -> SampleBatch:
-        return with_recent(state, inner.sample(state, key))
+        return with_recent(newest(state), inner.sample(state, key))
 
-    # The inner sampler consumes the whole batch, the newest included, one batch at a time
-    # (the default plan): the inner plan's fused kernels do not know about the newest.
-    return inner._replace(sample=sample, name=f"{inner.name}+cer", plan=None)
+    return inner._replace(sample=sample, name=f"{inner.name}+cer",
+                          plan=with_recent_plan(step_plan(inner), newest, with_recent))
+
+
+def with_recent_plan(plan: StepPlan, newest, with_recent) -> StepPlan | None:
+    """CER's plan: the inner plan, each drawn batch given the newest slots before its update
+    and its ``feed`` (no slot is added during an iteration's steps: the same slots for all of
+    them; PER keeps its fused write-and-draw). A plan that draws and consumes all G batches
+    at ``begin`` would not count the newest: CER then runs the default plan (None)."""
+    if plan.draws_at_begin:
+        return None
+
+    def begin(state, keys):
+        held, carry, inputs = plan.begin(state, keys)
+        return held, (carry, newest(state)), inputs
+
+    def draw(carry, step_input):
+        return with_recent(carry[1], plan.draw(carry[0], step_input))
+
+    def feed(carry, step_input, batch, td_error):
+        inner_carry, record = plan.feed(carry[0], step_input, batch, td_error)
+        return (inner_carry, carry[1]), record
+
+    return StepPlan(begin, draw, feed, lambda held, carry, records: plan.end(held, carry[0],
+                                                                              records))
