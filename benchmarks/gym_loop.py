@@ -73,7 +73,7 @@ def main() -> None:
     print(f"# Gymnasium host loop, {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}, {time.strftime('%Y-%m-%d')}; {args.iters} iterations x "
           f"{args.repeats} (median); config: {' '.join(BASE + args.overrides)}\n")
-    print("| seeds | phase | env-steps/s | ms / iteration | env step (host) | device call | "
+    print("| seeds | phase | env-steps/s | ms / iteration | env step (host) | jitted call | "
           "env share |")
     print("|---|---|---|---|---|---|---|")
     for seeds in args.seeds:
@@ -85,14 +85,14 @@ def main() -> None:
                   f"{total * 1e3:.2f} | {env_s * 1e3:.2f} ms | {dev_s * 1e3:.2f} ms | "
                   f"{100 * env_s / total:.0f}% |", flush=True)
     if args.capacities:
-        print("\n| buffer_capacity | ms / training iteration (1 seed) | env step | device call |")
+        print("\n| buffer_capacity | ms / training iteration (1 seed) | env step | jitted call |")
         print("|---|---|---|---|")
     for capacity in args.capacities:
         r = measure(1, [*args.overrides, f"buffer_capacity={capacity}"], args.capacity_iters, 1)
         print(f"| {capacity} | {(r['train_env'] + r['train_device']) * 1e3:.1f} | "
               f"{r['train_env'] * 1e3:.2f} ms | {r['train_device'] * 1e3:.1f} ms |", flush=True)
     print("\nenv step (host): SyncVectorEnv.step over seeds x E envs + final-obs extraction + "
-          "packing; device call: the vmapped jitted step incl. the wait for the action.")
+          "packing; jitted call: the vmapped jitted step incl. the wait for the action.")
 
 
 if __name__ == "__main__":

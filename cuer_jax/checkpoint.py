@@ -119,11 +119,12 @@ def rebuild(template: Any, named: dict[str, Any]) -> Any:
     return jax.tree_util.tree_unflatten(treedef, [named[n] for n in leaf_names(template)])
 
 
-def nest(named: dict[str, Any]) -> dict:
-    """Flat ``a/b/c`` names to nested dicts (orbax stores nested dicts of arrays)."""
+def nest(named: dict[str, Any], sep: str = "/") -> dict:
+    """Flat ``a/b/c`` names (``sep``-joined) to nested dicts (orbax stores nested dicts of
+    arrays)."""
     root: dict = {}
     for name, value in named.items():
-        *parents, last = name.split("/")
+        *parents, last = name.split(sep)
         node = root
         for part in parents:
             node = node.setdefault(part, {})
@@ -193,14 +194,7 @@ def allowed_on_resume(config: TrainConfig) -> tuple[str, ...]:
 def upgraded_record(record: dict[str, Any]) -> dict[str, Any]:
     """A checkpoint's dotted config record in today's layout (``config.upgrade``): the
     record of a checkpoint written when one schema held every agent and sampler key."""
-    nested: dict = {}
-    for key, value in record.items():
-        *parents, last = key.split(".")
-        node = nested
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[last] = value
-    return _flat(upgrade(nested))
+    return _flat(upgrade(nest(record, sep=".")))
 
 
 def differing_keys(old: dict[str, Any], new: dict[str, Any]) -> list[str]:

@@ -229,10 +229,10 @@ def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: gym_env.EvalEnvs,
 def iterate(step_fn: Callable, state: TrainState, action: np.ndarray, envs: gym_env.TrainEnvs,
             iters: int, seeds: int, num_envs: int
             ) -> tuple[TrainState, np.ndarray, float, float]:
-    """``iters`` host-loop iterations: env step + pack (host), then one device call.
+    """``iters`` host-loop iterations: env step + pack (host), then one jitted call.
 
     ``action`` [S*E, A] is in the env's bounds. Returns the state, the next action and the
-    seconds spent in the env step (with packing) and in the device call (with the wait for
+    seconds spent in the env step (with packing) and in the jitted call (with the wait for
     the action, so the device's compute is all counted there)."""
     env_seconds = device_seconds = 0.0
     action_dim = action.shape[-1]

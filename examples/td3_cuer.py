@@ -19,6 +19,7 @@ spend the batch's quotas (``on_sampled``) -> write the E transitions into the ri
 
 from __future__ import annotations
 
+import ast
 import sys
 
 import jax
@@ -155,11 +156,11 @@ def make_train(c: dict):
 
 def main(argv: list[str]) -> None:
     config = dict(CONFIG)
-    for item in argv:  # key=value overrides of CONFIG
+    for item in argv:  # key=value overrides of CONFIG, values as Python literals
         key, _, value = item.partition("=")
         if key not in config:
             raise SystemExit(f"unknown key {key!r}; keys: {', '.join(config)}")
-        config[key] = type(config[key])(value) if config[key] is not None else int(value)
+        config[key] = ast.literal_eval(value)
     keys = jax.random.split(jax.random.PRNGKey(config["seed"]), config["seeds"])
     _, returns = jax.jit(jax.vmap(make_train(config)))(keys)
     for seed, r in enumerate(np.asarray(returns)):

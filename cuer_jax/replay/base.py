@@ -138,6 +138,11 @@ class ReplaySizes(NamedTuple):
     total_grad_steps: int  # gradient steps the whole run takes (PER's beta schedule)
 
 
+UPDATE_EVERY = ("batch", "iteration")
+# How a tree is read and written (the sum-tree's KERNELS).
+TREE_KERNELS = ("auto", "jax", "native", "pallas")
+
+
 @dataclass
 class SamplerConfig:
     """The keys every sampler has (the ``sampler`` config section); a sampler's own config
@@ -162,11 +167,6 @@ class SamplerConfig:
             raise ReplayConfigError(
                 "sampler.update_every=iteration with sampler.cer=true is not built (CER draws "
                 "its batches one after another): use update_every=batch with CER")
-
-
-UPDATE_EVERY = ("batch", "iteration")
-# How a tree is read and written (the sum-tree's KERNELS; listed here so configs import no jax).
-TREE_KERNELS = ("auto", "jax", "native", "pallas")
 
 
 @dataclass
