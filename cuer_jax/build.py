@@ -8,6 +8,7 @@ implementations of one trainer (``run(config, on_chunk, resume_from, where)``);
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -69,3 +70,12 @@ def seed_keys(seed: int, seeds: int, first: int = 0, count: int | None = None) -
     """
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
     return keys[first:first + (seeds - first if count is None else count)]
+
+
+def map_seeds(init: Callable[[Array], Any]) -> Callable[[Array], Any]:
+    """``init(key) -> state`` over keys ``[S, 2]``: a ``lax.map``, one seed after another.
+
+    The same numbers as ``jax.vmap(init)``, and about half its compile time on CPU: vmapped,
+    every parameter initialiser's random draw compiles as a batched threefry of its own. An
+    init runs once per run, so running the seeds in sequence costs nothing that shows."""
+    return lambda keys: jax.lax.map(init, keys)

@@ -30,7 +30,7 @@ import numpy as np
 
 from cuer_jax import learner as shared
 from cuer_jax.agents import Agent, Transition
-from cuer_jax.build import TrainState, build_agent, build_sampler, seed_keys
+from cuer_jax.build import TrainState, build_agent, build_sampler, map_seeds, seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import gym_env
 from cuer_jax.learner import Learner
@@ -197,7 +197,7 @@ def compile_host(trainer: HostTrainer) -> CompiledHost:
         return jax.jit(jax.vmap(fn), donate_argnums=0)
 
     return CompiledHost(
-        init=jax.jit(jax.vmap(trainer.init)),
+        init=jax.jit(map_seeds(trainer.init)),
         begin=donated(trainer.begin),
         warmup_step=donated(trainer.warmup_step),
         # Seeds run in lockstep: seed 0's grad-step count, unbatched, fixes the agent's update

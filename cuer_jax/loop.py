@@ -25,7 +25,7 @@ from cuer_jax import learner as shared
 from cuer_jax import replay
 from cuer_jax import sharding as seed_sharding
 from cuer_jax.agents import Agent, Transition
-from cuer_jax.build import TrainState, build_agent, build_sampler, seed_keys
+from cuer_jax.build import TrainState, build_agent, build_sampler, map_seeds, seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import VecEnv, make_env, uses_host_loop
 from cuer_jax.learner import Learner
@@ -180,7 +180,8 @@ def vmap_train_chunk(train_chunk: Callable) -> Callable:
 
 def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | None = None
                     ) -> Compiled:
-    """vmap over the leading seed axis; donate the state; each is traced at most once.
+    """vmap over the leading seed axis (``init``: ``map_seeds``); donate the state; each is
+    traced at most once.
 
     ``sharding`` (from ``cuer_jax.sharding``) places the seed axis of every input and output
     leaf over devices; None keeps everything on the default device. Sharded, every device
@@ -222,7 +223,7 @@ def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | Non
         return spread(jax.jit(seeds_chunk, donate_argnums=0))
 
     return Compiled(
-        init=spread(jax.jit(jax.vmap(trainer.init))),
+        init=spread(jax.jit(map_seeds(trainer.init))),
         warmup_chunk=traced_once(jax.vmap(trainer.warmup_chunk), "warmup_chunk"),
         train_chunk=traced_once(vmap_train_chunk(trainer.train_chunk), "train_chunk"),
         evaluate=spread(jax.jit(jax.vmap(trainer.evaluate))),

@@ -99,15 +99,19 @@ def run_time_schedule(step: Step, carry: Any, inputs: Any, g: int, period: int,
 
     # Phases 1 .. period - 1 are one update (Agent.update_period's contract), so every step
     # off phase 0 outside whole periods runs in one loop per place, traced with phase 1: the
-    # gradient step is traced period + 3 times.
+    # gradient step is traced at most period + 3 times.
     lead = jnp.minimum((period - start_phase) % period, g)
     trips, rest = (g - lead) // period, (g - lead) % period
     tail = lead + trips * period
     state = (carry, jnp.zeros((g, width), jnp.float32))
     state = loop(state, 0, lead, (1,))  # the steps before the first phase-0 step
-    state = loop(state, lead, trips, tuple(range(period)))
+    # A loop that can never run is left out of the program (with G < period no iteration
+    # holds a whole period; with G = 1 nothing follows the rest's phase-0 step): each one
+    # traced is period or one more copies of the gradient step to compile.
+    if g >= period:
+        state = loop(state, lead, trips, tuple(range(period)))
     state = loop(state, tail, rest > 0, (0,))  # the rest: a phase-0 step, then phases >= 1
-    if period > 2:
+    if period > 2 and g > 1:
         state = loop(state, tail + 1, jnp.maximum(rest - 1, 0), (1,))
     return state
 

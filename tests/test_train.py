@@ -140,7 +140,7 @@ def test_static_update_schedule_matches_the_run_time_branch(grad_steps: int) -> 
     and 12 in a scan) and the same agent, to rounding, as branching on each seed's counter."""
     cfg = C.load([*PHASE_BASE, f"grad_steps={grad_steps}", "sampler=cuer"])
     trainer = loop.make_train(cfg)
-    state = jax.jit(jax.vmap(trainer.init))(loop.seed_keys(0, 2))
+    state = jax.jit(loop.map_seeds(trainer.init))(loop.seed_keys(0, 2))
     state, _ = jax.jit(jax.vmap(trainer.warmup_chunk))(state)
     run_time = jax.jit(jax.vmap(trainer.train_chunk))
     static = jax.jit(loop.vmap_train_chunk(trainer.train_chunk))
@@ -177,7 +177,7 @@ def test_sampler_plans_train_like_sampling_in_the_update_loop(monkeypatch, sampl
     interleaved = loop.make_train(cfg)
     results = []
     for trainer in (ahead, interleaved):
-        state = jax.jit(jax.vmap(trainer.init))(loop.seed_keys(0, 2))
+        state = jax.jit(loop.map_seeds(trainer.init))(loop.seed_keys(0, 2))
         state, _ = jax.jit(jax.vmap(trainer.warmup_chunk))(state)
         chunk = jax.jit(loop.vmap_train_chunk(trainer.train_chunk))
         for _ in range(3):  # 30 iterations of 4 adds after 120: the 200 slots wrap
@@ -207,7 +207,7 @@ def test_iteration_update_every_trains(sampler: str, grad_steps: int) -> None:
     states = []
     for update in ("batch", "iteration"):
         trainer = loop.make_train(C.load([*base, f"sampler.update_every={update}"]))
-        state = jax.jit(jax.vmap(trainer.init))(loop.seed_keys(0, 2))
+        state = jax.jit(loop.map_seeds(trainer.init))(loop.seed_keys(0, 2))
         state, _ = jax.jit(jax.vmap(trainer.warmup_chunk))(state)
         chunk = jax.jit(loop.vmap_train_chunk(trainer.train_chunk))
         for _ in range(3):
