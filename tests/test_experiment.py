@@ -13,9 +13,12 @@ from cuer_jax import config as C
 from cuer_jax import experiment as X
 from cuer_jax import train
 
+# The smoke experiment's settings (configs/experiment/smoke.yaml; the notebook runs it) with a
+# shorter budget: the same programs, so the runner test and the notebook, on one pytest-xdist
+# worker, compile them once.
 TINY = ["env=pointmass", "seeds=2", "total_steps=1000", "warmup_steps=500", "log_every=500",
-        "eval_every=500", "eval_episodes=1", "algo.hidden_sizes=[8,8]", "batch_size=16",
-        "buffer_capacity=2000", "progress=false", "tensorboard=false"]
+        "eval_every=500", "eval_episodes=2", "algo.hidden_sizes=[16,16]", "batch_size=32",
+        "buffer_capacity=4000", "progress=false", "tensorboard=false"]
 
 
 def write_spec(path: Path, samplers: dict[str, list[str]], overrides: list[str] = TINY) -> Path:
@@ -90,6 +93,7 @@ def test_status_of_a_cell() -> None:
     assert X.resume_overrides(cfg, C.load([*TINY, "progress=true"])) == ["progress=true"]
 
 
+@pytest.mark.xdist_group("smoke_programs")
 def test_runner_skips_complete_cells_resumes_and_extends(tmp_path: Path, monkeypatch,
                                                          capsys) -> None:
     spec = write_spec(tmp_path / "tiny.yaml", {"uniform": ["sampler=uniform"],
@@ -100,11 +104,11 @@ def test_runner_skips_complete_cells_resumes_and_extends(tmp_path: Path, monkeyp
     uniform, cuer = root / "tiny" / "pointmass__uniform", root / "tiny" / "pointmass__cuer"
     assert (cuer / "summary.txt").is_file() and (cuer / "replay_counters.npz").is_file()
     assert not uniform.exists()
-    # The final per-slot counters (run_writer.write_replay_counters): 500 learning steps x B = 16
-    # draws per seed, 1000 transitions written in order into a 2000-slot buffer.
+    # The final per-slot counters (run_writer.write_replay_counters): 500 learning steps x B = 32
+    # draws per seed, 1000 transitions written in order into a 4000-slot buffer.
     counters = np.load(cuer / "replay_counters.npz")
-    assert counters["use_count"].shape == counters["insert_step"].shape == (2, 2000)
-    np.testing.assert_array_equal(counters["use_count"].sum(axis=1), [500 * 16, 500 * 16])
+    assert counters["use_count"].shape == counters["insert_step"].shape == (2, 4000)
+    np.testing.assert_array_equal(counters["use_count"].sum(axis=1), [500 * 32, 500 * 32])
     np.testing.assert_array_equal(counters["insert_step"][:, :1000], np.tile(np.arange(1000),
                                                                              (2, 1)))
     assert (counters["insert_step"][:, 1000:] == -1).all()
@@ -142,7 +146,7 @@ def test_runner_skips_complete_cells_resumes_and_extends(tmp_path: Path, monkeyp
     # A run directory with another config is not reused or overwritten: that cell fails.
     assert X.main([*args, "total_steps=1500", "batch_size=8", "only=*cuer"]) == 3
     err = capsys.readouterr().err
-    assert "holds a run with another config (batch_size (16 -> 8))" in err
+    assert "holds a run with another config (batch_size (32 -> 8))" in err
     assert (cuer / "summary.txt").is_file()
 
 

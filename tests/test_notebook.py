@@ -6,12 +6,16 @@ import os
 from pathlib import Path
 
 import nbformat
+import pytest
 from nbclient import NotebookClient
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOK = ROOT / "notebooks" / "cuer_walkthrough.ipynb"
 
 
+# After the experiment runner's test (tests/test_experiment.py), on its worker: the notebook's
+# smoke grid then loads the CUER cell's programs from the suite's compilation cache.
+@pytest.mark.xdist_group("smoke_programs")
 def test_walkthrough_notebook_executes(tmp_path: Path, monkeypatch) -> None:
     # The kernel inherits this environment: this checkout's package, outputs under tmp_path.
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(ROOT),

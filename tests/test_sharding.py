@@ -17,6 +17,14 @@ from cuer_jax import loop, results, sharding
 ROOT = Path(__file__).resolve().parent.parent
 
 
+# The three tests that train run on one pytest-xdist worker, in file order: the programs the
+# sharding worker compiles for 4 seeds and for 2 seeds on one device are those of the CLI runs
+# below, which then load them from the suite's compilation cache instead of compiling them
+# again beside it.
+trains_the_shared_config = pytest.mark.xdist_group("sharding_runs")
+
+
+@trains_the_shared_config
 def test_sharded_and_split_runs_equal_the_single_device_run(tmp_path: Path) -> None:
     """Where a seed runs does not change its numbers.
 
@@ -67,6 +75,7 @@ def test_config_error_names_the_keys() -> None:
         loop.placement(cfg)
 
 
+@trains_the_shared_config
 def test_two_coordinated_processes_write_one_run_equal_to_a_single_process(
         tmp_path: Path) -> None:
     """jax.distributed on CPU: 2 processes x 2 seeds into one run dir == 1 process x 4 seeds."""
@@ -104,6 +113,7 @@ def test_two_coordinated_processes_write_one_run_equal_to_a_single_process(
         assert (run / f"summary_process{p}.txt").exists()
 
 
+@trains_the_shared_config
 def test_independent_processes_resume_into_the_run_of_one_process(tmp_path: Path) -> None:
     """Two independent processes (no coordinator) run 2 seeds each to 500 steps, then each is
     resumed to 1000 with its own process id: the metrics equal one process x 4 seeds run

@@ -87,19 +87,27 @@ def test_truncation_bootstraps_and_termination_does_not() -> None:
     assert data.terminal.sum() == terminated_seen
 
 
+# One small config (3 seeds) for the reproducibility test and the CLI run after it: one
+# pytest-xdist worker runs both, in order, so the CLI run loads every program from the suite's
+# compilation cache.
+SMALL = ["total_steps=3000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
+         "algo.hidden_sizes=[32,32]", "buffer_capacity=5000", "batch_size=64", "eval_episodes=2",
+         "seeds=3"]
+shares_small = pytest.mark.xdist_group("train_small")
+
+
+@shares_small
 def test_seeds_differ_and_a_seed_reproduces() -> None:
-    over = ["total_steps=3000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
-            "algo.hidden_sizes=[32,32]", "buffer_capacity=5000", "batch_size=64",
-            "eval_episodes=2"]
-    state3, hist3 = loop.run(C.load([*over, "seeds=3"]))
+    state3, hist3 = loop.run(C.load(SMALL))
     returns = np.stack([r for _, r in hist3 if r is not None])  # [evals, seeds, episodes]
     assert not np.allclose(returns[:, 0], returns[:, 1])
     assert not np.allclose(returns[:, 1], returns[:, 2])
     actor = jax.tree.leaves(state3.agent.actor_params)[0]
     assert not np.allclose(actor[0], actor[1])
-    # Same config, same seed: bit-identical metrics and parameters on CPU.
-    state_a, hist_a = loop.run(C.load([*over, "seeds=1"]))
-    state_b, hist_b = loop.run(C.load([*over, "seeds=1"]))
+    # Same config, same seeds: bit-identical metrics and parameters on CPU (a second run of
+    # the same config, which compiles nothing new).
+    state_a, hist_a = state3, hist3
+    state_b, hist_b = loop.run(C.load(SMALL))
     for (ma, ra), (mb, rb) in zip(hist_a, hist_b, strict=True):
         for key in ma:
             np.testing.assert_array_equal(ma[key], mb[key], err_msg=key)
@@ -251,23 +259,24 @@ def test_train_chunk_copies_no_capacity_sized_array(sampler: str, envs: int) -> 
     assert not copies, copies
 
 
+@shares_small
 def test_cli_run_writes_the_outputs(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    args = ["total_steps=2000", "warmup_steps=1000", "log_every=500", "eval_every=1000",
-            "algo.hidden_sizes=[16,16]", "buffer_capacity=3000", "batch_size=32", "seeds=2",
-            "eval_episodes=2", f"run_root={tmp_path}", "run_name=smoke", "progress=false"]
+    args = [*SMALL, "eval_every=2000", f"run_root={tmp_path}", "run_name=smoke",
+            "progress=false"]
     result = subprocess.run([sys.executable, "-m", "cuer_jax.train", *args], env=env,
                             capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-2000:]
     run = tmp_path / "smoke"
     for name in ("config.yaml", "metrics_seed0.jsonl", "metrics_seed1.jsonl",
-                 "learning_curve.png", "summary.txt"):
+                 "metrics_seed2.jsonl", "learning_curve.png", "summary.txt"):
         assert (run / name).exists(), name
     assert any((run / "tb" / "seed0").iterdir())
     rows = [json.loads(line) for line in (run / "metrics_seed0.jsonl").read_text().splitlines()]
-    assert [r["env_steps"] for r in rows] == [500, 1000, 1500, 2000]
-    assert "eval_return_mean" in rows[1] and "eval_return_mean" in rows[3]
-    assert rows[-1]["grad_steps"] == 1000 and "critic_loss" in rows[-1]
+    assert [r["env_steps"] for r in rows] == [1000, 2000, 3000]
+    # eval_every=2000: at 2000 and at the end, not at 1000
+    assert [("eval_return_mean" in r) for r in rows] == [False, True, True]
+    assert rows[-1]["grad_steps"] == 2000 and "critic_loss" in rows[-1]
     assert "replay/mean_sample_age" in rows[-1] and "replay/tree_total" in rows[-1]
     assert "final" in result.stdout and str(run) in result.stdout
 
