@@ -75,7 +75,7 @@ def seed_keys(seed: int, seeds: int, first: int = 0, count: int | None = None) -
 def map_seeds(init: Callable[[Array], Any]) -> Callable[[Array], Any]:
     """``init(key) -> state`` over keys ``[S, 2]``: a ``lax.map``, one seed after another.
 
-    The same numbers as ``jax.vmap(init)``, and about half its compile time on CPU: vmapped,
-    every parameter initialiser's random draw compiles as a batched threefry of its own. An
-    init runs once per run, so running the seeds in sequence costs nothing that shows."""
+    The same numbers as ``jax.vmap(init)`` in less compile time on CPU (vmapped, every
+    parameter initialiser's random draw compiles as a batched threefry of its own). An init
+    runs once per run, so running the seeds in sequence costs nothing that shows."""
     return lambda keys: jax.lax.map(init, keys)
