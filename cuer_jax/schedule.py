@@ -106,8 +106,8 @@ def run_time_schedule(step: Step, carry: Any, inputs: Any, g: int, period: int,
     state = (carry, jnp.zeros((g, width), jnp.float32))
     state = loop(state, 0, lead, (1,))  # the steps before the first phase-0 step
     # A loop that can never run is left out of the program (with G < period no iteration
-    # holds a whole period; with G = 1 nothing follows the rest's phase-0 step): each one
-    # traced is period or one more copies of the gradient step to compile.
+    # holds a whole period; with G = 1 nothing follows the rest's phase-0 step): every loop
+    # traced adds its copies of the gradient step to what XLA compiles.
     if g >= period:
         state = loop(state, lead, trips, tuple(range(period)))
     state = loop(state, tail, rest > 0, (0,))  # the rest: a phase-0 step, then phases >= 1
