@@ -106,14 +106,13 @@ def test_seeds_differ_and_a_seed_reproduces() -> None:
     assert not np.allclose(actor[0], actor[1])
     # Same config, same seeds: bit-identical metrics and parameters on CPU (a second run of
     # the same config, which compiles nothing new).
-    state_a, hist_a = state3, hist3
     state_b, hist_b = loop.run(C.load(SMALL))
-    for (ma, ra), (mb, rb) in zip(hist_a, hist_b, strict=True):
+    for (ma, ra), (mb, rb) in zip(hist3, hist_b, strict=True):
         for key in ma:
             np.testing.assert_array_equal(ma[key], mb[key], err_msg=key)
         if ra is not None:
             np.testing.assert_array_equal(ra, rb)
-    for a, b in zip(jax.tree.leaves(state_a), jax.tree.leaves(state_b), strict=True):
+    for a, b in zip(jax.tree.leaves(state3), jax.tree.leaves(state_b), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
