@@ -33,6 +33,16 @@ class TrainState(NamedTuple):
     grad_steps: Array  # int32 []
 
 
+class Restored(NamedTuple):
+    """What a trainer's ``resume_from`` hands back: the vmapped state, the env steps done
+    and, for the host loop, the host envs' state saved beside it (JSON-able; None for the
+    jitted loop, whose env state is part of ``state``)."""
+
+    state: Any
+    steps: int
+    host: dict | None = None
+
+
 def build_agent(config: TrainConfig, obs_dim: int, action_dim: int) -> Agent:
     """The agent ``config.algo.name`` names, from its own config section."""
     return registry.agent(config.algo.name).build(config.algo, obs_dim, action_dim)

@@ -8,7 +8,10 @@ A checkpoint is one orbax step directory ``RUN_DIR/checkpoints/<env_step>/`` wit
   its pytree path (``agent/critic_params/params/...``, ``storage/data/obs``, ``key``);
 * ``meta``: JSON with a format tag, the results-relevant config and its fingerprint, each leaf's
   shape, dtype and CRC-32, and the host-side progress (every metrics row written so far and the
-  evaluation history), so that a resumed run rewrites its files exactly as they were.
+  evaluation history), so that a resumed run rewrites its files exactly as they were;
+* ``host`` (Gymnasium host-loop runs only): JSON with the host envs' state
+  (``host_loop.host_state``: each train env's generator, time-limit count and simulator state,
+  and the pending action), its CRC-32 in ``meta``.
 
 Atomicity is orbax's: a step is written into ``<step>.orbax-checkpoint-tmp`` and renamed into
 place once complete, so a process killed mid-write leaves a temporary directory that is never
@@ -49,10 +52,11 @@ FORMAT_VERSION = 1
 
 # Keys that may differ on resume because they cannot change the training trajectory:
 # evaluation reads the agent with its own key stream (fold_in(seed, step)) and never writes
-# the train state; checkpoints, the progress bar and TensorBoard are host-side only.
+# the train state; checkpoints, the progress bar, TensorBoard and W&B are host-side only.
 # total_steps only moves the end (except for PER, see allowed_on_resume).
 RESUME_ALLOWED = ("total_steps", "eval_every", "checkpoint_every", "keep_checkpoints",
-                  "progress", "tensorboard")
+                  "progress", "tensorboard", "wandb", "wandb_project", "wandb_entity",
+                  "wandb_group", "wandb_mode", "wandb_tags")
 # Not compared at all: the run directory is given by resume= itself; each process of a
 # multi-process run resumes its own block (checkpoints/process{id}) with its own id.
 RESUME_IGNORED = ("resume", "run_root", "run_name", "distributed.process_id",
@@ -76,6 +80,7 @@ class Progress(NamedTuple):
     eval_steps: list[int]
     eval_returns: list[list[float]]  # [evals][seeds], mean over episodes
     wall_seconds: float
+    notes: tuple[str, ...] = ()  # what the summary must tell about the run's history
 
     @staticmethod
     def empty(seeds: int) -> Progress:
@@ -256,14 +261,11 @@ def read_run_config(run_dir: Path, overrides: list[str]) -> tuple[TrainConfig, T
 def load_latest(run_dir: Path | str) -> tuple[TrainConfig, Any, Progress]:
     """``(config, state, progress)`` of a run's newest checkpoint, read only (for analysis
     and tests); ``state`` is the vmapped TrainState with NumPy leaves."""
-    import jax
-
-    from cuer_jax import loop
+    from cuer_jax import runner
 
     run_dir = Path(run_dir)
     config = stored_config(run_dir)
-    trainer = loop.make_train(config)
-    template = jax.eval_shape(jax.vmap(trainer.init), loop.seed_keys(config.seed, config.seeds))
+    template = runner.trainer_for(config).state_template(config)
     ckpts = Checkpoints(run_dir, config.keep_checkpoints, read_only=True)
     try:
         step = ckpts.latest()
@@ -392,8 +394,10 @@ class Checkpoints:
     def path(self, step: int) -> Path:
         return self.directory / str(step)
 
-    def save(self, state: Any, progress: Progress, config: TrainConfig) -> None:
-        """Start writing ``state`` at ``progress.steps`` (returns once the host copy is made).
+    def save(self, state: Any, progress: Progress, config: TrainConfig,
+             host: dict | None = None) -> None:
+        """Start writing ``state`` (and the host envs' JSON-able ``host``, if given) at
+        ``progress.steps``; returns once the host copy is made.
 
         Waits for the previous write first, so that its failure names its own step."""
         self.wait()
@@ -405,9 +409,12 @@ class Checkpoints:
                 # a copy: the write is asynchronous and the caller keeps appending rows
                 "progress": copy.deepcopy(progress._asdict())}
         args = self._ocp.args
+        items = {"state": args.StandardSave(nest(named)), "meta": args.JsonSave(meta)}
+        if host is not None:
+            meta["host_checksum"] = _json_checksum(host)
+            items["host"] = args.JsonSave(host)
         try:
-            self._manager.save(progress.steps, args=args.Composite(
-                state=args.StandardSave(nest(named)), meta=args.JsonSave(meta)))
+            self._manager.save(progress.steps, args=args.Composite(**items))
         except Exception as err:
             self._pending = None
             raise self._write_error(progress.steps, err) from None
@@ -475,6 +482,22 @@ class Checkpoints:
                 raise self._corrupted(step, f"checksum mismatch in {name}")
         return rebuild(template, named), Progress(**meta["progress"])
 
+    def restore_host(self, step: int) -> dict | None:
+        """The host envs' state saved at ``step`` (a Gymnasium host-loop run), else None.
+        Raises CheckpointError if it is corrupted."""
+        if not (self.path(step) / "host").is_dir():
+            return None
+        args = self._ocp.args
+        try:
+            meta = self._manager.restore(step, args=args.Composite(meta=args.JsonRestore())).meta
+            host = self._manager.restore(step, args=args.Composite(host=args.JsonRestore())).host
+        except Exception as err:
+            raise self._corrupted(step, f"its host env state cannot be read: {_reason(err)}"
+                                  ) from None
+        if not isinstance(host, dict) or _json_checksum(host) != meta.get("host_checksum"):
+            raise self._corrupted(step, "checksum mismatch in its host env state")
+        return host
+
     def _check_meta(self, step: int, meta: Any, template: Any, config: TrainConfig) -> None:
         where = self.path(step)
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
@@ -503,6 +526,10 @@ class Checkpoints:
                 f"difference: {first}: saved {meta['layout'].get(first)}, expected "
                 f"{expected.get(first)}); it was written by another cuer_jax version: resume "
                 "it with that version")
+
+
+def _json_checksum(data: Any) -> int:
+    return zlib.crc32(json.dumps(data, sort_keys=True).encode())
 
 
 def write_rows(path: Path, rows: Iterable[dict]) -> None:

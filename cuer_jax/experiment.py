@@ -14,11 +14,10 @@ different layouts). Every other ``key=value`` is applied to every cell after its
 
 Rerunning the same command continues the grid: a cell whose run directory holds a summary and
 metrics up to ``total_steps`` for every seed is skipped; an incomplete one is resumed from its
-latest checkpoint (``resume=``); a jitted run with fewer ``total_steps`` than asked is extended
-the same way. Gymnasium runs cannot resume yet: an incomplete one is moved aside to
-``{cell}.incomplete-{time}`` and started again. A run directory whose config differs from the
-cell's in a key that changes results is an error for that cell (remove it or pick another
-``run_root``).
+latest checkpoint (``resume=``); a run with fewer ``total_steps`` than asked is extended the
+same way (Gymnasium runs too: their checkpoints hold the host envs' state). A run directory
+whose config differs from the cell's in a key that changes results is an error for that cell
+(remove it or pick another ``run_root``).
 
 Exit codes: 0 every cell complete; 2 the experiment cannot be read (nothing ran); 3 some cells
 failed (the others ran; the summary lists them); 4 stopped by SIGINT/SIGTERM (rerun to continue).
@@ -197,24 +196,12 @@ def check_same_run(record: RunRecord | None, config: TrainConfig, run_dir: Path)
 def run_cell(config: TrainConfig, run_dir: Path, record: RunRecord | None, state: str) -> str:
     """Bring one cell to complete; returns what was done. Raises the trainer's errors."""
     from cuer_jax import train
-    from cuer_jax.envs import uses_host_loop
 
     if state == "missing":
         if record is not None:  # a directory without config.yaml: moved aside, not deleted
             run_dir.rename(run_dir.with_name(f"{run_dir.name}.empty-{stamp()}"))
         train.train(config)
         return "ran"
-    if uses_host_loop(config.env.name, config.env.backend):
-        if state == "extend":
-            raise ConfigError(f"{run_dir} finished at {record.config.total_steps} env steps; "
-                              "Gymnasium runs cannot be extended yet: remove it to rerun "
-                              f"with total_steps={config.total_steps}")
-        aside = run_dir.with_name(f"{run_dir.name}.incomplete-{stamp()}")
-        run_dir.rename(aside)
-        print(f"  Gymnasium runs cannot resume: moved the incomplete run to {aside}, "
-              "starting again", file=sys.stderr)
-        train.train(config)
-        return "restarted"
     train.resume(run_dir, resume_overrides(record.config, config))
     return "resumed" if state == "incomplete" else "extended"
 

@@ -15,10 +15,17 @@ So the host does the env step and one transfer each way; metrics accumulate on t
 (``HostEnvState.sums``) and are read once per chunk. The action for step t+1 is chosen after
 the gradient steps of step t, which is the jitted loop's order too. Evaluation runs the
 deterministic policy on separate env instances (``EvalEnvs``), K episodes per seed.
+
+A checkpoint holds the train state as for the jitted loop plus :func:`host_state` (the train
+envs' generators, time-limit counts and simulator states, and the pending action), so a
+resumed run continues bit for bit where the simulator's state can be saved (MuJoCo,
+Pendulum) and restarts the episodes in progress where it cannot (Box2D; see ``gym_env``).
 """
 
 from __future__ import annotations
 
+import base64
+import functools
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -30,7 +37,7 @@ import numpy as np
 
 from cuer_jax import learner as shared
 from cuer_jax.agents import Agent, Transition
-from cuer_jax.build import TrainState, build_agent, build_sampler, map_seeds, seed_keys
+from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, map_seeds, seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import gym_env
 from cuer_jax.learner import Learner
@@ -263,30 +270,71 @@ def start(config: TrainConfig, fns: CompiledHost, envs: gym_env.TrainEnvs
     return state, np.asarray(action).reshape(s * e, spec.action_dim)
 
 
-def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None,
-        resume_from: Callable | None = None, where: Any = None):
-    """Train all seeds on a Gymnasium env to ``total_steps``; same contract as ``loop.run``.
+def state_template(config: TrainConfig) -> TrainState:
+    """Shapes and dtypes of the vmapped train state ``config`` builds (nothing compiled)."""
+    trainer = make_host_train(config)
+    return jax.eval_shape(map_seeds(trainer.init), seed_keys(config.seed, config.seeds))
+
+
+def host_state(envs: gym_env.TrainEnvs, action: np.ndarray) -> dict[str, Any]:
+    """What a checkpoint keeps beside the train state: the train envs' snapshot and the
+    action ``[S*E, A]`` they are about to be sent (JSON-able; bytes as base64)."""
+    action = np.ascontiguousarray(action, np.float32)
+    return {"envs": envs.snapshot(), "action_shape": list(action.shape),
+            "action": base64.b64encode(action.tobytes()).decode("ascii")}
+
+
+def resume(config: TrainConfig, fns: CompiledHost, envs: gym_env.TrainEnvs, state: TrainState,
+           host: dict[str, Any]) -> tuple[TrainState, np.ndarray]:
+    """The restored state and the next env action, the train envs put back as ``host`` saved
+    them. Where the simulator's state could not be saved (``host["envs"]["exact"]`` false)
+    the episodes in progress restart from fresh resets: their returns so far are dropped and
+    the first actions are chosen anew."""
+    s, e, spec = config.seeds, config.env.num_envs, envs.spec
+    envs.reset()
+    fresh = envs.restore(host["envs"])
+    state = jax.device_put(state)
+    if fresh is None:
+        action = np.frombuffer(base64.b64decode(host["action"]), np.float32)
+        return state, action.reshape(host["action_shape"]).copy()
+    env = state.env._replace(episode_return=jnp.zeros_like(state.env.episode_return))
+    state, action = fns.begin(state._replace(env=env), fresh.reshape(s, e, spec.obs_dim))
+    return state, np.asarray(action).reshape(s * e, spec.action_dim)
+
+
+def run(config: TrainConfig, on_chunk: Callable[..., None] | None = None,
+        resume_from: Callable[[TrainState], Restored | None] | None = None, where: Any = None):
+    """Train all seeds on a Gymnasium env to ``total_steps``; same contract as ``loop.run``,
+    except that ``on_chunk`` gets a fourth argument, a function returning :func:`host_state`
+    (for the checkpoint), and ``resume_from`` must hand back that state as
+    :class:`~cuer_jax.build.Restored`'s ``host``.
 
     Each chunk's metrics also carry the host's wall time split, per seed axis:
     ``host/env_seconds`` (env steps + packing) and ``host/device_seconds`` (the jitted calls,
     including the wait for the action) and ``host/eval_seconds``.
     """
-    if resume_from is not None:
-        raise ConfigError("resume is not supported for Gymnasium envs yet (their env state "
-                          "lives on the host, outside the checkpoint): start a new run")
     if where is not None and where.num_seeds != config.seeds:
         raise ConfigError("Gymnasium envs run in one process: leave "
                           "distributed.num_processes at 1")
     trainer = make_host_train(config)
     fns = compile_host(trainer)
     s, e = config.seeds, config.env.num_envs
+    restored = None if resume_from is None else resume_from(
+        jax.eval_shape(fns.init, seed_keys(config.seed, s)))
     envs = make_train_envs(config, trainer.spec)
     eval_envs = gym_env.EvalEnvs(trainer.spec, s * config.eval_episodes,
                                  config.env.episode_length)
     history = []
     try:
-        state, action = start(config, fns, envs)
-        steps = 0
+        if restored is None:
+            (state, action), steps = start(config, fns, envs), 0
+        else:
+            if restored.host is None:
+                raise ConfigError("the checkpoint holds no Gymnasium env state (a cuer_jax "
+                                  "that could not resume host-loop runs wrote it): start a "
+                                  "new run")
+            state, action = resume(config, fns, envs, restored.state, restored.host)
+            steps = restored.steps
         while steps < config.total_steps:
             warm = steps < config.warmup_steps
             step_fn = fns.warmup_step if warm else fns.train_step
@@ -306,10 +354,8 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
                 metrics[key] = np.full((s,), value, np.float32)
             history.append((metrics, returns))
             if on_chunk is not None:
-                on_chunk(state, metrics, returns)
+                on_chunk(state, metrics, returns, functools.partial(host_state, envs, action))
     finally:
         envs.close()
         eval_envs.close()
     return state, history
-
-

@@ -25,7 +25,7 @@ from cuer_jax import learner as shared
 from cuer_jax import replay
 from cuer_jax import sharding as seed_sharding
 from cuer_jax.agents import Agent, Transition
-from cuer_jax.build import TrainState, build_agent, build_sampler, map_seeds, seed_keys
+from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, map_seeds, seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import VecEnv, make_env, uses_host_loop
 from cuer_jax.learner import Learner
@@ -246,17 +246,24 @@ def placement(config: TrainConfig, process_id: int = 0, num_processes: int = 1
         raise ConfigError(f"{err} (config keys seeds, devices)") from None
 
 
+def state_template(config: TrainConfig) -> TrainState:
+    """Shapes and dtypes of the vmapped train state of all ``config.seeds`` (nothing
+    compiled)."""
+    return jax.eval_shape(jax.vmap(make_train(config).init),
+                          seed_keys(config.seed, config.seeds))
+
+
 def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None,
-        resume_from: Callable[[TrainState], tuple[TrainState, int] | None] | None = None,
+        resume_from: Callable[[TrainState], Restored | None] | None = None,
         where: seed_sharding.SeedPlacement | None = None):
     """Train all seeds to ``total_steps`` without any file or terminal output.
 
     ``on_chunk(state, metrics, eval_returns_or_None)`` is called after every chunk (host side).
-    ``resume_from(abstract_state) -> (state, env_steps) | None`` replaces the fresh initial
-    state (a checkpoint restore; ``abstract_state`` holds the shapes and dtypes it must match;
-    None: nothing to restore, start fresh). ``where`` (default: all seeds, over the local
-    devices) selects this process's seeds. Returns the final state and the list of per-chunk
-    host metrics of this call.
+    ``resume_from(abstract_state) -> Restored(state, env_steps) | None`` replaces the fresh
+    initial state (a checkpoint restore; ``abstract_state`` holds the shapes and dtypes it
+    must match; None: nothing to restore, start fresh). ``where`` (default: all seeds, over
+    the local devices) selects this process's seeds. Returns the final state and the list of
+    per-chunk host metrics of this call.
     """
     if uses_host_loop(config.env.name, config.env.backend):
         raise ConfigError(f"env.name={config.env.name} is a Gymnasium env: it trains in the "

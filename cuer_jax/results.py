@@ -16,7 +16,8 @@ if TYPE_CHECKING:
     from cuer_jax.config import TrainConfig
 
 # Host-side timings: they differ between any two runs, so comparisons skip them.
-TIMING_KEYS = ("wall_seconds", "env_steps_per_s", "grad_steps_per_s")
+TIMING_KEYS = ("wall_seconds", "env_steps_per_s", "grad_steps_per_s", "host/env_seconds",
+               "host/device_seconds", "host/eval_seconds")
 
 
 def load_metrics(run_dir: Path | str) -> dict[int, list[dict]]:

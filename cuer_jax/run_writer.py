@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -100,9 +100,11 @@ class RunWriter:
         # The bar moves once per chunk (log_every env steps); the first chunk also compiles.
         self._bar.set_postfix_str(f"compiling; updates every {config.log_every} steps")
 
-    def on_chunk(self, state: Any, metrics: dict, returns: Any) -> None:
+    def on_chunk(self, state: Any, metrics: dict, returns: Any,
+                 host_state: Callable[[], dict] | None = None) -> None:
         """Check, log and (when due) checkpoint one chunk; raises :class:`TrainingError` on
-        non-finite values and :class:`Stopped` once a signal's checkpoint is written."""
+        non-finite values and :class:`Stopped` once a signal's checkpoint is written.
+        ``host_state()`` (the host loop's) is the host envs' state a checkpoint keeps too."""
         now = time.perf_counter()
         try:
             check_finite(metrics, self.seeds, self.first)
@@ -113,7 +115,7 @@ class RunWriter:
         self._write_rows(metrics, returns, extra, steps)
         self.progress = self.progress._replace(steps=steps, wall_seconds=now - self._start)
         if checkpoint_due(self.config, steps) or self.stop_signal():
-            self._save_checkpoint(state, steps)
+            self._save_checkpoint(state, steps, None if host_state is None else host_state())
         postfix = {"sps": f"{extra['env_steps_per_s']:.0f}"}
         if self.progress.eval_returns:
             postfix["eval"] = f"{float(np.mean(self.progress.eval_returns[-1])):.1f}"
@@ -154,7 +156,7 @@ class RunWriter:
                     if isinstance(value, float) and math.isfinite(value):
                         w.add_scalar(key, value, steps)
 
-    def _save_checkpoint(self, state: Any, steps: int) -> None:
+    def _save_checkpoint(self, state: Any, steps: int, host: dict | None) -> None:
         """Save the state with ``progress``, refusing an agent with non-finite parameters."""
         import jax
 
@@ -164,7 +166,7 @@ class RunWriter:
                                 f"{self.first + bad[0]} by env step {steps}: lower the "
                                 "learning rates; "
                                 f"{self.ckpts.last_good()}")
-        self.ckpts.save(state, self.progress, self.config)
+        self.ckpts.save(state, self.progress, self.config, host)
 
     def close(self) -> None:
         """Close the progress bar, the metrics files and the TensorBoard writers."""
@@ -188,7 +190,8 @@ class RunWriter:
                               self.first)
         plot_curve(run_dir / f"learning_curve{suffix}.png", progress.eval_steps, returns,
                    self.title)
-        summary = summarise(config, progress.eval_steps, returns, wall, run_dir, self.seeds)
+        summary = summarise(config, progress.eval_steps, returns, wall, run_dir, self.seeds,
+                            progress.notes)
         (run_dir / f"summary{suffix}.txt").write_text(summary + "\n")
         return summary
 
@@ -275,7 +278,7 @@ def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str) ->
 
 
 def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: float,
-              run_dir: Path, seeds: int) -> str:
+              run_dir: Path, seeds: int, notes: Sequence[str] = ()) -> str:
     mean, half = confidence_interval(returns[-1:], axis=1)
     first_mean = float(np.mean(returns[0]))
     best = int(np.argmax(returns.mean(axis=1)))
@@ -294,5 +297,6 @@ def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: 
         "(compilation included)",
         f"files    config.yaml, summary.txt, metrics_seed*.jsonl, replay_counters.npz, "
         f"learning_curve.png{', tb/' if config.tensorboard else ''}, checkpoints/ in {run_dir}",
+        *(f"note     {note}" for note in notes),
     ]
     return "\n".join(lines)

@@ -33,6 +33,7 @@ from cuer_jax.results import sampler_label
 from cuer_jax.run_writer import RunWriter, Stopped, TrainingError
 
 if TYPE_CHECKING:
+    from cuer_jax.build import Restored
     from cuer_jax.checkpoint import Checkpoints
 
 
@@ -180,12 +181,13 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
 
 
 def _restorer(config: TrainConfig, run_dir: Path, ckpts: Checkpoints, writer: RunWriter
-              ) -> Callable[[Any], tuple[Any, int] | None]:
+              ) -> Callable[[Any], Restored | None]:
     """The trainer's ``resume_from``: the latest checkpoint's state, or None to start from the
     beginning; either way it opens ``writer`` where the run left off."""
+    from cuer_jax.build import Restored
     from cuer_jax.checkpoint import write_text_atomic
 
-    def restore(template: Any) -> tuple[Any, int] | None:
+    def restore(template: Any) -> Restored | None:
         step = ckpts.latest()
         if step is None:
             print(f"resuming {run_dir}: no checkpoint yet, starting from the beginning",
@@ -200,8 +202,15 @@ def _restorer(config: TrainConfig, run_dir: Path, ckpts: Checkpoints, writer: Ru
             write_text_atomic(run_dir / "config.yaml", to_yaml(config))
         print(f"resuming {run_dir} from env step {progress.steps} (checkpoint "
               f"{ckpts.path(step)})", file=sys.stderr)
+        host = ckpts.restore_host(step)
+        if host is not None and not host["envs"]["exact"]:
+            note = (f"resumed at env step {progress.steps}: {config.env.name}'s simulator "
+                    "state cannot be saved, so the episodes in progress restarted from fresh "
+                    "resets")
+            print(note, file=sys.stderr)
+            progress = progress._replace(notes=(*progress.notes, note))
         writer.open(progress)
-        return state, progress.steps
+        return Restored(state, progress.steps, host)
 
     return restore
 

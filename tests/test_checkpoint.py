@@ -28,6 +28,7 @@ from cuer_jax import checkpoint as ck
 from cuer_jax import config as C
 from cuer_jax import loop
 from cuer_jax import train as T
+from cuer_jax.results import TIMING_KEYS
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -37,7 +38,14 @@ ARGS = ["algo=sac", "sampler=per", "total_steps=3000", "warmup_steps=500", "log_
         "eval_every=500", "checkpoint_every=250", "algo.hidden_sizes=[16,16]",
         "buffer_capacity=5000", "batch_size=32", "seeds=2", "eval_episodes=2", "progress=false",
         "tensorboard=false"]
-TIMING = ("wall_seconds", "env_steps_per_s", "grad_steps_per_s")
+# Hopper-v4 through the Gymnasium host loop: 400 env steps in 8 chunks of 50, a checkpoint
+# after each, 2 seeds of one env; TD3 + CUER. Hopper's episodes end early (it falls), so the
+# kills land inside and across episodes.
+HOST_ARGS = ["env=hopper_v4", "total_steps=400", "warmup_steps=100", "log_every=50",
+             "eval_every=200", "checkpoint_every=50", "algo.hidden_sizes=[16,16]",
+             "buffer_capacity=1000", "batch_size=32", "seeds=2", "env.num_envs=1",
+             "eval_episodes=1", "progress=false", "tensorboard=false"]
+TIMING = TIMING_KEYS
 FSIZE_LIMIT_KIB = 16  # above config.yaml and a metrics file, below a checkpoint's files
 
 
@@ -75,11 +83,11 @@ def row_count(run: Path) -> int:
     return path.read_text().count("\n") if path.exists() else -1
 
 
-def assert_same_run(run: Path, reference: Path) -> None:
+def assert_same_run(run: Path, reference: Path, steps: int = 3000) -> None:
     """Bit-identical final state (every leaf) and metrics rows."""
     _, state, progress = ck.load_latest(run)
     _, ref_state, ref_progress = ck.load_latest(reference)
-    assert progress.steps == ref_progress.steps == 3000
+    assert progress.steps == ref_progress.steps == steps
     named, ref_named = ck.named_leaves(state), ck.named_leaves(ref_state)
     assert list(named) == list(ref_named)
     for name in named:
@@ -97,16 +105,14 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "ref"
 
 
-@uses_reference
-def test_sigkill_at_random_points_then_resume_is_bit_identical(
-        tmp_path: Path, reference: Path) -> None:
-    """Kill one run with SIGKILL at several random points (the first before any checkpoint),
-    resuming after each; the final state and metrics equal the uninterrupted run's."""
-    rng = random.Random(20261214)
+def kill_and_resume_chain(args: list[str], tmp_path: Path, targets: list[int],
+                          rng: random.Random) -> Path:
+    """Start ``args`` as run ``chain``, SIGKILL it once ``target`` metric rows are written
+    (plus a random delay) for each target, resuming after each kill. Asserts the run
+    completed after all kills but perhaps the last (the run may finish before it)."""
     run = tmp_path / "chain"
-    targets = [0, *sorted(rng.sample(range(1, 12), 3))]  # metric rows written before the kill
     kills, outputs = 0, []
-    proc = cli([*ARGS, f"run_root={tmp_path}", "run_name=chain"], tmp_path)
+    proc = cli([*args, f"run_root={tmp_path}", "run_name=chain"], tmp_path)
     for target in targets:
         while proc.poll() is None and row_count(run) < target:
             time.sleep(0.01)
@@ -124,11 +130,34 @@ def test_sigkill_at_random_points_then_resume_is_bit_identical(
         code, out = finish(proc)
         outputs.append(out)
     assert code == 0, outputs[-1][-3000:]
-    assert kills >= 3, (targets, [o[-300:] for o in outputs])
+    assert kills >= len(targets) - 1, (targets, [o[-300:] for o in outputs])
     # The first kill came before any checkpoint; later resumes continue from one.
     assert "no checkpoint yet, starting from the beginning" in outputs[1]
     assert any("resuming" in o and "from env step" in o for o in outputs[2:])
-    assert_same_run(run, reference)
+    return run
+
+
+@uses_reference
+def test_sigkill_at_random_points_then_resume_is_bit_identical(
+        tmp_path: Path, reference: Path) -> None:
+    """Kill one run with SIGKILL at several random points (the first before any checkpoint),
+    resuming after each; the final state and metrics equal the uninterrupted run's."""
+    rng = random.Random(20261214)
+    targets = [0, *sorted(rng.sample(range(1, 12), 3))]  # metric rows written before the kill
+    assert_same_run(kill_and_resume_chain(ARGS, tmp_path, targets, rng), reference)
+
+
+def test_gymnasium_mujoco_run_killed_at_random_points_resumes_bit_identical(
+        tmp_path: Path) -> None:
+    """The same for a Gymnasium MuJoCo run (the host loop): its checkpoints hold the host
+    envs' generators, time-limit counts and MjData, so the resumed run ends bit-identical to
+    an uninterrupted one, evaluations included."""
+    code, out = finish(cli([*HOST_ARGS, f"run_root={tmp_path}", "run_name=ref"], tmp_path))
+    assert code == 0, out[-3000:]
+    rng = random.Random(20261221)
+    targets = [0, *sorted(rng.sample(range(1, 7), 3))]  # of 8 chunks
+    run = kill_and_resume_chain(HOST_ARGS, tmp_path, targets, rng)
+    assert_same_run(run, tmp_path / "ref", steps=400)
 
 
 @uses_reference

@@ -151,8 +151,9 @@ def test_runner_skips_complete_cells_resumes_and_extends(tmp_path: Path, monkeyp
 
 
 def test_runner_moves_aside_what_it_cannot_resume(tmp_path: Path, monkeypatch) -> None:
-    """An incomplete Gymnasium run (no resume yet) and a directory without config.yaml are
-    renamed, never deleted, and the cell starts again."""
+    """A directory without config.yaml is renamed, never deleted, and the cell starts again;
+    an incomplete Gymnasium run is resumed like a jitted one (its checkpoints hold the host
+    envs' state)."""
     spec = write_spec(tmp_path / "tiny.yaml", {"gym": ["env=pendulum_v1"], "jax": []})
     root = tmp_path / "runs"
     gym_dir, jax_dir = root / "tiny" / "pointmass__gym", root / "tiny" / "pointmass__jax"
@@ -163,10 +164,11 @@ def test_runner_moves_aside_what_it_cannot_resume(tmp_path: Path, monkeypatch) -
     jax_dir.mkdir()
     (jax_dir / "stray.txt").write_text("x")
     started: list[str] = []
+    resumed: list[tuple[Path, list[str]]] = []
     monkeypatch.setattr(train, "train", lambda cfg: started.append(cfg.run_name))
+    monkeypatch.setattr(train, "resume", lambda run, over: resumed.append((run, over)))
     assert X.main([f"experiment={spec}", f"run_root={root}"]) == 0
-    assert started == ["pointmass__gym", "pointmass__jax"]
+    assert started == ["pointmass__jax"] and resumed == [(gym_dir, [])]
     names = sorted(p.name for p in (root / "tiny").iterdir())
-    assert len(names) == 2 and names[0].startswith("pointmass__gym.incomplete-")
-    assert names[1].startswith("pointmass__jax.empty-")
-    assert (root / "tiny" / names[0] / "metrics_seed0.jsonl").is_file()
+    assert names[0] == "pointmass__gym" and names[1].startswith("pointmass__jax.empty-")
+    assert (root / "tiny" / names[1] / "stray.txt").is_file()

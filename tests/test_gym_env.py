@@ -4,6 +4,8 @@ short learning runs on Gymnasium's Pendulum-v1."""
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import subprocess
 import sys
@@ -209,6 +211,87 @@ def test_every_listed_env_builds_steps_and_rescales() -> None:
         envs.close()
     assert gym_env.env_spec("Humanoid-v4").bounds.high.max() == pytest.approx(0.4)
     assert gym_env.env_spec("Pendulum-v1").bounds.low.min() == pytest.approx(-2.0)
+
+
+@pytest.mark.parametrize("env_id", ["Ant-v4", "Humanoid-v5", "Pendulum-v1",
+                                    "LunarLanderContinuous-v3"])
+def test_train_envs_snapshot_restores_into_fresh_envs(env_id: str) -> None:
+    """A snapshot restored into freshly made envs continues bit for bit (Ant and Humanoid
+    read positions MuJoCo computed in the previous step, so the integration state alone
+    would not do), through episode ends; Box2D restarts its episodes instead, from the
+    restored generators (the same fresh observations every time)."""
+    spec = gym_env.env_spec(env_id, episode_length=25)  # short episodes: resets in the run
+    rng = np.random.default_rng(0)
+    actions = [gym_env.rescale_action(rng.uniform(-1, 1, (2, spec.action_dim)).astype(
+        np.float32), spec.bounds) for _ in range(40)]
+    envs = gym_env.TrainEnvs(spec, 2, [3, 4], 25)
+    envs.reset()
+    for a in actions[:20]:
+        envs.step(a)
+    snapshot = json.loads(json.dumps(envs.snapshot()))  # as a checkpoint stores it
+    after = [envs.step(a) for a in actions[20:]]
+    replays = []
+    for _ in range(2):
+        fresh = gym_env.TrainEnvs(spec, 2, [5, 6], 25)
+        fresh.reset()
+        replays.append((fresh.restore(snapshot), [fresh.step(a) for a in actions[20:]]))
+        fresh.close()
+    (obs_a, steps_a), (obs_b, steps_b) = replays
+    if env_id.startswith("LunarLander"):
+        assert not snapshot["exact"] and obs_a.shape == (2, spec.obs_dim)
+        np.testing.assert_array_equal(obs_a, obs_b)
+        for x, y in zip(steps_a, steps_b, strict=True):
+            for u, v in zip(x, y, strict=True):
+                np.testing.assert_array_equal(u, v)
+    else:
+        assert snapshot["exact"] and obs_a is None
+        assert any(s.truncated.any() for s in after)  # the replay crossed an episode end
+        for x, y in zip(after, steps_a, strict=True):
+            for u, v in zip(x, y, strict=True):
+                np.testing.assert_array_equal(u, v)
+    envs.close()
+    with pytest.raises(ValueError, match="holds 2 sub-envs of"):
+        gym_env.TrainEnvs(spec, 3, [0, 1, 2]).restore(snapshot)
+
+
+def test_box2d_resume_restarts_the_episodes_and_keeps_everything_else(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """LunarLander's world cannot be saved: a resumed run says so once (stderr and summary),
+    restarts the episodes in progress and keeps the rows, the replay and the counters."""
+    from cuer_jax import checkpoint as ck
+    from cuer_jax import train
+
+    run = tmp_path / "ll"
+    args = ["env=lunarlander_continuous_v3", "env.episode_length=100", "total_steps=200",
+            "warmup_steps=100", "log_every=100", "eval_every=200", "algo.hidden_sizes=[16,16]",
+            "buffer_capacity=1000", "batch_size=32", "seeds=1", "env.num_envs=2",
+            "eval_episodes=1", "progress=false", "tensorboard=false", f"run_root={tmp_path}",
+            "run_name=ll"]
+    assert train.main(args) == 0
+    before = (run / "metrics_seed0.jsonl").read_text()
+    capsys.readouterr()
+    assert train.main([f"resume={run}", "total_steps=300"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("LunarLanderContinuous-v3's simulator state cannot be saved, so the "
+                     "episodes in progress restarted from fresh resets") == 1, err
+    assert "note     resumed at env step 200: " in (run / "summary.txt").read_text()
+    assert (run / "metrics_seed0.jsonl").read_text().startswith(before)
+    config, final, progress = ck.load_latest(run)
+    assert progress.steps == 300 and [r["env_steps"] for r in progress.rows[0]] == [
+        100, 200, 300]
+    ckpts = ck.Checkpoints(run, config.keep_checkpoints, read_only=True)
+    at_resume, _ = ckpts.restore(200, host_loop.state_template(config), config)
+    ckpts.close()
+    for old, new in zip(at_resume.storage.data, final.storage.data, strict=True):
+        np.testing.assert_array_equal(old[:, :200], new[:, :200])  # the 200 env steps before
+    assert int(final.env_steps[0]) == 300 and int(final.storage.size[0]) == 300
+
+
+def test_mujoco_state_loader_refuses_other_objects() -> None:
+    import pickle
+
+    with pytest.raises(pickle.UnpicklingError, match="may not hold builtins.eval"):
+        gym_env._MujocoUnpickler(io.BytesIO(pickle.dumps(eval))).load()
 
 
 @pytest.mark.parametrize("overrides,message", [

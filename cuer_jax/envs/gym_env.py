@@ -26,13 +26,26 @@ reproduces exactly. Evaluation uses separate env instances (:class:`EvalEnvs`), 
 seeds derived from the evaluation's env step, stepped with the deterministic policy until
 each has finished one episode.
 
+Resuming: :meth:`TrainEnvs.snapshot` is what a checkpoint keeps of the train sub-envs (each
+one's generator, time-limit counter and simulator state) and :meth:`TrainEnvs.restore` puts it
+back, so a resumed run continues bit for bit. MuJoCo's state is the whole ``MjData`` (its
+pickle, MuJoCo's own serialisation): the integration state alone is not enough, since some
+tasks' rewards read positions MuJoCo computed during the previous step. Box2D's world cannot
+be read out: there the episodes in progress restart from fresh resets (their generators
+continued), and :meth:`TrainEnvs.restore` says so by returning the new observations.
+
 gymnasium, mujoco and Box2D are imported only here, only when such an env is built.
 """
 
 from __future__ import annotations
 
+import base64
 import importlib
+import io
+import json
+import pickle
 import warnings
+import zlib
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -203,8 +216,96 @@ class TrainEnvs:
         trunc = np.asarray(truncated & ~terminated, np.float32)
         return HostStep(obs, next_obs, np.asarray(reward, np.float32), term, trunc)
 
+    def snapshot(self) -> dict[str, Any]:
+        """The sub-envs' state as JSON-able data: per sub-env its generator, its time-limit
+        step count and (where the simulator allows, see :data:`CAPTURE`) its physics."""
+        capture = CAPTURE[GYM_ENVS[self.spec.env_id]]
+        return {"env_id": self.spec.env_id, "num": self.num, "exact": capture is not None,
+                "rng": [json.dumps(env.unwrapped.np_random.bit_generator.state)
+                        for env in self.vec.envs],
+                "elapsed": [_time_limit(env)._elapsed_steps for env in self.vec.envs],
+                "physics": [None if capture is None else _encode(capture[0](env.unwrapped))
+                            for env in self.vec.envs]}
+
+    def restore(self, snapshot: dict[str, Any]) -> np.ndarray | None:
+        """Put the sub-envs back into ``snapshot``'s state (after :meth:`reset`).
+
+        Returns None when every sub-env continues exactly; else (a simulator whose state
+        cannot be saved) every sub-env starts a fresh episode from its restored generator and
+        their observations ``[N, obs_dim]`` float32 are returned."""
+        if (snapshot.get("env_id"), snapshot.get("num")) != (self.spec.env_id, self.num):
+            raise ValueError(f"the checkpoint holds {snapshot.get('num')} sub-envs of "
+                             f"{snapshot.get('env_id')}, this run has {self.num} of "
+                             f"{self.spec.env_id}")
+        capture = CAPTURE[GYM_ENVS[self.spec.env_id]]
+        for env, rng in zip(self.vec.envs, snapshot["rng"], strict=True):
+            env.unwrapped.np_random.bit_generator.state = json.loads(rng)
+        if capture is None or not snapshot["exact"]:
+            obs = [env.reset()[0] for env in self.vec.envs]  # continues each generator
+            return np.asarray(np.stack(obs), np.float32)
+        for env, elapsed, physics in zip(self.vec.envs, snapshot["elapsed"],
+                                         snapshot["physics"], strict=True):
+            _time_limit(env)._elapsed_steps = elapsed
+            capture[1](env.unwrapped, _decode(physics))
+        return None
+
     def close(self) -> None:
         self.vec.close()
+
+
+def _time_limit(env: Any) -> Any:
+    import gymnasium as gym
+
+    while not isinstance(env, gym.wrappers.TimeLimit):
+        env = env.env  # every env here is made by gym.make, which adds a TimeLimit
+    return env
+
+
+def _encode(data: bytes) -> str:
+    return base64.b64encode(zlib.compress(data, 1)).decode("ascii")
+
+
+def _decode(text: str) -> bytes:
+    return zlib.decompress(base64.b64decode(text))
+
+
+class _MujocoUnpickler(pickle.Unpickler):
+    """Unpickles MuJoCo's structs and NumPy arrays only: a checkpoint file cannot make the
+    loader run anything else."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module.split(".")[0] in ("mujoco", "numpy"):
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"a checkpoint's MuJoCo state may not hold {module}.{name}")
+
+
+def _get_mujoco(env: Any) -> bytes:
+    return pickle.dumps(env.data)
+
+
+def _set_mujoco(env: Any, data: bytes) -> None:
+    import mujoco
+
+    mujoco.mj_copyData(env.data, env.model, _MujocoUnpickler(io.BytesIO(data)).load())
+
+
+def _get_array_state(env: Any) -> bytes:
+    out = io.BytesIO()
+    np.save(out, np.asarray(env.state), allow_pickle=False)
+    return out.getvalue()
+
+
+def _set_array_state(env: Any, data: bytes) -> None:
+    env.state = np.load(io.BytesIO(data), allow_pickle=False)
+
+
+# (get, set) of a sub-env's simulator state by the module its task needs (GYM_ENVS); None:
+# the state cannot be read out (Box2D's world), so a resume restarts the episodes.
+CAPTURE: dict[str, tuple[Callable[[Any], bytes], Callable[[Any, bytes], None]] | None] = {
+    "mujoco": (_get_mujoco, _set_mujoco),
+    "gymnasium": (_get_array_state, _set_array_state),  # Pendulum-v1: [angle, velocity]
+    "Box2D": None,
+}
 
 
 class EvalEnvs:
