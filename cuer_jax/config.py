@@ -81,6 +81,16 @@ class TrainConfig:
     run_name: str | None = None  # override the generated directory name
     progress: bool = True  # progress bar on the terminal
     tensorboard: bool = True  # write TensorBoard events to RUN_DIR/tb/
+    # also log the metrics to Weights & Biases: one W&B run per seed, its files in RUN_DIR/wandb/
+    # (needs pip install -e '.[wandb]')
+    wandb: bool = False
+    wandb_project: str = "cuer_jax"  # the W&B project
+    wandb_entity: str | None = None  # the W&B team or user; None = your default entity
+    wandb_group: str | None = None  # the W&B group; None = the run directory's name
+    # offline: write RUN_DIR/wandb/ only (upload later: wandb sync RUN_DIR/wandb); online: stream
+    # to the W&B server as well (needs wandb login)
+    wandb_mode: str = "offline"
+    wandb_tags: list[str] = field(default_factory=list)  # tags of the W&B runs
     # env steps between checkpoints; None = eval_every; 0 = only at the end and on SIGINT/SIGTERM
     checkpoint_every: int | None = None
     keep_checkpoints: int = 3  # the newest N checkpoints are kept in RUN_DIR/checkpoints/
@@ -242,6 +252,7 @@ def load(overrides: list[str] | None = None, config_dir: Path | None = None) -> 
     except (HydraException, OmegaConfBaseException) as err:
         raise ConfigError(_clean_message(err)) from None
     validate(result)
+    check_wandb(result)
     return result
 
 
@@ -353,6 +364,8 @@ def validate(c: TrainConfig) -> None:
              f"checkpoint_every ({c.checkpoint_every}) must be 0 (only at the end) or a "
              f"multiple of log_every ({c.log_every})")
     need(c.keep_checkpoints >= 1, f"keep_checkpoints must be >= 1, got {c.keep_checkpoints}")
+    need(c.wandb_mode in WANDB_MODES,
+         f"wandb_mode must be one of {', '.join(WANDB_MODES)}, got {c.wandb_mode!r}")
     d = c.distributed
     need(d.num_processes >= 1, f"distributed.num_processes must be >= 1, got {d.num_processes}")
     need(0 <= d.process_id < d.num_processes,
@@ -375,6 +388,20 @@ def validate(c: TrainConfig) -> None:
             check_env(c.env.name, c.env.backend)
         except ValueError as err:
             raise ConfigError(f"env: {err} (config keys env.name, env.backend)") from None
+
+
+WANDB_MODES = ("offline", "online")
+
+
+def check_wandb(c: TrainConfig) -> None:
+    """Refuse ``wandb=true`` without the wandb package (found without importing it). Called
+    when a run's config is loaded and by the run writer, not by :func:`validate`: a stored
+    config that logged to W&B stays readable (for the report) where wandb is not installed."""
+    import importlib.util
+
+    if c.wandb and importlib.util.find_spec("wandb") is None:
+        raise ConfigError("wandb=true needs the wandb package, which is not installed: "
+                          "pip install -e '.[wandb]' (or set wandb=false)")
 
 
 def _validate_gym_env(env: EnvConfig) -> None:

@@ -4,13 +4,18 @@
     python -m cuer_jax.experiment experiment=paper_td3 seeds=10 total_steps=300000
     python -m cuer_jax.experiment experiment=pendulum_cpu dry_run=true   # list cells, run nothing
     python -m cuer_jax.experiment experiment=paper_sac only='hopper_v4__*'
+    python -m cuer_jax.experiment experiment=smoke launcher=local launcher.workers=2
+    python -m cuer_jax.experiment experiment=paper_td3 launcher=slurm launcher.partition=gpu
 
 An experiment (``configs/experiment/NAME.yaml``, or a path to such a file) names its axes,
 each a mapping ``label: [override, ...]``; the grid is their Cartesian product, in file order.
 A cell is one ``cuer_jax.train`` run with every seed vmapped in one process, written to
 ``{run_root}/{experiment}/{label}__{label}...`` (``run_root`` defaults to ``runs``). Cells run
-one after another (samplers are not vmapped together: uniform, PER and CUER states have
-different layouts). Every other ``key=value`` is applied to every cell after its own overrides.
+one after another in this process (samplers are not vmapped together: uniform, PER and CUER
+states have different layouts), or as parallel jobs with ``launcher=local`` (processes on this
+machine, one per GPU with ``launcher.gpus=[...]``), ``launcher=submitit_local`` or
+``launcher=slurm`` (``cuer_jax/launchers.py``, ``configs/launcher/``, docs/cluster.md).
+Every other ``key=value`` is applied to every cell after its own overrides.
 
 Rerunning the same command continues the grid: a cell whose run directory holds a summary and
 metrics up to ``total_steps`` for every seed is skipped; an incomplete one is resumed from its
@@ -40,8 +45,9 @@ from omegaconf.errors import OmegaConfBaseException
 from cuer_jax.config import CONFIG_DIR, ConfigError, TrainConfig
 
 EXPERIMENT_DIR = CONFIG_DIR / "experiment"
-# Keys of the experiment command itself; every other key=value goes to each cell.
-OWN_KEYS = ("experiment", "run_root", "dry_run", "only")
+# Keys of the experiment command itself (and launcher.KEY); every other key=value goes to
+# each cell.
+OWN_KEYS = ("experiment", "run_root", "dry_run", "only", "launcher")
 
 
 @dataclass
@@ -193,6 +199,57 @@ def check_same_run(record: RunRecord | None, config: TrainConfig, run_dir: Path)
                           "choose another run_root") from None
 
 
+def assess(run_dir: Path, config: TrainConfig) -> tuple[RunRecord | None, str]:
+    """What ``run_dir`` holds and the cell's :func:`status`; ConfigError if it holds a run
+    with another config (:func:`check_same_run`)."""
+    record = read_run(run_dir)
+    check_same_run(record, config, run_dir)
+    return record, status(record, config)
+
+
+def bring_to_complete(root: Path, experiment: str, cell: str, config: TrainConfig,
+                      dry: bool = False, tag: str = "") -> str:
+    """Bring one cell to complete: the unit every launcher runs, in this process or in a job.
+
+    Holds the cell's lock (``cuer_jax.launchers.cell_lock``) while it reads the run directory
+    and trains. Returns the outcome for the summary: ``complete (skipped)``, what
+    :func:`run_cell` did, ``{state} (dry run)``, ``failed: {why}``, or ``stopped ...`` (a stop
+    signal; the run can be continued by rerunning the command).
+    """
+    import contextlib
+
+    from cuer_jax.checkpoint import CheckpointError
+    from cuer_jax.launchers import CellBusy, cell_lock, lock_path
+    from cuer_jax.train import ForcedStop, Stopped, TrainingError
+
+    run_dir, tag = root / experiment / cell, tag or cell
+    with contextlib.ExitStack() as stack:
+        try:
+            if not dry:
+                stack.enter_context(cell_lock(lock_path(root, experiment, cell)))
+            record, state = assess(run_dir, config)
+        except (ConfigError, CellBusy) as err:
+            print(f"{tag} failed: {err}", file=sys.stderr)
+            return f"failed: {err}"
+        print(f"{tag}: {state}", flush=True)
+        if state == "complete":
+            return "complete (skipped)"
+        if dry:
+            return f"{state} (dry run)"
+        try:
+            return run_cell(config, run_dir, record, state)
+        except (ConfigError, CheckpointError, TrainingError) as err:
+            print(f"  {cell} failed: {err}", file=sys.stderr)
+            return f"failed: {err}"
+        except (Stopped, ForcedStop, KeyboardInterrupt) as err:
+            if str(err):
+                print(err, file=sys.stderr)
+            if isinstance(err, Stopped):  # "stopped by SIGINT after env step N; ..."
+                return str(err).split(";")[0]
+            return ("stopped at once (the last complete checkpoint is kept)"
+                    if isinstance(err, ForcedStop) else "stopped (interrupted)")
+
+
 def run_cell(config: TrainConfig, run_dir: Path, record: RunRecord | None, state: str) -> str:
     """Bring one cell to complete; returns what was done. Raises the trainer's errors."""
     from cuer_jax import train
@@ -213,7 +270,7 @@ def parse_args(argv: list[str]) -> tuple[dict[str, str], list[str]]:
         key, sep, value = item.partition("=")
         if not sep:
             raise ConfigError(f"arguments are key=value, got {item!r} (see --help)")
-        if key in OWN_KEYS:
+        if key in OWN_KEYS or key.startswith("launcher."):
             own[key] = value
         elif key in ("resume", "run_name"):
             raise ConfigError(f"{key}= is set by the experiment for each cell; leave it out")
@@ -226,8 +283,7 @@ def parse_args(argv: list[str]) -> tuple[dict[str, str], list[str]]:
 
 def main(argv: list[str] | None = None) -> int:
     """The CLI (exit codes in the module docstring)."""
-    from cuer_jax.checkpoint import CheckpointError
-    from cuer_jax.train import ForcedStop, Stopped, TrainingError
+    from cuer_jax import launchers
 
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
@@ -241,42 +297,38 @@ def main(argv: list[str] | None = None) -> int:
         cells = select(grid(spec, extra), own.get("only"))
         configs = [cell_config(root, spec, c) for c in cells]  # every cell checked up front
         dry = own.get("dry_run", "false").lower() in ("1", "true", "yes")
+        launcher = launchers.from_args(own)
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
     print(f"experiment {spec.name}: {len(cells)} cell(s) in {root / spec.name}"
           + (f" -- {spec.description}" if spec.description else ""))
     outcome: dict[str, str] = {}
-    for i, (cell, config) in enumerate(zip(cells, configs, strict=True), 1):
-        run_dir = root / spec.name / cell.name
+    jobs = None
+    if dry or launcher.kind == "sequential":  # a dry run starts nothing, whatever the launcher
+        for i, (cell, config) in enumerate(zip(cells, configs, strict=True), 1):
+            what = bring_to_complete(root, spec.name, cell.name, config, dry,
+                                     f"[{i}/{len(cells)}] {cell.name}")
+            if what.startswith("stopped"):
+                print(f"experiment stopped at cell {cell.name}: rerun the same command to "
+                      "continue", file=sys.stderr)
+                return 4
+            outcome[cell.name] = what
+    else:
         try:
-            record = read_run(run_dir)
-            check_same_run(record, config, run_dir)
-            state = status(record, config)
+            outcome, jobs = launchers.dispatch(launcher, root, spec.name, cells, configs)
         except ConfigError as err:
-            outcome[cell.name] = f"failed: {err}"
-            print(f"[{i}/{len(cells)}] {cell.name} failed: {err}", file=sys.stderr)
-            continue
-        print(f"[{i}/{len(cells)}] {cell.name}: {state}", flush=True)
-        if state == "complete":
-            outcome[cell.name] = "complete (skipped)"
-            continue
-        if dry:
-            outcome[cell.name] = f"{state} (dry run)"
-            continue
-        try:
-            outcome[cell.name] = run_cell(config, run_dir, record, state)
-        except (ConfigError, CheckpointError, TrainingError) as err:
-            outcome[cell.name] = f"failed: {err}"
-            print(f"  {cell.name} failed: {err}", file=sys.stderr)
-        except (Stopped, ForcedStop, KeyboardInterrupt) as err:
-            print(f"{err}\nexperiment stopped at cell {cell.name}: rerun the same command to "
-                  "continue", file=sys.stderr)
-            return 4
+            print(f"config error: {err}", file=sys.stderr)
+            return 2
     print(f"\nexperiment {spec.name}:")
     width = max(len(n) for n in outcome)
     for name, what in outcome.items():
         print(f"  {name:<{width}}  {what}")
+    if jobs is not None:
+        print(f"job files and logs: {jobs}")
+    if any(what.startswith("stopped") for what in outcome.values()):
+        print("experiment stopped: rerun the same command to continue", file=sys.stderr)
+        return 4
     failed = [n for n, what in outcome.items() if what.startswith("failed")]
     if failed:
         print(f"{len(failed)} cell(s) failed; fix them and rerun the same command (complete "

@@ -4,14 +4,16 @@ checkpoints as ``loop.run`` hands it each chunk, and the replay counters, the le
 and the summary at the end. The progress bar aside, it prints nothing: messages and the
 summary are the entry point's (``cuer_jax/train.py``).
 
-jax, tqdm, TensorBoard and matplotlib are imported inside the functions that need them, so
-that the CLI can report a config error without importing them.
+jax, tqdm, TensorBoard, W&B and matplotlib are imported inside the functions that need them,
+so that the CLI can report a config error without importing them.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import secrets
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -20,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from cuer_jax import checkpoint
-from cuer_jax.config import TrainConfig
+from cuer_jax.config import ConfigError, TrainConfig, as_dict, check_wandb
 from cuer_jax.results import confidence_interval, sampler_label
 
 if TYPE_CHECKING:
@@ -48,10 +50,11 @@ class Stopped(Exception):
 class RunWriter:
     """This process's outputs in ``run_dir`` for the seeds of ``where``.
 
-    ``open`` starts the metrics files, TensorBoard writers and progress bar (continuing a
-    restored :class:`~cuer_jax.checkpoint.Progress`), ``on_chunk`` is ``loop.run``'s callback,
-    ``close`` ends the files and the bar (also on leaving a ``with`` block), and ``finish``
-    writes the end-of-run files. ``stop_signal()`` names a pending SIGINT/SIGTERM, or is None.
+    ``open`` starts the metrics files, TensorBoard writers, W&B runs and progress bar
+    (continuing a restored :class:`~cuer_jax.checkpoint.Progress`), ``on_chunk`` is
+    ``loop.run``'s callback, ``close`` ends them (also on leaving a ``with`` block), and
+    ``finish`` writes the end-of-run files. ``stop_signal()`` names a pending SIGINT/SIGTERM,
+    or is None.
     """
 
     def __init__(self, config: TrainConfig, run_dir: Path, where: SeedPlacement,
@@ -65,6 +68,8 @@ class RunWriter:
         self.title = f"{config.env.name} / {config.algo.name} / {sampler_label(config)}"
         self._files: list = []
         self._writers: list = []
+        check_wandb(config)  # wandb=true: the package is there, before anything is built
+        self._wandb = _WandbRuns(config, run_dir) if config.wandb else None
         self._bar: Any = None
         self._start = self._last = time.perf_counter()
 
@@ -75,8 +80,8 @@ class RunWriter:
         self.close()
 
     def open(self, restored: checkpoint.Progress | None = None) -> None:
-        """Metrics files, TensorBoard writers and the progress bar, continuing ``restored``
-        (its rows are rewritten and its wall time goes on)."""
+        """Metrics files, TensorBoard writers, W&B runs and the progress bar, continuing
+        ``restored`` (its rows are rewritten and its wall time goes on)."""
         from tqdm import tqdm
 
         if restored is not None:
@@ -95,6 +100,9 @@ class RunWriter:
             self._writers.extend(
                 SummaryWriter(str(self.run_dir / "tb" / f"seed{self.first + i}"),
                               purge_step=purge) for i in range(self.seeds))
+        if self._wandb is not None:
+            for i in range(self.seeds):
+                self._wandb.start(self.first + i, progress.rows[i], self.resuming)
         self._bar = tqdm(total=config.total_steps, initial=progress.steps, unit="step",
                          disable=not config.progress, dynamic_ncols=True, desc=self.title)
         # The bar moves once per chunk (log_every env steps); the first chunk also compiles.
@@ -136,7 +144,8 @@ class RunWriter:
                                      if steps > config.warmup_steps else 0.0)}
 
     def _write_rows(self, metrics: dict, returns: Any, extra: dict, steps: int) -> None:
-        """One row per seed into its metrics file, its TensorBoard events and ``progress``."""
+        """One row per seed into its metrics file, its TensorBoard events, its W&B run and
+        ``progress``."""
         progress = self.progress
         if returns is not None:
             returns = np.asarray(returns)
@@ -151,10 +160,12 @@ class RunWriter:
             progress.rows[i].append(row)
             self._files[i].write(json.dumps(row) + "\n")
             self._files[i].flush()
+            scalars = _scalars(row)
             for w in self._writers[i:i + 1]:
-                for key, value in row.items():
-                    if isinstance(value, float) and math.isfinite(value):
-                        w.add_scalar(key, value, steps)
+                for key, value in scalars.items():
+                    w.add_scalar(key, value, steps)
+            if self._wandb is not None:
+                self._wandb.log(self.first + i, scalars, steps)
 
     def _save_checkpoint(self, state: Any, steps: int, host: dict | None) -> None:
         """Save the state with ``progress``, refusing an agent with non-finite parameters."""
@@ -169,13 +180,19 @@ class RunWriter:
         self.ckpts.save(state, self.progress, self.config, host)
 
     def close(self) -> None:
-        """Close the progress bar, the metrics files and the TensorBoard writers."""
-        if self._bar is not None:
-            self._bar.close()
-        for f in self._files:
-            f.close()
-        for w in self._writers:
-            w.close()
+        """Close the progress bar, the metrics files and the TensorBoard writers, and finish
+        the W&B runs (marked failed when an exception is leaving the ``with`` block)."""
+        failed = sys.exc_info()[0] is not None  # close() runs in __exit__
+        try:
+            if self._bar is not None:
+                self._bar.close()
+            for f in self._files:
+                f.close()
+            for w in self._writers:
+                w.close()
+        finally:
+            if self._wandb is not None:
+                self._wandb.finish(failed)
 
     def finish(self, final_state: Any) -> str:
         """Write the replay counters, the learning curve and the summary; returns the
@@ -208,6 +225,98 @@ def _row(metrics: dict, seed: int, extra: dict) -> dict:
         row[key] = int(v) if np.issubdtype(v.dtype, np.integer) else float(v)
     row.update(extra)
     return row
+
+
+def _scalars(row: dict) -> dict[str, float]:
+    """The row's finite float fields, as TensorBoard and W&B get them (the integer counts
+    and the seed index stay in the metrics files)."""
+    return {k: v for k, v in row.items() if isinstance(v, float) and math.isfinite(v)}
+
+
+class _WandbRuns:
+    """One Weights & Biases run per seed, beside TensorBoard: the same scalars at step =
+    env_steps, files in ``RUN_DIR/wandb/``.
+
+    ``RUN_DIR/wandb/seed{i}.json`` keeps each run's id and the last step it holds, so that a
+    resumed run continues the same W&B runs and logs only the steps they lack: W&B's history
+    cannot be cut back to the checkpoint as TensorBoard's is (purge_step), and the rows a
+    killed run logged after its checkpoint are the ones the resumed run recomputes."""
+
+    def __init__(self, config: TrainConfig, run_dir: Path) -> None:
+        self.config, self.run_dir, self.dir = config, run_dir, run_dir / "wandb"
+        self.runs: dict[int, Any] = {}  # seed -> wandb Run
+        self.kept: dict[int, dict] = {}  # seed -> {id, project, entity, logged_step}
+
+    def start(self, seed: int, rows: list[dict], resuming: bool) -> None:
+        """Start the W&B run of ``seed`` (continue it, ``resuming``) and log the ``rows`` it
+        does not hold yet (a resume that turns W&B on logs the run so far)."""
+        import wandb
+
+        config, name = self.config, self.run_dir.name
+        where = {"project": config.wandb_project, "entity": config.wandb_entity}
+        kept = self._read(seed) if resuming else None
+        if kept is None or {k: kept.get(k) for k in where} != where:
+            kept = {"id": f"{secrets.token_hex(6)}-seed{seed}", **where, "logged_step": -1}
+        self.dir.mkdir(exist_ok=True)
+        try:
+            run = wandb.init(
+                project=config.wandb_project, entity=config.wandb_entity,
+                group=config.wandb_group or name, name=f"{name}/seed{seed}", job_type="train",
+                tags=list(config.wandb_tags), id=kept["id"], resume="allow",
+                config={**as_dict(config), "run_dir": str(self.run_dir.resolve()),
+                        "seed_index": seed},
+                dir=str(self.run_dir), mode=config.wandb_mode, reinit="create_new",
+                # the terminal shows only the progress bar; the summary is in summary.txt
+                settings=wandb.Settings(console="off"))
+        except wandb.errors.Error as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise ConfigError(
+                f"W&B could not start the run of seed {seed} ({first}): wandb_mode=online "
+                "needs `wandb login` (or WANDB_API_KEY) and the W&B server; wandb_mode=offline "
+                f"logs to {self.dir} only (python -m cuer_jax.train resume={self.run_dir} "
+                "wandb_mode=offline)") from None
+        self.runs[seed], self.kept[seed] = run, kept
+        for row in rows:
+            if row["env_steps"] > kept["logged_step"]:
+                run.log(_scalars(row), step=row["env_steps"])
+                kept["logged_step"] = row["env_steps"]
+        self._write(seed)  # the id, before the first chunk
+
+    def log(self, seed: int, scalars: dict[str, float], step: int) -> None:
+        """Log ``scalars`` at ``step`` unless the run of ``seed`` holds that step already."""
+        kept = self.kept[seed]
+        if step > kept["logged_step"]:
+            self.runs[seed].log(scalars, step=step)
+            kept["logged_step"] = step
+            self._write(seed)
+
+    def finish(self, failed: bool) -> None:
+        """Finish every run (exit code 1 when ``failed``); a failure to finish one is raised
+        after the others are finished, unless an exception is already on its way."""
+        errors = []
+        for run in self.runs.values():
+            try:
+                run.finish(exit_code=1 if failed else 0)
+            except Exception as err:
+                errors.append(err)
+        self.runs.clear()
+        if errors and not failed:
+            raise errors[0]
+
+    def _path(self, seed: int) -> Path:
+        return self.dir / f"seed{seed}.json"
+
+    def _read(self, seed: int) -> dict | None:
+        try:
+            kept = json.loads(self._path(seed).read_text())
+        except (OSError, ValueError):
+            return None  # never logged to W&B (or unreadable): a new W&B run
+        ok = isinstance(kept, dict) and isinstance(kept.get("id"), str) and isinstance(
+            kept.get("logged_step"), int)
+        return kept if ok else None
+
+    def _write(self, seed: int) -> None:
+        checkpoint.write_text_atomic(self._path(seed), json.dumps(self.kept[seed]))
 
 
 def check_finite(metrics: dict, seeds: int, first: int = 0) -> None:

@@ -291,7 +291,8 @@ def test_resume_refuses_a_changed_config_naming_the_keys(
     err = capsys.readouterr().err
     assert err == (f"config error: cannot resume {run}: the config differs from its "
                    "config.yaml in algo.actor_lr (0.0003 -> 0.001), batch_size (32 -> 64); "
-                   "only eval_every, checkpoint_every, keep_checkpoints, progress, tensorboard "
+                   "only eval_every, checkpoint_every, keep_checkpoints, progress, tensorboard, "
+                   "wandb, wandb_project, wandb_entity, wandb_group, wandb_mode, wandb_tags "
                    "may change on resume (start a new run to change the others)\n")
     # PER: total_steps sets beta's schedule, so it may not change either.
     assert T.main([f"resume={run}", "total_steps=4000"]) == 2

@@ -1,6 +1,7 @@
 """The documentation cannot rot: every ``python -m cuer_jax.train ...`` and
 ``python -m cuer_jax.experiment ...`` command in README.md and docs/ composes a valid config
-(nothing is trained), and every relative link in the Markdown files resolves."""
+(its launcher's too; nothing is trained), and every relative link in the Markdown files
+resolves."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import pytest
 
 from cuer_jax import config as C
 from cuer_jax import experiment as X
+from cuer_jax import launchers
 
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = [ROOT / "README.md", ROOT / "BENCHMARKS.md", ROOT / "RESULTS.md",
@@ -67,6 +69,7 @@ def test_experiment_commands_compose(where: str, args: list[str]) -> None:
     cells = X.select(X.grid(spec, extra), own.get("only"))
     assert cells
     X.cell_config(Path("/tmp/unused"), spec, cells[0])
+    launchers.from_args(own)  # launcher=NAME and launcher.KEY=VALUE load and type-check
 
 
 def test_relative_links_resolve() -> None:
