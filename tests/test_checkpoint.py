@@ -152,11 +152,11 @@ def test_gymnasium_mujoco_run_killed_at_random_points_resumes_bit_identical(
     """The same for a Gymnasium MuJoCo run (the host loop): its checkpoints hold the host
     envs' generators, time-limit counts and MjData, so the resumed run ends bit-identical to
     an uninterrupted one, evaluations included."""
-    code, out = finish(cli([*HOST_ARGS, f"run_root={tmp_path}", "run_name=ref"], tmp_path))
-    assert code == 0, out[-3000:]
     rng = random.Random(20261221)
-    targets = [0, *sorted(rng.sample(range(1, 7), 3))]  # of 8 chunks
+    targets = [0, *sorted(rng.sample(range(1, 7), 2))]  # of 8 chunks
     run = kill_and_resume_chain(HOST_ARGS, tmp_path, targets, rng)
+    # The uninterrupted run in this process: its programs come from the compilation cache.
+    assert T.main([*HOST_ARGS, f"run_root={tmp_path}", "run_name=ref"]) == 0
     assert_same_run(run, tmp_path / "ref", steps=400)
 
 

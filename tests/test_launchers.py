@@ -154,7 +154,10 @@ def test_local_workers_stop_on_sigint_then_resume(tmp_path: Path, job_env, capsy
     cells are skipped and a clashing config is refused, neither starting a job."""
     runs = tmp_path / "runs"
     args = ["experiment=smoke", f"run_root={runs}", "launcher=local", "launcher.workers=2"]
-    parent = subprocess.Popen([sys.executable, "-m", "cuer_jax.experiment", *args],
+    # Far more steps than the signal leaves them (the programs come from the compilation
+    # cache, so 3000 steps could end before the signal arrives); the rerun asks for 3000.
+    parent = subprocess.Popen([sys.executable, "-m", "cuer_jax.experiment", *args,
+                               "total_steps=30000"],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         wait_for(lambda: all((runs / "smoke" / c / "checkpoints" / "500").is_dir()
@@ -169,7 +172,8 @@ def test_local_workers_stop_on_sigint_then_resume(tmp_path: Path, job_env, capsy
     first = outcomes(out)
     assert set(first) == set(CELLS) and "Traceback" not in out
     for cell, what in first.items():
-        assert re.fullmatch(r"stopped by SIGINT after env step \d+", what), (cell, out[-3000:])
+        stopped = re.fullmatch(r"stopped by SIGINT after env step (\d+)", what)
+        assert stopped and int(stopped.group(1)) < 3000, (cell, out[-3000:])
     jobs = Path(re.search(r"job files and logs: (\S+)", out).group(1))
     assert jobs.parent == runs / ".jobs" / "smoke"
     log = (jobs / "pointmass__cuer.log").read_text()
