@@ -653,14 +653,23 @@ class _StopSignals:
     def __init__(self) -> None:
         self.count = 0
         self._previous: dict[int, Any] = {}
+        self._mask: set[int] | None = None
 
     def __enter__(self) -> _StopSignals:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._previous[sig] = signal.signal(sig, self._handle)
+            if hasattr(signal, "pthread_sigmask"):
+                # A process started with the signals blocked (by a parent that blocked them,
+                # as some job shells and test runners do) would never see a stop, and the
+                # local workers it starts would inherit the block.
+                self._mask = signal.pthread_sigmask(signal.SIG_UNBLOCK,
+                                                    {signal.SIGINT, signal.SIGTERM})
         return self
 
     def __exit__(self, *_: object) -> None:
+        if self._mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, self._mask)
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
 
