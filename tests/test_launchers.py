@@ -154,14 +154,20 @@ def test_local_workers_stop_on_sigint_then_resume(tmp_path: Path, job_env, capsy
     cells are skipped and a clashing config is refused, neither starting a job."""
     runs = tmp_path / "runs"
     args = ["experiment=smoke", f"run_root={runs}", "launcher=local", "launcher.workers=2"]
-    # Far more steps than the signal leaves them (the programs come from the compilation
-    # cache, so 3000 steps could end before the signal arrives); the rerun asks for 3000.
+    # Far more steps than the signal leaves them: the programs come from the compilation
+    # cache, and one cell may be far ahead of the other (its first checkpoints already
+    # rotated out) when the second writes its first; the rerun asks for a little more than
+    # the furthest one reached.
     parent = subprocess.Popen([sys.executable, "-m", "cuer_jax.experiment", *args,
                                "total_steps=30000"],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def checkpointed(cell: str) -> bool:
+        ckpts = runs / "smoke" / cell / "checkpoints"
+        return ckpts.is_dir() and any(p.name.isdigit() for p in ckpts.iterdir())
+
     try:
-        wait_for(lambda: all((runs / "smoke" / c / "checkpoints" / "500").is_dir()
-                             for c in CELLS) or parent.poll() is not None)
+        wait_for(lambda: all(checkpointed(c) for c in CELLS) or parent.poll() is not None)
         parent.send_signal(signal.SIGINT)
         out = parent.communicate(timeout=300)[0]
     finally:
@@ -171,23 +177,27 @@ def test_local_workers_stop_on_sigint_then_resume(tmp_path: Path, job_env, capsy
     assert "experiment stopped: rerun the same command to continue" in out
     first = outcomes(out)
     assert set(first) == set(CELLS) and "Traceback" not in out
+    reached = []
     for cell, what in first.items():
         stopped = re.fullmatch(r"stopped by SIGINT after env step (\d+)", what)
-        assert stopped and int(stopped.group(1)) < 3000, (cell, out[-3000:])
+        assert stopped and int(stopped.group(1)) < 30000, (cell, out[-3000:])
+        reached.append(int(stopped.group(1)))
+    total = max(3000, max(reached) + 500)
     jobs = Path(re.search(r"job files and logs: (\S+)", out).group(1))
     assert jobs.parent == runs / ".jobs" / "smoke"
     log = (jobs / "pointmass__cuer.log").read_text()
     assert "SIGINT received: finishing the current chunk" in log  # one signal, not two
     before = {c: first_row(runs / "smoke" / c) for c in CELLS}
 
+    args = [*args, f"total_steps={total}"]
     code = X.main(args)  # the same command again, in this process
     assert code == 0
     for cell in CELLS:
         run = runs / "smoke" / cell
-        assert steps(run) == [500, 1000, 1500, 2000, 2500, 3000], cell
+        assert steps(run) == list(range(500, total + 1, 500)), cell
         assert first_row(run) == before[cell]  # continued, not restarted
         assert X.status(X.read_run(run), C.load(["env=pointmass", "seeds=2",
-                                                 "total_steps=3000"])) == "complete"
+                                                 f"total_steps={total}"])) == "complete"
     second = sorted((runs / ".jobs" / "smoke").glob("*-local"))[-1]
     assert "from env step" in (second / "pointmass__cuer.log").read_text()
     assert json.loads((second / "pointmass__uniform.result.json").read_text()) == {
