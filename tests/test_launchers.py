@@ -182,7 +182,8 @@ def test_local_workers_stop_on_sigint_then_resume(tmp_path: Path, job_env, capsy
         stopped = re.fullmatch(r"stopped by SIGINT after env step (\d+)", what)
         assert stopped and int(stopped.group(1)) < 30000, (cell, out[-3000:])
         reached.append(int(stopped.group(1)))
-    total = max(3000, max(reached) + 500)
+    # A multiple of 1000: the default log_every of the config the status check loads.
+    total = max(3000, -(-(max(reached) + 500) // 1000) * 1000)
     jobs = Path(re.search(r"job files and logs: (\S+)", out).group(1))
     assert jobs.parent == runs / ".jobs" / "smoke"
     log = (jobs / "pointmass__cuer.log").read_text()
