@@ -57,7 +57,8 @@ def ours(sampler: str, seeds: int, total_steps: int) -> dict:
         state, metrics = (warm if steps < cfg.warmup_steps else train)(state)
         steps += cfg.log_every
         if steps % cfg.eval_every == 0 or steps >= cfg.total_steps:
-            returns.append(evaluate(state.agent, loop.eval_keys(eval_root, seeds, steps)))
+            keys = loop.eval_keys(eval_root, np.arange(seeds), steps)
+            returns.append(evaluate(state.agent, keys))
     returns = np.asarray(jax.device_get(returns))  # [evals, seeds, episodes]
     train_s = time.perf_counter() - t0
     return {"impl": f"cuer_jax td3+{sampler}", "seeds": seeds, "compile_s": compile_s,

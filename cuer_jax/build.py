@@ -82,6 +82,14 @@ def seed_keys(seed: int, seeds: int, first: int = 0, count: int | None = None) -
     return keys[first:first + (seeds - first if count is None else count)]
 
 
+def lane_keys(config: TrainConfig) -> Array:
+    """The key of every lane ``[lanes, 2]``: seed ``i``'s key for each seed of each swept
+    value point (``cuer_jax.sweep``); ``seed_keys`` of all seeds without a sweep."""
+    from cuer_jax import sweep
+
+    return seed_keys(config.seed, config.seeds)[sweep.lane_seeds(config)]
+
+
 def map_seeds(init: Callable[[Array], Any]) -> Callable[[Array], Any]:
     """``init(key) -> state`` over keys ``[S, 2]``: a ``lax.map``, one seed after another.
 

@@ -95,6 +95,9 @@ class TrainConfig:
     checkpoint_every: int | None = None
     keep_checkpoints: int = 3  # the newest N checkpoints are kept in RUN_DIR/checkpoints/
     resume: str | None = None  # a run directory to continue (python -m cuer_jax.train resume=DIR)
+    # numeric settings run as lanes of one program beside the seeds, e.g.
+    # sweep.sampler.initial_quota=[64,256] (several keys: every combination; cuer_jax.sweep)
+    sweep: dict = field(default_factory=dict)
 
 
 # TrainConfig's nested sections of a fixed schema, by key (algo, sampler: see _components).
@@ -243,11 +246,18 @@ def load(overrides: list[str] | None = None, config_dir: Path | None = None) -> 
     if not (config_dir / "config.yaml").exists():
         raise ConfigError(f"no config.yaml in {config_dir}: run from a checkout of cuer_jax "
                           "(pip install -e .) so that configs/ sits next to the package")
+    overrides = list(overrides or [])
+    # sweep.KEY=[...] names keys of other sections, which Hydra's struct mode would refuse
+    # as new keys under `sweep`: merged after composing (cuer_jax.sweep checks them).
+    sweeps = [o for o in overrides if o.startswith("sweep.")]
     try:
         with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
-            cfg = compose(config_name="config", overrides=list(overrides or []))
+            cfg = compose(config_name="config",
+                          overrides=[o for o in overrides if o not in sweeps])
         # Re-merge as a plain dict: a '+key=value' override must not slip past the schema.
         plain = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+        if sweeps:
+            plain = OmegaConf.merge(plain, OmegaConf.from_dotlist(sweeps))
         result = OmegaConf.to_object(_typed(plain))
     except (HydraException, OmegaConfBaseException) as err:
         raise ConfigError(_clean_message(err)) from None
@@ -388,6 +398,10 @@ def validate(c: TrainConfig) -> None:
             check_env(c.env.name, c.env.backend)
         except ValueError as err:
             raise ConfigError(f"env: {err} (config keys env.name, env.backend)") from None
+    if c.sweep:
+        from cuer_jax import sweep
+
+        sweep.check(c)  # every value point is validated as the run it equals
 
 
 WANDB_MODES = ("offline", "online")

@@ -22,10 +22,17 @@ import jax
 import jax.numpy as jnp
 
 from cuer_jax import learner as shared
-from cuer_jax import replay
+from cuer_jax import replay, sweep
 from cuer_jax import sharding as seed_sharding
 from cuer_jax.agents import Agent, Transition
-from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, map_seeds, seed_keys
+from cuer_jax.build import (
+    Restored,
+    TrainState,
+    build_agent,
+    build_sampler,
+    lane_keys,
+    map_seeds,
+)
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import VecEnv, make_env, uses_host_loop
 from cuer_jax.learner import Learner
@@ -230,27 +237,27 @@ def compile_trainer(trainer: Trainer, sharding: jax.sharding.NamedSharding | Non
     )
 
 
-def eval_keys(root: Array, seeds: int, env_steps: int, first: int = 0) -> Array:
-    """Per-seed evaluation keys for the evaluation at ``env_steps`` (a separate stream);
-    global seed indices ``first .. first + seeds - 1``."""
+def eval_keys(root: Array, seed_index: Array, env_steps: int) -> Array:
+    """Per-lane evaluation keys for the evaluation at ``env_steps`` (a separate stream),
+    from each lane's global seed index ``seed_index`` int ``[lanes]``."""
     return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(root, i), env_steps))(
-        jnp.arange(first, first + seeds))
+        jnp.asarray(seed_index))
 
 
 def placement(config: TrainConfig, process_id: int = 0, num_processes: int = 1
               ) -> seed_sharding.SeedPlacement:
     """This process's share of the seeds and their sharding over its local devices."""
     try:
-        return seed_sharding.placement(config.seeds, config.devices, process_id, num_processes)
+        return seed_sharding.placement(sweep.num_lanes(config), config.devices, process_id,
+                                       num_processes)
     except ValueError as err:
         raise ConfigError(f"{err} (config keys seeds, devices)") from None
 
 
 def state_template(config: TrainConfig) -> TrainState:
-    """Shapes and dtypes of the vmapped train state of all ``config.seeds`` (nothing
-    compiled)."""
-    return jax.eval_shape(jax.vmap(make_train(config).init),
-                          seed_keys(config.seed, config.seeds))
+    """Shapes and dtypes of the vmapped train state of all lanes (nothing compiled)."""
+    return jax.eval_shape(jax.vmap(make_train(sweep.program_config(config)).init),
+                          lane_keys(config))
 
 
 def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None,
@@ -269,13 +276,15 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
         raise ConfigError(f"env.name={config.env.name} is a Gymnasium env: it trains in the "
                           "host loop (cuer_jax.runner.run picks the trainer for a config)")
     where = where or placement(config)
-    trainer = make_train(config)
+    trainer = make_train(sweep.program_config(config))  # swept keys: see cuer_jax.sweep
     fns = compile_trainer(trainer, where.sharding)
-    keys = seed_keys(config.seed, config.seeds, where.first_seed, where.num_seeds)
+    lanes = slice(where.first_seed, where.first_seed + where.num_seeds)
+    keys = lane_keys(config)[lanes]
+    seed_index = sweep.lane_seeds(config)[lanes]
     restored = None if resume_from is None else resume_from(
         jax.eval_shape(jax.vmap(trainer.init), keys))
     if restored is None:
-        state, steps = fns.init(keys), 0
+        state, steps = sweep.apply(fns.init(keys), config), 0
     else:
         state, steps = jax.device_put(restored[0], where.sharding), restored[1]
     eval_root = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
@@ -287,7 +296,7 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
         metrics = jax.device_get(metrics)
         returns = None
         if steps % config.eval_every == 0 or steps >= config.total_steps:
-            keys = eval_keys(eval_root, where.num_seeds, steps, where.first_seed)
+            keys = eval_keys(eval_root, seed_index, steps)
             returns = jax.device_get(fns.evaluate(state.agent, keys))
         history.append((metrics, returns))
         if on_chunk is not None:

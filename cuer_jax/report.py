@@ -24,6 +24,7 @@ import argparse
 import contextlib
 import csv
 import math
+import re
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -263,7 +264,9 @@ def score_table(runs: Sequence[Run], names: Sequence[str], last: int
 def sort_key(label: str) -> tuple:
     base = label.split(" ")[0]
     rank = list(KNOWN_COLOURS).index(base) if base in KNOWN_COLOURS else len(KNOWN_COLOURS)
-    return rank, label
+    # Numbers in order (a swept run's "cuer initial_quota=8" before "... =16").
+    parts = re.split(r"(\d+(?:\.\d+)?(?:e-?\d+)?)", label)
+    return rank, [(0, float(p), "") if i % 2 else (1, 0.0, p) for i, p in enumerate(parts)]
 
 
 def colour(label: str, order: Sequence[str]) -> str:
@@ -330,6 +333,33 @@ def load_run(run_dir: Path) -> Run:
                np.asarray(steps), returns, np.asarray(chunks), diags,
                float(np.mean(warm)) if warm else math.nan, load_counters(run_dir),
                {k: OmegaConf.select(OmegaConf.structured(config), k) for k in SETTINGS})
+
+
+def load_runs(run_dir: Path) -> list[Run]:
+    """``load_run``, with a swept run (``cuer_jax.sweep``) split into one Run per value
+    point: its seeds are the point's lanes, its label names the point's values (the buffer
+    size through ``capacity``, as for separate runs of several sizes)."""
+    from cuer_jax import sweep
+    from cuer_jax.checkpoint import stored_config
+
+    run = load_run(run_dir)
+    config = stored_config(run_dir)
+    if not config.sweep:
+        return [run]
+    s = config.seeds
+    out = []
+    for p, point in enumerate(sweep.points(config)):
+        lanes = slice(p * s, (p + 1) * s)
+        shown = {k: v for k, v in point.items() if k != "buffer_capacity"}
+        name = run.sampler + (f" {sweep.label(shown)}" if shown else "")
+        counters = None if run.counters is None else {
+            k: v[lanes] for k, v in run.counters.items()}
+        out.append(run._replace(
+            path=f"{run.path} [{sweep.label(point)}]", sampler=name,
+            capacity=int(point.get("buffer_capacity", run.capacity)),
+            returns=run.returns[lanes], counters=counters,
+            diagnostics={k: v[lanes] for k, v in run.diagnostics.items()}))
+    return out
 
 
 def load_counters(run_dir: Path) -> dict[str, np.ndarray] | None:
@@ -656,7 +686,7 @@ def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, la
 
 
 def main(argv: list[str] | None = None,
-         load: Callable[[Path], Run] = load_run) -> int:
+         load: Callable[[Path], list[Run]] = load_runs) -> int:
     """The CLI (exit codes in the module docstring)."""
     parser = argparse.ArgumentParser(prog="python -m cuer_jax.report", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -688,7 +718,7 @@ def main(argv: list[str] | None = None,
               "pip install -e '.[report]' (rliable 1.2, arch<8, pandas<3)", file=sys.stderr)
         return 2
     try:
-        runs = [load(d) for d in run_dirs(args.run_dirs)]
+        runs = [run for d in run_dirs(args.run_dirs) for run in load(d)]
         path = build_report(runs, out, args.reps, args.seed, args.last)
     except ConfigError as err:
         print(f"report error: {err}", file=sys.stderr)

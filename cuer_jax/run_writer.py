@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cuer_jax import checkpoint
+from cuer_jax import checkpoint, sweep
 from cuer_jax.config import ConfigError, TrainConfig, as_dict, check_wandb
 from cuer_jax.results import confidence_interval, sampler_label
 
@@ -62,8 +62,12 @@ class RunWriter:
                  resuming: bool) -> None:
         self.config, self.run_dir, self.ckpts = config, run_dir, ckpts
         self.stop_signal, self.resuming = stop_signal, resuming
-        # Files are named by the global seed index.
+        # Files are named by the global lane index: the seed index, or in a swept run
+        # (cuer_jax.sweep) lane i = value point i // seeds, seed i % seeds.
         self.seeds, self.first = where.num_seeds, where.first_seed
+        lanes = slice(self.first, self.first + self.seeds)
+        self.lane_seed = [int(s) for s in sweep.lane_seeds(config)[lanes]]
+        self.lane_point = sweep.lane_points(config)[lanes] if config.sweep else None
         self.progress = checkpoint.Progress.empty(self.seeds)
         self.title = f"{config.env.name} / {config.algo.name} / {sampler_label(config)}"
         self._files: list = []
@@ -98,8 +102,8 @@ class RunWriter:
             # purge_step hides events a killed run logged after the checkpoint.
             purge = progress.steps + 1 if self.resuming else None
             self._writers.extend(
-                SummaryWriter(str(self.run_dir / "tb" / f"seed{self.first + i}"),
-                              purge_step=purge) for i in range(self.seeds))
+                SummaryWriter(str(self.run_dir / "tb" / self._tb_name(i)), purge_step=purge)
+                for i in range(self.seeds))
         if self._wandb is not None:
             for i in range(self.seeds):
                 self._wandb.start(self.first + i, progress.rows[i], self.resuming)
@@ -107,6 +111,11 @@ class RunWriter:
                          disable=not config.progress, dynamic_ncols=True, desc=self.title)
         # The bar moves once per chunk (log_every env steps); the first chunk also compiles.
         self._bar.set_postfix_str(f"compiling; updates every {config.log_every} steps")
+
+    def _tb_name(self, i: int) -> str:
+        """``seed3``; in a swept run ``initial_quota=64/seed3``."""
+        seed = f"seed{self.lane_seed[i]}"
+        return seed if self.lane_point is None else f"{sweep.label(self.lane_point[i])}/{seed}"
 
     def on_chunk(self, state: Any, metrics: dict, returns: Any,
                  host_state: Callable[[], dict] | None = None) -> None:
@@ -153,7 +162,10 @@ class RunWriter:
             progress.eval_returns.append(np.nanmean(returns, axis=1).tolist())
         for i in range(self.seeds):
             row = _row(metrics, i, extra)
-            row["seed"] = self.first + i
+            row["seed"] = self.lane_seed[i]
+            if self.lane_point is not None:  # the lane's values, as in the config's keys
+                row["lane"] = self.first + i
+                row.update(self.lane_point[i])
             if returns is not None:
                 row["eval_return_mean"] = float(np.nanmean(returns[i]))
                 row["eval_return_std"] = float(np.nanstd(returns[i]))
@@ -406,6 +418,21 @@ def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: 
         "(compilation included)",
         f"files    config.yaml, summary.txt, metrics_seed*.jsonl, replay_counters.npz, "
         f"learning_curve.png{', tb/' if config.tensorboard else ''}, checkpoints/ in {run_dir}",
+        *_sweep_lines(config, returns),
         *(f"note     {note}" for note in notes),
     ]
     return "\n".join(lines)
+
+
+def _sweep_lines(config: TrainConfig, returns: np.ndarray) -> list[str]:
+    """A swept run's final evaluation per value point (its lanes: ``config.seeds`` each)."""
+    if not config.sweep or returns.shape[1] != sweep.num_lanes(config):
+        return []  # one process of several holds only its lanes
+    s, lines = config.seeds, []
+    for p, point in enumerate(sweep.points(config)):
+        final = returns[-1:, p * s:(p + 1) * s]
+        mean, half = confidence_interval(final, axis=1)
+        lines.append(f"sweep    {sweep.label(point)}: final {float(mean[0]):.1f}"
+                     + (f" +- {float(half[0]):.1f}" if s > 1 else "")
+                     + f" (lanes {p * s}-{(p + 1) * s - 1})")
+    return lines

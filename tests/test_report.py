@@ -232,7 +232,7 @@ def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
     for d in ("a", "b"):
         (tmp_path / d / "config.yaml").write_text("")
     code = R.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "out")],
-                  load=lambda d: runs[Path("/x") / d.name])
+                  load=lambda d: [runs[Path("/x") / d.name]])
     assert code == 2
     err = capsys.readouterr().err
     assert err.startswith("report error:") and "missing: uniform on hopper" in err

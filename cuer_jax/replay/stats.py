@@ -22,6 +22,9 @@ class SlotStats(NamedTuple):
     lifetime_hist: Array  # int32 [H] histogram of completed lifetime use counts
     age_sum: Array  # float32 [] sum over sampled batches of the batch-mean age (window)
     age_batches: Array  # int32 [] batches in the window
+    # int32 [] the ring's length: slots [0, capacity) fill before it wraps. The allocated
+    # length (use_count's) unless a swept run gives this lane a smaller buffer.
+    capacity: Array
 
 
 def init(capacity: int, hist_bins: int = 4096) -> SlotStats:
@@ -32,12 +35,13 @@ def init(capacity: int, hist_bins: int = 4096) -> SlotStats:
         lifetime_hist=jnp.zeros((hist_bins,), jnp.int32),
         age_sum=jnp.zeros((), jnp.float32),
         age_batches=jnp.zeros((), jnp.int32),
+        capacity=jnp.asarray(capacity, jnp.int32),
     )
 
 
 def size(stats: SlotStats) -> Array:
     """Filled slots, int32 [] (ring semantics: slots fill in order before wrapping)."""
-    return jnp.minimum(stats.num_added, stats.use_count.shape[0])
+    return jnp.minimum(stats.num_added, stats.capacity)
 
 
 def scatter_slots(slots: Array) -> tuple[Array, Array]:

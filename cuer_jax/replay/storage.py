@@ -1,4 +1,7 @@
-"""Ring buffer of transitions: a pytree of ``[capacity, ...]`` arrays plus a write cursor."""
+"""Ring buffer of transitions: a pytree of ``[capacity, ...]`` arrays plus a write cursor.
+
+The ring wraps at ``limit`` (int32 ``[]``, at most the allocated capacity): a swept run
+(``cuer_jax.sweep``) gives each lane its own buffer size inside one allocation."""
 
 from __future__ import annotations
 
@@ -17,7 +20,8 @@ class Storage(NamedTuple):
 
     data: PyTree
     cursor: Array  # int32 []
-    size: Array  # int32 [], number of filled slots (<= capacity)
+    size: Array  # int32 [], number of filled slots (<= limit)
+    limit: Array  # int32 [], the ring's length: slots [0, limit) are used, then it wraps
 
 
 def capacity_of(storage: Storage) -> int:
@@ -31,12 +35,13 @@ def init(example: PyTree, capacity: int) -> Storage:
         raise ValueError(f"storage capacity must be >= 1, got {capacity}: raise the capacity")
     data = jax.tree_util.tree_map(
         lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example)
-    return Storage(data, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    zero = jnp.zeros((), jnp.int32)
+    return Storage(data, zero, zero, jnp.asarray(capacity, jnp.int32))
 
 
 def next_slots(storage: Storage, num: int) -> Array:
     """The slots the next ``add`` of ``num`` items will write, int32 ``[num]``."""
-    return (storage.cursor + jnp.arange(num, dtype=jnp.int32)) % capacity_of(storage)
+    return (storage.cursor + jnp.arange(num, dtype=jnp.int32)) % storage.limit
 
 
 def add(storage: Storage, batch: PyTree) -> tuple[Storage, Array]:
@@ -56,9 +61,9 @@ def add(storage: Storage, batch: PyTree) -> tuple[Storage, Array]:
     data = jax.tree_util.tree_map(
         lambda buf, x: buf.at[slots].set(x.astype(buf.dtype), mode="promise_in_bounds"),
         storage.data, batch)
-    cursor = (storage.cursor + num) % capacity
-    size = jnp.minimum(storage.size + num, capacity)
-    return Storage(data, cursor, size), slots
+    cursor = (storage.cursor + num) % storage.limit
+    size = jnp.minimum(storage.size + num, storage.limit)
+    return Storage(data, cursor, size, storage.limit), slots
 
 
 def gather(storage: Storage, indices: Array) -> PyTree:
@@ -77,7 +82,7 @@ def gather_pending(storage: Storage, indices: Array, pending: PyTree) -> PyTree:
     """
     gathered = gather(storage, indices)
     num = jax.tree_util.tree_leaves(pending)[0].shape[0]
-    offset = (indices - storage.cursor) % capacity_of(storage)  # >= 0
+    offset = (indices - storage.cursor) % storage.limit  # >= 0
     hit = offset < num
 
     def patch(old: Array, new: Array) -> Array:

@@ -28,13 +28,13 @@ def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
         raise ReplayConfigError(f"cer over {inner.name!r} with its batches drawn ahead of their "
                                 "TD errors (update_every='iteration') is not built: use "
                                 "update_every='batch'")
-    capacity, batch_size = inner.capacity, inner.batch_size
+    batch_size = inner.batch_size
 
     def newest(state) -> Array:
         """The newest ``num_recent`` slots [num_recent], newest first; before that many
         transitions exist, the oldest one repeated rather than empty slots."""
         slots = state.stats.num_added - 1 - jnp.arange(num_recent, dtype=jnp.int32)
-        return jnp.maximum(slots, 0) % capacity
+        return jnp.maximum(slots, 0) % state.stats.capacity  # the lane's ring length
 
     def with_recent(slots: Array, batch: SampleBatch) -> SampleBatch:
         indices = batch.indices.at[batch_size - num_recent:].set(slots)

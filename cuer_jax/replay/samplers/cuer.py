@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,6 +50,13 @@ from cuer_jax.replay.base import (
 INT32_MAX = 2**31 - 1
 
 
+class CUERHyper(NamedTuple):
+    """CUER's numeric setting, traced: a swept run (``cuer_jax.sweep``) gives each lane its
+    own."""
+
+    initial_quota: Array  # int32 [] K, the quota a new transition gets
+
+
 class CUERState(NamedTuple):
     tree: sumtree.SumTree  # int32 quotas
     quota_added: Array  # int32 [] K * transitions added (wraps past 2**31; compare mod 2**32)
@@ -57,6 +64,7 @@ class CUERState(NamedTuple):
     quota_evicted: Array  # int32 [] quota still held by transitions when overwritten
     fallback_batches: Array  # int32 [] batches drawn uniformly because the total was 0
     stats: slot_stats.SlotStats
+    hyper: CUERHyper
 
 
 def default_quota(batch_size: int, grad_steps: int = 1, num_envs: int = 1) -> int:
@@ -101,9 +109,11 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
     def init() -> CUERState:
         zero = jnp.zeros((), jnp.int32)
         return CUERState(sumtree.init(capacity, jnp.int32, arity), zero, zero, zero, zero,
-                         slot_stats.init(capacity, hist_bins))
+                         slot_stats.init(capacity, hist_bins),
+                         CUERHyper(jnp.asarray(quota, jnp.int32)))
 
     def on_add(state: CUERState, slots: Array) -> CUERState:
+        quota = state.hyper.initial_quota
         index, real = slot_stats.scatter_slots(slots)  # in-place leaf update for E = 1
         left = sumtree.get(state.tree, index) * real  # quota still held by the overwritten slots
         # A delta from what was just read (slots are distinct): exact in int32, and the data
@@ -208,6 +218,8 @@ class CUERConfig(TreeSamplerConfig):
     name: str = "cuer"
     initial_quota: int | None = None  # CUER: quota K; None = batch_size * grad_steps / num_envs
     stratified: bool = False  # plain draws, as the thesis's code
+    # Keys a swept run may vary per lane (sweep.sampler.KEY=[...]): fields of CUERHyper.
+    sweepable: ClassVar[tuple[str, ...]] = ("initial_quota",)
 
     def validate(self, batch_size: int) -> None:
         super().validate(batch_size)

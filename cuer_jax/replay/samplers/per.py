@@ -19,7 +19,7 @@ priority slot can be drawn again within the iteration before its TD error has be
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -44,15 +44,25 @@ from cuer_jax.replay.base import (
 )
 
 
+class PERHyper(NamedTuple):
+    """PER's numeric settings, traced: a swept run (``cuer_jax.sweep``) gives each lane its
+    own."""
+
+    alpha: Array  # float32 [] priority exponent
+    eps: Array  # float32 [] added to |TD error|
+    beta_start: Array  # float32 [] importance exponent at the first batch
+
+
 class PERState(NamedTuple):
     tree: sumtree.SumTree  # float32 priorities
     max_priority: Array  # float32 [] running max, given to new transitions
     num_batches: Array  # int32 [] sampled batches so far (drives the beta schedule)
     nonfinite: Array  # int32 [] NaN/inf TD errors received (never written to the tree)
     stats: slot_stats.SlotStats
+    hyper: PERHyper
 
 
-def beta_at(num_batches: Array, beta_start: float, beta_steps: int) -> Array:
+def beta_at(num_batches: Array, beta_start: Array | float, beta_steps: int) -> Array:
     """Linear beta schedule: ``beta_start`` at 0 batches, 1.0 from ``beta_steps`` on."""
     frac = jnp.minimum(num_batches.astype(jnp.float32) / float(beta_steps), 1.0)
     return beta_start + (1.0 - beta_start) * frac
@@ -87,7 +97,9 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
     def init() -> PERState:
         return PERState(sumtree.init(capacity, jnp.float32, arity), jnp.ones((), jnp.float32),
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
-                        slot_stats.init(capacity, hist_bins))
+                        slot_stats.init(capacity, hist_bins),
+                        PERHyper(*(jnp.asarray(v, jnp.float32)
+                                   for v in (alpha, eps, beta_start))))
 
     def on_add(state: PERState, slots: Array) -> PERState:
         value = jnp.broadcast_to(state.max_priority, slots.shape)
@@ -101,7 +113,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         prob = mass / tot
         n = slot_stats.size(state.stats).astype(jnp.float32)
         count = state.num_batches if batches_before is None else batches_before
-        beta = beta_at(count, beta_start, beta_steps)
+        beta = beta_at(count, state.hyper.beta_start, beta_steps)
         # log-space keeps (N P)^-beta finite for tiny P; normalising by the max gives <= 1.
         log_w = -beta * jnp.log(jnp.maximum(n * prob, 1e-30))
         return jnp.exp(log_w - log_w.max())
@@ -111,10 +123,11 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         return SampleBatch(indices, weights(state, sumtree.get(state.tree, indices),
                                             sumtree.total(state.tree)))
 
-    def raw_priorities(td_error: Array) -> tuple[Array, Array]:
+    def raw_priorities(state: PERState, td_error: Array) -> tuple[Array, Array]:
         """((|delta| + eps) ** alpha, finite), both shaped like ``td_error``."""
         finite = jnp.isfinite(td_error)
-        return (jnp.abs(jnp.where(finite, td_error, 0.0)) + eps) ** alpha, finite
+        h = state.hyper
+        return (jnp.abs(jnp.where(finite, td_error, 0.0)) + h.eps) ** h.alpha, finite
 
     def priorities(state: PERState, indices: Array, td_error: Array) -> Array:
         """The priorities [B] to write for the batch's TD errors."""
@@ -122,7 +135,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
             raise NonFinitePriorityError(
                 "PER received NaN/inf TD errors: the critic diverged; lower the learning rate "
                 "or check rewards/observations")
-        priority, finite = raw_priorities(td_error)
+        priority, finite = raw_priorities(state, td_error)
         # Non-finite entries rewrite the leaf's current value: the tree never sees NaN.
         return jnp.where(finite, priority, sumtree.get(state.tree, indices))
 
@@ -148,7 +161,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         errors [G, B]: use counts and ages, the running max priority, the NaN/inf count.
         (A NaN entry's leaf kept a value already <= the running max, so the max over the
         finite priorities alone is the same.)"""
-        priority, finite = raw_priorities(td_error)
+        priority, finite = raw_priorities(state, td_error)
         top = jnp.where(finite, priority, 0.0).max()
         return state._replace(
             max_priority=jnp.maximum(state.max_priority, top),
@@ -194,7 +207,7 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
             "tree_total": tot,
             "root_error": jnp.abs(tot - leaf_sum) / jnp.maximum(leaf_sum, 1e-30),
             "max_priority": state.max_priority,
-            "beta": beta_at(state.num_batches, beta_start, beta_steps),
+            "beta": beta_at(state.num_batches, state.hyper.beta_start, beta_steps),
             "nonfinite_priorities": state.nonfinite,
         }
 
@@ -230,6 +243,8 @@ class PERConfig(TreeSamplerConfig):
     eps: float = 1e-6  # PER: added to |TD error|
     beta_start: float = 0.4  # PER: importance exponent, annealed to 1 over training
     stratified: bool = True  # one draw per stratum, as the LAP/PAL code
+    # Keys a swept run may vary per lane (sweep.sampler.KEY=[...]): fields of PERHyper.
+    sweepable: ClassVar[tuple[str, ...]] = ("alpha", "eps", "beta_start")
 
     def validate(self, batch_size: int) -> None:
         super().validate(batch_size)
