@@ -133,7 +133,9 @@ def status(record: RunRecord | None, config: TrainConfig) -> str:
     ``incomplete`` (started, not finished)."""
     if record is None or record.config is None:
         return "missing"
-    reached = (len(record.last_steps) == config.seeds
+    from cuer_jax import sweep
+
+    reached = (len(record.last_steps) == sweep.num_lanes(config)  # one file per lane
                and all(s >= config.total_steps for s in record.last_steps.values()))
     if record.finished and reached:
         return "complete"

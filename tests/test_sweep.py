@@ -1,0 +1,119 @@
+"""Sweeps in one program (``cuer_jax.sweep``): lane (value point p, seed s) of a swept run
+equals, bit for bit on CPU, the separate run with p's values and seed s; a swept run's
+outputs label every lane; keys that cannot be traced are refused with the reason."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from cuer_jax import config as C
+from cuer_jax import loop, report, sweep
+from cuer_jax import train as T
+
+# Runs long enough that every buffer in the sweeps wraps (1500 env steps into 600 or 1000
+# slots) and two evaluations happen.
+TINY = ["env=pointmass", "seeds=2", "total_steps=1500", "warmup_steps=500", "log_every=500",
+        "eval_every=500", "eval_episodes=2", "algo.hidden_sizes=[16,16]", "batch_size=32",
+        "buffer_capacity=1000", "tensorboard=false", "progress=false"]
+shares_sweeps = pytest.mark.xdist_group("sweeps")
+
+
+def assert_lanes_equal(swept: C.TrainConfig, point: int, swept_out, separate_out) -> None:
+    """The lanes of ``point`` in the swept run's (state, history) equal the separate run's."""
+    s = swept.seeds
+    lanes = slice(point * s, (point + 1) * s)
+    (state, history), (state1, history1) = swept_out, separate_out
+    for (m, r), (m1, r1) in zip(history, history1, strict=True):
+        assert m.keys() == m1.keys()
+        for key in m:
+            np.testing.assert_array_equal(np.asarray(m[key])[lanes], m1[key], err_msg=key)
+        assert (r is None) == (r1 is None)
+        if r is not None:
+            np.testing.assert_array_equal(np.asarray(r)[lanes], r1)
+    for a, b in zip(jax.tree.leaves(state.agent), jax.tree.leaves(state1.agent), strict=True):
+        np.testing.assert_array_equal(np.asarray(a)[lanes], b)
+
+
+@shares_sweeps
+def test_quota_and_buffer_sweep_lanes_equal_separate_runs() -> None:
+    """CUER's quota x the buffer size (2 x 2 points x 2 seeds = 8 lanes, one program):
+    two points, each differing from the other in both keys, against their separate runs."""
+    swept = C.load([*TINY, "sampler=cuer", "sweep.sampler.initial_quota=[32,128]",
+                    "sweep.buffer_capacity=[600,1000]"])
+    assert sweep.num_lanes(swept) == 8
+    out = loop.run(swept)
+    state = out[0]
+    np.testing.assert_array_equal(state.storage.limit, [600, 600, 1000, 1000] * 2)
+    np.testing.assert_array_equal(state.sampler.hyper.initial_quota, [32] * 4 + [128] * 4)
+    # The lanes learn differently (the sweep is not one value repeated).
+    actor = np.asarray(jax.tree.leaves(state.agent.actor_params)[0])
+    assert not np.array_equal(actor[0], actor[2]) and not np.array_equal(actor[0], actor[4])
+    assert not np.array_equal(actor[0], actor[1])  # seeds differ within a point
+    for p, point in enumerate(sweep.points(swept)):
+        if p in (0, 3):  # (32, 600) and (128, 1000)
+            assert_lanes_equal(swept, p, out, loop.run(sweep.point_config(swept, point)))
+
+
+@shares_sweeps
+def test_per_alpha_sweep_lanes_equal_separate_runs() -> None:
+    swept = C.load([*TINY, "sampler=per", "sweep.sampler.alpha=[0.3,0.9]"])
+    out = loop.run(swept)
+    for p, point in enumerate(sweep.points(swept)):
+        assert_lanes_equal(swept, p, out, loop.run(sweep.point_config(swept, point)))
+
+
+@shares_sweeps
+def test_cli_sweep_labels_lanes_and_report_groups_them(tmp_path: Path, capsys) -> None:
+    """The CLI run of a quota sweep: each metrics row names its lane's value and seed, the
+    TensorBoard runs are per value, the summary gives each value's final return, and the
+    report reads one run per value."""
+    args = [*TINY, "sampler=cuer", "sweep.sampler.initial_quota=[32,128]", "tensorboard=true",
+            f"run_root={tmp_path}", "run_name=quota"]
+    assert T.main(args) == 0
+    run = tmp_path / "quota"
+    for lane, (quota, seed) in enumerate([(32, 0), (32, 1), (128, 0), (128, 1)]):
+        rows = [json.loads(x) for x in (run / f"metrics_seed{lane}.jsonl").read_text()
+                .splitlines()]
+        assert [r["env_steps"] for r in rows] == [500, 1000, 1500]
+        assert {(r["lane"], r["seed"], r["sampler.initial_quota"]) for r in rows} == {
+            (lane, seed, quota)}
+        assert any((run / "tb" / f"initial_quota={quota}" / f"seed{seed}").iterdir())
+    summary = (run / "summary.txt").read_text()
+    assert "sweep    initial_quota=32: final" in summary and "(lanes 2-3)" in summary
+    runs = report.load_runs(run)
+    assert [r.sampler for r in runs] == ["cuer initial_quota=32", "cuer initial_quota=128"]
+    assert [r.returns.shape[0] for r in runs] == [2, 2]
+    assert runs[1].counters["use_count"].shape[0] == 2
+    code = report.main([str(run), "--out", str(tmp_path / "report"), "--reps", "50"])
+    assert code == 0, capsys.readouterr().err
+    assert "cuer initial_quota=128" in (tmp_path / "report" / "report.md").read_text()
+
+
+@pytest.mark.parametrize("override,message", [
+    ("sweep.batch_size=[32,64]", "sweep.batch_size cannot be swept in one program: it sets "
+                                 "the shape of every batch; make it an axis of an experiment"),
+    ("sweep.sampler.name=[per,cuer]", "it picks another sampler (another program)"),
+    ("sweep.sampler.alpha=[0.5]", "sweep.sampler.alpha cannot be swept: sampler.alpha is not "
+                                  "a traced value of this run's program; sweepable with "
+                                  "sampler=cuer: buffer_capacity, sampler.initial_quota"),
+    ("sweep.sampler.initial_quota=8", "sweep.sampler.initial_quota must be a non-empty list"),
+    ("sweep.sampler.initial_quota=[8,8]", "lists a value twice"),
+    ("sweep.buffer_capacity=[16,1000]", "sweep point buffer_capacity=16: batch_size (32) is "
+                                        "larger than buffer_capacity (16)"),
+    ("sweep.sampler.initial_quota=[8,10000000]", "sweep point initial_quota=10000000: "
+                                                 "sampler: capacity x initial_quota"),
+])
+def test_sweep_keys_that_cannot_run_are_refused(override: str, message: str) -> None:
+    with pytest.raises(C.ConfigError) as err:
+        C.load([*TINY, "sampler=cuer", override])
+    assert message in str(err.value)
+
+
+def test_sweep_of_a_host_loop_run_is_refused() -> None:
+    with pytest.raises(C.ConfigError, match="sweep is built for the jitted loop"):
+        C.load(["env=pendulum_v1", "sampler=cuer", "sweep.sampler.initial_quota=[8,16]"])
