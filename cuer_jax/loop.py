@@ -284,7 +284,7 @@ def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] |
     restored = None if resume_from is None else resume_from(
         jax.eval_shape(jax.vmap(trainer.init), keys))
     if restored is None:
-        state, steps = sweep.apply(fns.init(keys), config), 0
+        state, steps = sweep.apply(fns.init(keys), config, trainer.agent), 0
     else:
         state, steps = jax.device_put(restored[0], where.sharding), restored[1]
     eval_root = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)

@@ -6,7 +6,8 @@ of the ``seeds`` seeds as the lanes of one compiled program. Lane ``i`` has poin
 those of seed ``i % seeds`` in a run without the sweep.
 
 A swept setting is a traced value of the train state, never a constant of the program: a
-sampler's ``hyper`` field (the keys its config lists in ``sweepable``) or, for
+field of the agent's or the sampler's ``hyper`` (the keys their configs list in
+``sweepable``; the agent's ``with_hyper`` sets what a value initialises) or, for
 ``buffer_capacity``, the ring length of the storage and of the slot counters (the arrays are
 allocated once, at the largest value; each lane's ring wraps at its own). A run without a
 sweep carries the same values, so on CPU lane (point p, seed s) computes, bit for bit, what
@@ -56,9 +57,10 @@ def flat(sweep: dict | None) -> dict[str, list]:
 
 
 def sweepable_keys(config: TrainConfig) -> list[str]:
-    """The keys this config's sampler and storage can sweep."""
-    own = getattr(type(config.sampler), "sweepable", ())
-    return ["buffer_capacity", *(f"sampler.{name}" for name in own)]
+    """The keys this config's agent, sampler and storage can sweep."""
+    return ["buffer_capacity",
+            *(f"sampler.{name}" for name in getattr(type(config.sampler), "sweepable", ())),
+            *(f"algo.{name}" for name in getattr(type(config.algo), "sweepable", ()))]
 
 
 def swept(config: TrainConfig) -> dict[str, list]:
@@ -72,8 +74,8 @@ def swept(config: TrainConfig) -> dict[str, list]:
                               f"{_NOT_TRACED[key]}; {_HOW}")
         if key not in allowed:
             raise ConfigError(f"sweep.{key} cannot be swept: {key} is not a traced value of "
-                              f"this run's program; sweepable with sampler="
-                              f"{config.sampler.name}: {', '.join(allowed)}")
+                              f"this run's program; sweepable with algo={config.algo.name} "
+                              f"and sampler={config.sampler.name}: {', '.join(allowed)}")
         if not isinstance(values, list) or not values:
             raise ConfigError(f"sweep.{key} must be a non-empty list of values, e.g. "
                               f"sweep.{key}=[1,2], got {values!r}")
@@ -163,28 +165,40 @@ def check(config: TrainConfig) -> None:
             raise ConfigError(f"sweep point {label(point)}: {err}") from None
 
 
-def apply(state: Any, config: TrainConfig) -> Any:
-    """The vmapped train state ``[lanes, ...]`` with each lane's swept values written in."""
+def set_hyper(state: Any, values: dict[str, Any]) -> Any:
+    """``state.hyper`` fields set from config values (cast to each field's dtype)."""
+    import jax.numpy as jnp
+
+    hyper = state.hyper
+    return state._replace(hyper=hyper._replace(**{
+        k: jnp.asarray(np.asarray(v), getattr(hyper, k).dtype) for k, v in values.items()}))
+
+
+def apply(state: Any, config: TrainConfig, agent: Any) -> Any:
+    """The vmapped train state ``[lanes, ...]`` of a fresh run with each lane's swept
+    values written in (``agent``: the run's Agent, whose ``with_hyper`` sets its own)."""
     import jax.numpy as jnp
 
     keys = swept(config)
     if not keys:
         return state
     lanes = lane_points(config)
-
-    def per_lane(key: str, like: Any) -> Any:
-        return jnp.asarray(np.array([p[key] for p in lanes]), like.dtype)
-
-    sampler, storage = state.sampler, state.storage
-    for key in keys:
+    # The config's values as given (float64 / int): each component casts them as its init does.
+    values = {key: np.array([p[key] for p in lanes]) for key in keys}
+    by_section: dict[str, dict[str, Any]] = {"algo": {}, "sampler": {}}
+    for key, v in values.items():
         section, _, name = key.rpartition(".")
-        if key == "buffer_capacity":
-            # Two arrays, not one shared: the chunks donate every leaf of the state.
-            storage = storage._replace(limit=per_lane(key, storage.limit))
-            sampler = sampler._replace(stats=sampler.stats._replace(
-                capacity=per_lane(key, sampler.stats.capacity)))
-        elif section == "sampler":
-            hyper = sampler.hyper
-            sampler = sampler._replace(
-                hyper=hyper._replace(**{name: per_lane(key, getattr(hyper, name))}))
-    return state._replace(sampler=sampler, storage=storage)
+        if section:
+            by_section[section][name] = v
+    sampler, storage, agent_state = state.sampler, state.storage, state.agent
+    if "buffer_capacity" in values:
+        # Two arrays, not one shared: the chunks donate every leaf of the state.
+        limit = values["buffer_capacity"]
+        storage = storage._replace(limit=jnp.asarray(limit, jnp.int32))
+        sampler = sampler._replace(stats=sampler.stats._replace(
+            capacity=jnp.asarray(limit, jnp.int32)))
+    if by_section["sampler"]:
+        sampler = set_hyper(sampler, by_section["sampler"])
+    if by_section["algo"]:
+        agent_state = (agent.with_hyper or set_hyper)(agent_state, by_section["algo"])
+    return state._replace(sampler=sampler, storage=storage, agent=agent_state)

@@ -60,11 +60,19 @@ def test_quota_and_buffer_sweep_lanes_equal_separate_runs() -> None:
 
 
 @shares_sweeps
-def test_per_alpha_sweep_lanes_equal_separate_runs() -> None:
-    swept = C.load([*TINY, "sampler=per", "sweep.sampler.alpha=[0.3,0.9]"])
+def test_per_alpha_and_sac_sweep_lanes_equal_separate_runs() -> None:
+    """PER's alpha x SAC's initial temperature and critic learning rate (an agent setting
+    that only initialises the state, one used in every update)."""
+    swept = C.load([*TINY, "algo=sac", "sampler=per", "sweep.sampler.alpha=[0.3,0.9]",
+                    "sweep.algo.init_alpha=[0.1,1.0]", "sweep.algo.critic_lr=[3e-4,1e-3]"])
     out = loop.run(swept)
+    state = out[0]
+    np.testing.assert_array_equal(state.sampler.hyper.alpha[::2],
+                                  np.float32([0.3] * 4 + [0.9] * 4))
+    assert not np.array_equal(state.agent.log_alpha[0], state.agent.log_alpha[2])
     for p, point in enumerate(sweep.points(swept)):
-        assert_lanes_equal(swept, p, out, loop.run(sweep.point_config(swept, point)))
+        if p in (0, 7):  # every key at its first value, every key at its last
+            assert_lanes_equal(swept, p, out, loop.run(sweep.point_config(swept, point)))
 
 
 @shares_sweeps
@@ -100,7 +108,8 @@ def test_cli_sweep_labels_lanes_and_report_groups_them(tmp_path: Path, capsys) -
     ("sweep.sampler.name=[per,cuer]", "it picks another sampler (another program)"),
     ("sweep.sampler.alpha=[0.5]", "sweep.sampler.alpha cannot be swept: sampler.alpha is not "
                                   "a traced value of this run's program; sweepable with "
-                                  "sampler=cuer: buffer_capacity, sampler.initial_quota"),
+                                  "algo=td3 and sampler=cuer: buffer_capacity, "
+                                  "sampler.initial_quota, algo.actor_lr"),
     ("sweep.sampler.initial_quota=8", "sweep.sampler.initial_quota must be a non-empty list"),
     ("sweep.sampler.initial_quota=[8,8]", "lists a value twice"),
     ("sweep.buffer_capacity=[16,1000]", "sweep point buffer_capacity=16: batch_size (32) is "

@@ -127,8 +127,24 @@ def polyak(online: Any, target: Any, tau: float) -> Any:
     return jax.tree.map(lambda o, t: tau * o + (1.0 - tau) * t, online, target)
 
 
-def critic_step(critic: nn.Module, optimizer: Any, params: Any, opt_state: Any, batch: Any,
-                target: jax.Array, weights: jax.Array):
+def adam(**kwargs: Any) -> optax.GradientTransformation:
+    """Adam's moment scaling on the flattened parameters (one vector per network: one
+    kernel per moment update on a GPU); the learning rate comes with each step
+    (:func:`adam_step`), so it can be a traced value of the state."""
+    return optax.flatten(optax.scale_by_adam(**kwargs))
+
+
+def adam_step(optimizer: optax.GradientTransformation, learning_rate: jax.Array, grads: Any,
+              opt_state: Any, params: Any) -> tuple[Any, Any]:
+    """``params - learning_rate * adam_direction``: ``(params, opt_state)``."""
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    step_size = -learning_rate
+    updates = jax.tree.map(lambda u: step_size * u, updates)
+    return optax.apply_updates(params, updates), opt_state
+
+
+def critic_step(critic: nn.Module, optimizer: Any, learning_rate: jax.Array, params: Any,
+                opt_state: Any, batch: Any, target: jax.Array, weights: jax.Array):
     """One importance-weighted step on the twin critics (shared by TD3 and SAC).
 
     Loss ``mean(w * sum_i (target - Q_i)^2)`` over ``[B]``; returns ``(params, opt_state,
@@ -140,6 +156,5 @@ def critic_step(critic: nn.Module, optimizer: Any, params: Any, opt_state: Any, 
         return jnp.mean(weights * per_sample), q
 
     (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-    updates, opt_state = optimizer.update(grads, opt_state, params)
-    params = optax.apply_updates(params, updates)
+    params, opt_state = adam_step(optimizer, learning_rate, grads, opt_state, params)
     return params, opt_state, loss, q, jnp.max(jnp.abs(target - q), axis=0)

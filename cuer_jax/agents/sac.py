@@ -9,23 +9,33 @@ alpha), one ``log_alpha`` step, and a Polyak update of the target critics.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from cuer_jax import registry
 from cuer_jax.agents.networks import (
     DoubleCritic,
     GaussianActor,
+    adam,
+    adam_step,
     critic_step,
     polyak,
     tanh_gaussian_sample,
 )
-from cuer_jax.agents.types import Agent, AgentConfig, SACState, Transition, need
+from cuer_jax.agents.types import (
+    Agent,
+    AgentConfig,
+    SACHyper,
+    SACState,
+    Transition,
+    hyper_of,
+    need,
+)
 
 
 @dataclass
@@ -36,6 +46,7 @@ class SACConfig(AgentConfig):
     alpha_lr: float = 3e-4  # SAC: learning rate of the temperature
     init_alpha: float = 1.0  # SAC: initial temperature
     target_entropy: float | None = None  # SAC; None = -action_dim
+    sweepable: ClassVar[tuple[str, ...]] = (*AgentConfig.sweepable, "alpha_lr", "init_alpha")
 
     def validate(self) -> None:
         super().validate()
@@ -60,6 +71,11 @@ def sac_target(
     return reward + gamma * (1.0 - terminal) * soft_v
 
 
+def initial_log_alpha(init_alpha: Any) -> jax.Array:
+    """``log(init_alpha)`` of the config's value(s), in float64, rounded to float32."""
+    return jnp.asarray(np.log(np.asarray(init_alpha, np.float64)).astype(np.float32))
+
+
 def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> Agent:
     """Build a SAC :class:`Agent` for ``obs [.., obs_dim]`` and actions ``[.., action_dim]``.
 
@@ -71,10 +87,10 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
     target_entropy = -float(action_dim) if cfg.target_entropy is None else float(cfg.target_entropy)
     actor = GaussianActor(action_dim, tuple(cfg.hidden_sizes))
     critic = DoubleCritic(tuple(cfg.hidden_sizes))
-    # Flattened: one vector per network, so one Adam kernel each on a GPU (see td3.py).
-    actor_opt = optax.flatten(optax.adam(cfg.actor_lr))
-    critic_opt = optax.flatten(optax.adam(cfg.critic_lr))
-    alpha_opt = optax.adam(cfg.alpha_lr)
+    # Flattened: one vector per network, so one Adam kernel each on a GPU (see td3.py); the
+    # learning rates come from state.hyper.
+    actor_opt, critic_opt = adam(), adam()
+    alpha_opt = optax.scale_by_adam()
 
     def init(key: jax.Array) -> SACState:
         """``key -> SACState`` (target critics start as copies; ``log_alpha = log(init_alpha)``)."""
@@ -83,7 +99,7 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
         act = jnp.zeros((1, action_dim), jnp.float32)
         actor_params = actor.init(k_actor, obs)
         critic_params = critic.init(k_critic, obs, act)
-        log_alpha = jnp.asarray(math.log(cfg.init_alpha), jnp.float32)
+        log_alpha = initial_log_alpha(cfg.init_alpha)
         return SACState(
             actor_params=actor_params,
             critic_params=critic_params,
@@ -93,7 +109,17 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
             log_alpha=log_alpha,
             alpha_opt_state=alpha_opt.init(log_alpha),
             step=jnp.zeros((), jnp.int32),
+            hyper=hyper_of(SACHyper, cfg),
         )
+
+    def with_hyper(state: SACState, values: dict[str, Any]) -> SACState:
+        """``state.hyper`` fields set from the config values (any leading lane axes);
+        ``init_alpha`` also sets ``log_alpha`` as ``init`` computes it from the config."""
+        state = state._replace(hyper=state.hyper._replace(
+            **{k: jnp.asarray(np.asarray(v), jnp.float32) for k, v in values.items()}))
+        if "init_alpha" in values:
+            state = state._replace(log_alpha=initial_log_alpha(values["init_alpha"]))
+        return state
 
     def act(
         state: SACState, obs: jax.Array, key: jax.Array, deterministic: bool = False
@@ -123,19 +149,20 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
         weights = jax.lax.stop_gradient(weights.astype(jnp.float32))
         k_next, k_actor = jax.random.split(key)
         alpha = jnp.exp(state.log_alpha)
+        h = state.hyper
 
         # --- critic -------------------------------------------------------------------------
         next_mean, next_log_std = actor.apply(state.actor_params, batch.next_obs)
         next_action, next_log_prob = tanh_gaussian_sample(next_mean, next_log_std, k_next)
         next_q = critic.apply(state.target_critic_params, batch.next_obs, next_action)
         target = sac_target(
-            batch.reward, batch.terminal, next_q[0], next_q[1], next_log_prob, alpha, cfg.gamma
+            batch.reward, batch.terminal, next_q[0], next_q[1], next_log_prob, alpha, h.gamma
         )
         target = jax.lax.stop_gradient(target)
 
         critic_params, critic_opt_state, critic_loss, q, td_error = critic_step(
-            critic, critic_opt, state.critic_params, state.critic_opt_state, batch, target,
-            weights)
+            critic, critic_opt, h.critic_lr, state.critic_params, state.critic_opt_state, batch,
+            target, weights)
 
         # --- actor --------------------------------------------------------------------------
         def actor_loss_fn(params: Any) -> tuple[jax.Array, jax.Array]:
@@ -147,10 +174,8 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
         (actor_loss, log_prob), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
             state.actor_params
         )
-        a_updates, actor_opt_state = actor_opt.update(
-            actor_grads, state.actor_opt_state, state.actor_params
-        )
-        actor_params = optax.apply_updates(state.actor_params, a_updates)
+        actor_params, actor_opt_state = adam_step(actor_opt, h.actor_lr, actor_grads,
+                                                  state.actor_opt_state, state.actor_params)
 
         # --- temperature --------------------------------------------------------------------
         log_prob = jax.lax.stop_gradient(log_prob)
@@ -159,20 +184,19 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
             return -log_alpha * jnp.mean(log_prob + target_entropy)
 
         alpha_loss, alpha_grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
-        al_updates, alpha_opt_state = alpha_opt.update(
-            alpha_grad, state.alpha_opt_state, state.log_alpha
-        )
-        log_alpha = optax.apply_updates(state.log_alpha, al_updates)
+        log_alpha, alpha_opt_state = adam_step(alpha_opt, h.alpha_lr, alpha_grad,
+                                               state.alpha_opt_state, state.log_alpha)
 
         new_state = SACState(
             actor_params=actor_params,
             critic_params=critic_params,
-            target_critic_params=polyak(critic_params, state.target_critic_params, cfg.tau),
+            target_critic_params=polyak(critic_params, state.target_critic_params, h.tau),
             actor_opt_state=actor_opt_state,
             critic_opt_state=critic_opt_state,
             log_alpha=log_alpha,
             alpha_opt_state=alpha_opt_state,
             step=state.step + 1,
+            hyper=h,
         )
         info = {
             "td_error": td_error.astype(jnp.float32),
@@ -185,7 +209,7 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
         }
         return new_state, info
 
-    return Agent(init=init, act=act, update=update)
+    return Agent(init=init, act=act, update=update, with_hyper=with_hyper)
 
 
 registry.register_agent("sac", SACConfig,

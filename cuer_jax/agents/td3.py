@@ -15,15 +15,29 @@ branches computed), still correct.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from cuer_jax import registry
-from cuer_jax.agents.networks import DeterministicActor, DoubleCritic, critic_step, polyak
-from cuer_jax.agents.types import Agent, AgentConfig, TD3State, Transition, need
+from cuer_jax.agents.networks import (
+    DeterministicActor,
+    DoubleCritic,
+    adam,
+    adam_step,
+    critic_step,
+    polyak,
+)
+from cuer_jax.agents.types import (
+    Agent,
+    AgentConfig,
+    TD3Hyper,
+    TD3State,
+    Transition,
+    hyper_of,
+    need,
+)
 
 
 @dataclass
@@ -35,6 +49,8 @@ class TD3Config(AgentConfig):
     noise_clip: float = 0.5  # TD3: clip of that noise
     policy_delay: int = 2  # TD3: critic updates per actor update
     exploration_noise: float = 0.1  # TD3: std of the acting noise
+    sweepable: ClassVar[tuple[str, ...]] = (*AgentConfig.sweepable, "policy_noise",
+                                            "noise_clip", "exploration_noise")
 
     def validate(self) -> None:
         super().validate()
@@ -68,8 +84,7 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
     cfg.validate()
     actor = DeterministicActor(action_dim, tuple(cfg.hidden_sizes))
     critic = DoubleCritic(tuple(cfg.hidden_sizes))
-    actor_opt = optax.flatten(optax.adam(cfg.actor_lr))
-    critic_opt = optax.flatten(optax.adam(cfg.critic_lr))
+    actor_opt, critic_opt = adam(), adam()  # learning rates: state.hyper
 
     def init(key: jax.Array) -> TD3State:
         """``key -> TD3State`` (targets start as copies of the online networks)."""
@@ -87,6 +102,7 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
             critic_opt_state=critic_opt.init(critic_params),
             step=jnp.zeros((), jnp.int32),
             actor_loss=jnp.zeros((), jnp.float32),  # step 0 updates the actor
+            hyper=hyper_of(TD3Hyper, cfg),
         )
 
     def act(
@@ -99,7 +115,8 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
         action = actor.apply(state.actor_params, obs)
         if deterministic:
             return action
-        noise = cfg.exploration_noise * jax.random.normal(key, action.shape, action.dtype)
+        noise = state.hyper.exploration_noise * jax.random.normal(key, action.shape,
+                                                                 action.dtype)
         return jnp.clip(action + noise, -1.0, 1.0)
 
     def update(
@@ -118,19 +135,20 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
             raise ValueError(f"phase must be in [0, policy_delay={cfg.policy_delay}), "
                              f"got {phase}")
         weights = jax.lax.stop_gradient(weights.astype(jnp.float32))
+        h = state.hyper
 
         # --- critic -------------------------------------------------------------------------
-        noise = cfg.policy_noise * jax.random.normal(key, batch.action.shape, jnp.float32)
-        noise = jnp.clip(noise, -cfg.noise_clip, cfg.noise_clip)
+        noise = h.policy_noise * jax.random.normal(key, batch.action.shape, jnp.float32)
+        noise = jnp.clip(noise, -h.noise_clip, h.noise_clip)
         next_action = actor.apply(state.target_actor_params, batch.next_obs)
         next_action = jnp.clip(next_action + noise, -1.0, 1.0)
         next_q = critic.apply(state.target_critic_params, batch.next_obs, next_action)
-        target = td3_target(batch.reward, batch.terminal, next_q[0], next_q[1], cfg.gamma)
+        target = td3_target(batch.reward, batch.terminal, next_q[0], next_q[1], h.gamma)
         target = jax.lax.stop_gradient(target)
 
         critic_params, critic_opt_state, critic_loss, q, td_error = critic_step(
-            critic, critic_opt, state.critic_params, state.critic_opt_state, batch, target,
-            weights)
+            critic, critic_opt, h.critic_lr, state.critic_params, state.critic_opt_state, batch,
+            target, weights)
 
         # --- delayed actor + targets --------------------------------------------------------
         def actor_loss_fn(params: Any) -> jax.Array:
@@ -139,15 +157,13 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
 
         def do_actor(_: None) -> tuple[Any, Any, Any, Any, jax.Array]:
             loss, grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
-            a_updates, a_opt_state = actor_opt.update(
-                grads, state.actor_opt_state, state.actor_params
-            )
-            a_params = optax.apply_updates(state.actor_params, a_updates)
+            a_params, a_opt_state = adam_step(actor_opt, h.actor_lr, grads,
+                                              state.actor_opt_state, state.actor_params)
             return (
                 a_params,
                 a_opt_state,
-                polyak(a_params, state.target_actor_params, cfg.tau),
-                polyak(critic_params, state.target_critic_params, cfg.tau),
+                polyak(a_params, state.target_actor_params, h.tau),
+                polyak(critic_params, state.target_critic_params, h.tau),
                 loss.astype(jnp.float32),
             )
 
@@ -178,6 +194,7 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
             critic_opt_state=critic_opt_state,
             step=state.step + 1,
             actor_loss=actor_loss.astype(jnp.float32),
+            hyper=h,
         )
         info = {
             "td_error": td_error.astype(jnp.float32),

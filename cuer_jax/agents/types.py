@@ -8,9 +8,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import optax
 
 Params = Any  # a flax variable dict, e.g. ``{"params": {...}}``
@@ -36,6 +37,37 @@ class Transition(NamedTuple):
     terminal: jax.Array
 
 
+class TD3Hyper(NamedTuple):
+    """TD3's numeric settings, traced (float32 ``[]`` each): a swept run
+    (``cuer_jax.sweep``) gives each lane its own."""
+
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    gamma: jax.Array
+    tau: jax.Array
+    policy_noise: jax.Array
+    noise_clip: jax.Array
+    exploration_noise: jax.Array
+
+
+class SACHyper(NamedTuple):
+    """SAC's numeric settings, traced (float32 ``[]`` each); ``init_alpha`` only sets the
+    initial ``log_alpha``."""
+
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    alpha_lr: jax.Array
+    gamma: jax.Array
+    tau: jax.Array
+    init_alpha: jax.Array
+
+
+def hyper_of(hyper_type: type, config: Any) -> Any:
+    """``hyper_type`` (a NamedTuple of float32 scalars) filled from the config's fields."""
+    return hyper_type(*(jnp.asarray(getattr(config, name), jnp.float32)
+                        for name in hyper_type._fields))
+
+
 class TD3State(NamedTuple):
     """TD3 learner state (all leaves are arrays).
 
@@ -53,6 +85,7 @@ class TD3State(NamedTuple):
     critic_opt_state: optax.OptState
     step: jax.Array
     actor_loss: jax.Array
+    hyper: TD3Hyper
 
 
 class SACState(NamedTuple):
@@ -71,13 +104,15 @@ class SACState(NamedTuple):
     log_alpha: jax.Array
     alpha_opt_state: optax.OptState
     step: jax.Array
+    hyper: SACHyper
 
 
 AgentState = TD3State | SACState
 
 
 class Agent(NamedTuple):
-    """optax-style bundle of pure functions; all hyperparameters are closed over (static).
+    """optax-style bundle of pure functions; sizes are closed over (static), the numeric
+    settings are traced in ``state.hyper``.
 
     Fields:
         init: ``key -> state``.
@@ -96,12 +131,16 @@ class Agent(NamedTuple):
             every update is the same). Phase 0 may differ from the others; phases 1 ..
             ``update_period - 1`` must be one and the same update (TD3: critic only), which
             the learner relies on to trace fewer copies of it.
+        with_hyper: ``(state, {name: value}) -> state`` with those ``state.hyper`` fields
+            set, and whatever they initialise (SAC's ``log_alpha`` from ``init_alpha``);
+            only right on a freshly initialised state (a swept run's lanes).
     """
 
     init: Callable[[jax.Array], Any]
     act: Callable[[Any, jax.Array, jax.Array, bool], jax.Array]
     update: Callable[..., tuple[Any, dict[str, jax.Array]]]
     update_period: int = 1
+    with_hyper: Callable[[Any, dict[str, Any]], Any] | None = None  # None: set the fields
 
 
 @dataclass
@@ -115,6 +154,8 @@ class AgentConfig:
     critic_lr: float = 3e-4  # Adam learning rate of the twin critics
     gamma: float = 0.99  # discount
     tau: float = 0.005  # Polyak rate of the target networks
+    # Keys a swept run may vary per lane (sweep.algo.KEY=[...]): fields of the state's hyper.
+    sweepable: ClassVar[tuple[str, ...]] = ("actor_lr", "critic_lr", "gamma", "tau")
 
     def validate(self) -> None:
         need(len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),
