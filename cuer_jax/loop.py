@@ -32,6 +32,7 @@ from cuer_jax.build import (
     build_sampler,
     lane_keys,
     map_seeds,
+    seed_keys,  # noqa: F401  (re-exported: loop.seed_keys is the trainers' public name)
 )
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import VecEnv, make_env, uses_host_loop

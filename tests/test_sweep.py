@@ -77,19 +77,25 @@ def test_per_alpha_and_sac_sweep_lanes_equal_separate_runs() -> None:
 
 @shares_sweeps
 def test_cli_sweep_labels_lanes_and_report_groups_them(tmp_path: Path, capsys) -> None:
-    """The CLI run of a quota sweep: each metrics row names its lane's value and seed, the
+    """The CLI run of a quota sweep, stopped at 1000 env steps and resumed to 1500: each
+    metrics row names its lane's value and seed and equals the uninterrupted run's, the
     TensorBoard runs are per value, the summary gives each value's final return, and the
     report reads one run per value."""
-    args = [*TINY, "sampler=cuer", "sweep.sampler.initial_quota=[32,128]", "tensorboard=true",
-            f"run_root={tmp_path}", "run_name=quota"]
-    assert T.main(args) == 0
+    swept = [*TINY, "sampler=cuer", "sweep.sampler.initial_quota=[32,128]"]
+    args = [*swept, "tensorboard=true", f"run_root={tmp_path}", "run_name=quota"]
+    assert T.main([*args, "total_steps=1000"]) == 0
     run = tmp_path / "quota"
+    assert T.main([f"resume={run}", "total_steps=1500"]) == 0
+    _, history = loop.run(C.load(swept))  # uninterrupted
     for lane, (quota, seed) in enumerate([(32, 0), (32, 1), (128, 0), (128, 1)]):
         rows = [json.loads(x) for x in (run / f"metrics_seed{lane}.jsonl").read_text()
                 .splitlines()]
         assert [r["env_steps"] for r in rows] == [500, 1000, 1500]
         assert {(r["lane"], r["seed"], r["sampler.initial_quota"]) for r in rows} == {
             (lane, seed, quota)}
+        for row, (metrics, returns) in zip(rows, history, strict=True):
+            assert all(row[k] == np.asarray(v)[lane].item() for k, v in metrics.items())
+            assert (returns is None) == ("eval_return_mean" not in row)
         assert any((run / "tb" / f"initial_quota={quota}" / f"seed{seed}").iterdir())
     summary = (run / "summary.txt").read_text()
     assert "sweep    initial_quota=32: final" in summary and "(lanes 2-3)" in summary
