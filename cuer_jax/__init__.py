@@ -7,6 +7,12 @@ import os as _os
 # the devices they are sharded over (tests/test_sharding.py). Plain XLA reductions do not.
 # XLA reads the flag when its CPU backend starts: import cuer_jax before running JAX code.
 # The flag exists in jaxlib 0.10-0.12 (pyproject pins jax<0.13; XLA aborts on unknown flags).
-_YNN_FLAG = "xla_cpu_experimental_ynn_fusion_type"
-if _YNN_FLAG not in _os.environ.get("XLA_FLAGS", ""):
-    _os.environ["XLA_FLAGS"] = f"{_os.environ.get('XLA_FLAGS', '')} --{_YNN_FLAG}=".strip()
+# Likewise XLA:CPU's MLIR fusion emitters: the code they emit for a fusion, and so its
+# rounding, depends on the program around it. A traced value where a constant was (a swept
+# setting) then moved a seed's numbers by an ulp between programs that must agree: lazy and
+# every_step resets, one device and several, a swept lane and its separate run. The classic
+# emitters compile each operation the same way whatever surrounds it (same speed here).
+_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": "false"}
+for _flag, _value in _FLAGS.items():
+    if _flag not in _os.environ.get("XLA_FLAGS", ""):
+        _os.environ["XLA_FLAGS"] = f"{_os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()

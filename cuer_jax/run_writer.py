@@ -217,8 +217,12 @@ class RunWriter:
         suffix = f"_process{dist.process_id}" if dist.num_processes > 1 else ""
         write_replay_counters(run_dir / f"replay_counters{suffix}.npz", final_state.sampler,
                               self.first)
+        s = config.seeds
+        groups = [(sweep.label(p), slice(i * s, (i + 1) * s))
+                  for i, p in enumerate(sweep.points(config))] if (
+            config.sweep and returns.shape[1] == sweep.num_lanes(config)) else ()
         plot_curve(run_dir / f"learning_curve{suffix}.png", progress.eval_steps, returns,
-                   self.title)
+                   self.title, groups)
         summary = summarise(config, progress.eval_steps, returns, wall, run_dir, self.seeds,
                             progress.notes)
         (run_dir / f"summary{suffix}.txt").write_text(summary + "\n")
@@ -371,23 +375,30 @@ def write_replay_counters(path: Path, sampler_state: Any, first_seed: int) -> No
         seed=np.arange(first_seed, first_seed + use_count.shape[0], dtype=np.int32))
 
 
-def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str) -> None:
+def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str,
+               groups: Sequence[tuple[str, slice]] = ()) -> None:
     """``returns`` [evals, seeds]: mean over seeds, with a band: the 95% Student-t interval
-    from ``MIN_SEEDS_FOR_INTERVAL`` seeds on, the seeds' min..max below that."""
+    from ``MIN_SEEDS_FOR_INTERVAL`` seeds on, the seeds' min..max below that. ``groups``
+    (a swept run's value points: label, lanes): one line per group instead."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    seeds = returns.shape[1]
-    mean, half = confidence_interval(returns, axis=1)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    ax.plot(steps, mean, lw=2, label=f"mean over {seeds} seed(s)")
-    if seeds >= MIN_SEEDS_FOR_INTERVAL:
-        ax.fill_between(steps, mean - half, mean + half, alpha=0.25, label="95% t-interval")
-    elif seeds > 1:
-        ax.fill_between(steps, returns.min(axis=1), returns.max(axis=1), alpha=0.25,
-                        label=f"min..max of {seeds} seeds")
+    for name, lanes in groups or [("", slice(None))]:
+        part = returns[:, lanes]
+        seeds = part.shape[1]
+        mean, half = confidence_interval(part, axis=1)
+        line, = ax.plot(steps, mean, lw=2,
+                        label=f"{name + ': ' if name else ''}mean over {seeds} seed(s)")
+        if seeds >= MIN_SEEDS_FOR_INTERVAL:
+            ax.fill_between(steps, mean - half, mean + half, alpha=0.2, color=line.get_color(),
+                            label=None if name else "95% t-interval")
+        elif seeds > 1:
+            ax.fill_between(steps, part.min(axis=1), part.max(axis=1), alpha=0.2,
+                            color=line.get_color(),
+                            label=None if name else f"min..max of {seeds} seeds")
     ax.set_xlabel("env steps")
     ax.set_ylabel("evaluation return")
     ax.set_title(title)

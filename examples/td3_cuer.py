@@ -146,6 +146,10 @@ def make_train(c: dict):
         env_state, _ = env.reset(k_env)
         carry = (agent.init(k_agent), sampler.init(), storage.init(example, c["buffer_capacity"]),
                  env_state, rng)
+        # The settings in the states (learning rates, quota, ...) stay run-time values, as
+        # in the trainer, whose init is a program of its own: without the barrier XLA would
+        # compile them into the loops as constants, which rounds some products differently.
+        carry = jax.lax.optimization_barrier(carry)
         carry, _ = jax.lax.scan(warmup_iteration, carry, None, c["warmup_steps"] // e)
         iterations = jnp.arange((c["total_steps"] - c["warmup_steps"]) // e, dtype=jnp.int32)
         carry, _ = jax.lax.scan(train_iteration, carry, iterations)

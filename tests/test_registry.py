@@ -38,7 +38,7 @@ def build_recent(config: RecentConfig, sizes: replay.ReplaySizes) -> replay.Samp
     def sample(state, key):
         window = jnp.minimum(slot_stats.size(state.stats), config.window)
         back = jax.random.randint(key, (batch,), 0, jnp.maximum(window, 1), jnp.int32)
-        indices = (state.stats.num_added - 1 - back) % capacity
+        indices = (state.stats.num_added - 1 - back) % state.stats.capacity
         return replay.SampleBatch(indices, jnp.ones((batch,), jnp.float32))
 
     return replay.Sampler(
