@@ -415,16 +415,21 @@ def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: 
     first_mean = float(np.mean(returns[0]))
     best = int(np.argmax(returns.mean(axis=1)))
     per_seed = ", ".join(f"{r:.1f}" for r in returns[-1])
+    points = len(sweep.points(config))
+    # A swept run's lanes: value points x seeds (its sweep lines give each point's result).
+    runs = (f"{seeds} seed(s)" if points == 1 else
+            f"{points} value points x {config.seeds} seed(s) = {seeds} lanes")
+    over = "seeds" if points == 1 else "lanes, all points together"
     lines = [
         f"run      {run_dir}",
         f"task     {config.env.name} | {config.algo.name} | {sampler_label(config)} | "
-        f"{seeds} seed(s) | {config.total_steps} env steps each",
+        f"{runs} | {config.total_steps} env steps each",
         f"eval     first ({steps[0]} steps): {first_mean:.1f}   "
         f"final ({steps[-1]} steps): {float(mean[0]):.1f}"
-        + (f" +- {float(half[0]):.1f} (95% t-interval over {seeds} seeds)" if seeds > 1
+        + (f" +- {float(half[0]):.1f} (95% t-interval over {seeds} {over})" if seeds > 1
            else " (one seed: no interval)"),
         f"best     {float(returns[best].mean()):.1f} at {steps[best]} steps",
-        f"seeds    final returns: {per_seed}",
+        f"{'seeds' if points == 1 else 'lanes'}    final returns: {per_seed}",
         f"time     {wall:.0f} s, {config.total_steps * seeds / wall:.0f} env-steps/s "
         "(compilation included)",
         f"files    config.yaml, summary.txt, metrics_seed*.jsonl, replay_counters.npz, "

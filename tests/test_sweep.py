@@ -98,6 +98,7 @@ def test_cli_sweep_labels_lanes_and_report_groups_them(tmp_path: Path, capsys) -
             assert (returns is None) == ("eval_return_mean" not in row)
         assert any((run / "tb" / f"initial_quota={quota}" / f"seed{seed}").iterdir())
     summary = (run / "summary.txt").read_text()
+    assert "| 2 value points x 2 seed(s) = 4 lanes |" in summary
     assert "sweep    initial_quota=32: final" in summary and "(lanes 2-3)" in summary
     runs = report.load_runs(run)
     assert [r.sampler for r in runs] == ["cuer initial_quota=32", "cuer initial_quota=128"]
