@@ -39,14 +39,24 @@ def assert_lanes_equal(swept: C.TrainConfig, point: int, swept_out, separate_out
         np.testing.assert_array_equal(np.asarray(a)[lanes], b)
 
 
+# CUER's quota x the buffer size: 2 x 2 points x 2 seeds = 8 lanes in one program.
+QUOTA_BUFFER = [*TINY, "sampler=cuer", "sweep.sampler.initial_quota=[32,128]",
+                "sweep.buffer_capacity=[600,1000]"]
+
+
+@pytest.fixture(scope="module")
+def quota_buffer_run():
+    """The swept run, once for the tests below (one xdist worker runs them)."""
+    return loop.run(C.load(QUOTA_BUFFER))
+
+
 @shares_sweeps
-def test_quota_and_buffer_sweep_lanes_equal_separate_runs() -> None:
-    """CUER's quota x the buffer size (2 x 2 points x 2 seeds = 8 lanes, one program):
-    two points, each differing from the other in both keys, against their separate runs."""
-    swept = C.load([*TINY, "sampler=cuer", "sweep.sampler.initial_quota=[32,128]",
-                    "sweep.buffer_capacity=[600,1000]"])
+def test_quota_and_buffer_sweep_lanes_equal_separate_runs(quota_buffer_run) -> None:
+    """Two points, each differing from the other in both keys, against their separate
+    runs."""
+    swept = C.load(QUOTA_BUFFER)
     assert sweep.num_lanes(swept) == 8
-    out = loop.run(swept)
+    out = quota_buffer_run
     state = out[0]
     np.testing.assert_array_equal(state.storage.limit, [600, 600, 1000, 1000] * 2)
     np.testing.assert_array_equal(state.sampler.hyper.initial_quota, [32] * 4 + [128] * 4)
@@ -76,37 +86,44 @@ def test_per_alpha_and_sac_sweep_lanes_equal_separate_runs() -> None:
 
 
 @shares_sweeps
-def test_cli_sweep_labels_lanes_and_report_groups_them(tmp_path: Path, capsys) -> None:
-    """The CLI run of a quota sweep, stopped at 1000 env steps and resumed to 1500: each
-    metrics row names its lane's value and seed and equals the uninterrupted run's, the
-    TensorBoard runs are per value, the summary gives each value's final return, and the
-    report reads one run per value."""
-    swept = [*TINY, "sampler=cuer", "sweep.sampler.initial_quota=[32,128]"]
-    args = [*swept, "tensorboard=true", f"run_root={tmp_path}", "run_name=quota"]
+def test_cli_sweep_labels_lanes_and_report_groups_them(tmp_path: Path, quota_buffer_run,
+                                                       capsys) -> None:
+    """The CLI run of the quota x buffer sweep, stopped at 1000 env steps and resumed to
+    1500 (its programs come from the compilation cache): each metrics row names its lane's
+    values and seed and equals the uninterrupted run's, the TensorBoard runs are per value
+    point, the summary gives each point's final return, and the report reads one run per
+    point."""
+    args = [*QUOTA_BUFFER, "tensorboard=true", f"run_root={tmp_path}", "run_name=quota"]
     assert T.main([*args, "total_steps=1000"]) == 0
     run = tmp_path / "quota"
     assert T.main([f"resume={run}", "total_steps=1500"]) == 0
-    _, history = loop.run(C.load(swept))  # uninterrupted
-    for lane, (quota, seed) in enumerate([(32, 0), (32, 1), (128, 0), (128, 1)]):
+    _, history = quota_buffer_run  # uninterrupted
+    lanes = [(quota, size, seed) for quota in (32, 128) for size in (600, 1000)
+             for seed in (0, 1)]
+    for lane, (quota, size, seed) in enumerate(lanes):
         rows = [json.loads(x) for x in (run / f"metrics_seed{lane}.jsonl").read_text()
                 .splitlines()]
         assert [r["env_steps"] for r in rows] == [500, 1000, 1500]
-        assert {(r["lane"], r["seed"], r["sampler.initial_quota"]) for r in rows} == {
-            (lane, seed, quota)}
+        assert {(r["lane"], r["seed"], r["sampler.initial_quota"], r["buffer_capacity"])
+                for r in rows} == {(lane, seed, quota, size)}
         for row, (metrics, returns) in zip(rows, history, strict=True):
             assert all(row[k] == np.asarray(v)[lane].item() for k, v in metrics.items())
             assert (returns is None) == ("eval_return_mean" not in row)
-        assert any((run / "tb" / f"initial_quota={quota}" / f"seed{seed}").iterdir())
+        label = f"initial_quota={quota},buffer_capacity={size}"
+        assert any((run / "tb" / label / f"seed{seed}").iterdir())
     summary = (run / "summary.txt").read_text()
-    assert "| 2 value points x 2 seed(s) = 4 lanes |" in summary
-    assert "sweep    initial_quota=32: final" in summary and "(lanes 2-3)" in summary
+    assert "| 4 value points x 2 seed(s) = 8 lanes |" in summary
+    assert ("sweep    initial_quota=128,buffer_capacity=600: final" in summary
+            and "(lanes 4-5)" in summary)
     runs = report.load_runs(run)
-    assert [r.sampler for r in runs] == ["cuer initial_quota=32", "cuer initial_quota=128"]
-    assert [r.returns.shape[0] for r in runs] == [2, 2]
+    assert [(r.sampler, r.capacity) for r in runs] == [
+        ("cuer initial_quota=32", 600), ("cuer initial_quota=32", 1000),
+        ("cuer initial_quota=128", 600), ("cuer initial_quota=128", 1000)]
+    assert [r.returns.shape[0] for r in runs] == [2] * 4
     assert runs[1].counters["use_count"].shape[0] == 2
     code = report.main([str(run), "--out", str(tmp_path / "report"), "--reps", "50"])
     assert code == 0, capsys.readouterr().err
-    assert "cuer initial_quota=128" in (tmp_path / "report" / "report.md").read_text()
+    assert "cuer initial_quota=128 600" in (tmp_path / "report" / "report.md").read_text()
 
 
 @pytest.mark.parametrize("override,message", [
