@@ -10,6 +10,7 @@
 #                                             and summaries to $OUT/fidelity_runs.tar.gz)
 #                                             fidelity_rejax (rejax's TD3, 16 seeds, 2^20 steps)
 #                                             paper_feasibility (paper=td3_hopper, CUER, 10 seeds)
+#                                             sweep (benchmarks/sweep.py on brax hopper)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
 # project's other packages: wheels in .whl/ (benchmarks/device_wheels.sh fetches them on a
 # machine with internet access; copy .whl/ there with the checkout) are installed into
@@ -75,6 +76,8 @@ for stage in "$@"; do
           run fidelity ${LIMIT:-560} python3 -m cuer_jax.experiment experiment=brax_td3_rejax \
           "only=${CELLS:-hopper__*}" run_root=/tmp/runs tensorboard=false
           python3 benchmarks/pack_runs.py /tmp/runs/brax_td3_rejax "$OUT/fidelity_runs.tar.gz" ;;
+    sweep) run sweep 560 python3 benchmarks/sweep.py --env hopper --steps 65536 --extra \
+          "env.num_envs=128 grad_steps=128 batch_size=256 buffer_capacity=262144 algo.hidden_sizes=[64,64] warmup_steps=8192 log_every=8192 eval_every=65536 eval_episodes=10 tensorboard=false progress=false" ;;  # 4 quotas x 4 seeds: one program vs 4 runs
     fidelity_rejax) run fidelity_rejax 560 python3 benchmarks/e2e_rejax.py --seeds 16 \
           --which rejax --total-steps 1048576 --json "$OUT/fidelity_rejax.json" ;;
     paper_feasibility) run paper_feasibility ${LIMIT:-300} python3 -m cuer_jax.train \
