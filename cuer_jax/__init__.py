@@ -8,10 +8,10 @@ import os as _os
 # XLA reads the flag when its CPU backend starts: import cuer_jax before running JAX code.
 # The flag exists in jaxlib 0.10-0.12 (pyproject pins jax<0.13; XLA aborts on unknown flags).
 # Likewise XLA:CPU's MLIR fusion emitters: the code they emit for a fusion, and so its
-# rounding, depends on the program around it. A traced value where a constant was (a swept
-# setting) then moved a seed's numbers by an ulp between programs that must agree: lazy and
-# every_step resets, one device and several, a swept lane and its separate run. The classic
-# emitters compile each operation the same way whatever surrounds it (same speed here).
+# rounding, depends on the program around it, which moved a seed's numbers by an ulp between
+# programs that must agree (lazy and every_step resets, one device and several, a swept lane
+# and its separate run). The classic emitters compile each operation the same way whatever
+# surrounds it, at the same speed on the runs measured.
 _FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": "false"}
 for _flag, _value in _FLAGS.items():
     if _flag not in _os.environ.get("XLA_FLAGS", ""):
