@@ -346,10 +346,8 @@ def load_runs(run_dir: Path) -> list[Run]:
     config = stored_config(run_dir)
     if not config.sweep:
         return [run]
-    s = config.seeds
     out = []
-    for p, point in enumerate(sweep.points(config)):
-        lanes = slice(p * s, (p + 1) * s)
+    for point, lanes in sweep.point_lanes(config):
         shown = {k: v for k, v in point.items() if k != "buffer_capacity"}
         name = run.sampler + (f" {sweep.label(shown)}" if shown else "")
         counters = None if run.counters is None else {

@@ -217,9 +217,7 @@ class RunWriter:
         suffix = f"_process{dist.process_id}" if dist.num_processes > 1 else ""
         write_replay_counters(run_dir / f"replay_counters{suffix}.npz", final_state.sampler,
                               self.first)
-        s = config.seeds
-        groups = [(sweep.label(p), slice(i * s, (i + 1) * s))
-                  for i, p in enumerate(sweep.points(config))] if (
+        groups = [(sweep.label(p), lanes) for p, lanes in sweep.point_lanes(config)] if (
             config.sweep and returns.shape[1] == sweep.num_lanes(config)) else ()
         plot_curve(run_dir / f"learning_curve{suffix}.png", progress.eval_steps, returns,
                    self.title, groups)
@@ -444,11 +442,10 @@ def _sweep_lines(config: TrainConfig, returns: np.ndarray) -> list[str]:
     """A swept run's final evaluation per value point (its lanes: ``config.seeds`` each)."""
     if not config.sweep or returns.shape[1] != sweep.num_lanes(config):
         return []  # one process of several holds only its lanes
-    s, lines = config.seeds, []
-    for p, point in enumerate(sweep.points(config)):
-        final = returns[-1:, p * s:(p + 1) * s]
-        mean, half = confidence_interval(final, axis=1)
+    lines = []
+    for point, lanes in sweep.point_lanes(config):
+        mean, half = confidence_interval(returns[-1:, lanes], axis=1)
         lines.append(f"sweep    {sweep.label(point)}: final {float(mean[0]):.1f}"
-                     + (f" +- {float(half[0]):.1f}" if s > 1 else "")
-                     + f" (lanes {p * s}-{(p + 1) * s - 1})")
+                     + (f" +- {float(half[0]):.1f}" if config.seeds > 1 else "")
+                     + f" (lanes {lanes.start}-{lanes.stop - 1})")
     return lines

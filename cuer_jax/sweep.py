@@ -109,6 +109,12 @@ def lane_points(config: TrainConfig) -> list[dict[str, Any]]:
     return [p for p in points(config) for _ in range(config.seeds)]
 
 
+def point_lanes(config: TrainConfig) -> list[tuple[dict[str, Any], slice]]:
+    """Each value point with its lanes (``seeds`` consecutive ones)."""
+    s = config.seeds
+    return [(p, slice(i * s, (i + 1) * s)) for i, p in enumerate(points(config))]
+
+
 def label(point: dict[str, Any]) -> str:
     """``initial_quota=64,alpha=0.4``: a point as a name (the last part of each key)."""
     return ",".join(f"{key.rpartition('.')[2]}={value}" for key, value in point.items())
