@@ -19,8 +19,13 @@
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 if [ -d .whl ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site \
-    .whl/*.whl || exit 1
+  # A machine that is still warm from an earlier call keeps /tmp/site: install once per wheel set.
+  stamp=$(ls .whl | md5sum | cut -c1-32)
+  if [ "$(cat /tmp/site/.wheels 2>/dev/null)" != "$stamp" ]; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site \
+      .whl/*.whl || exit 1
+    echo "$stamp" > /tmp/site/.wheels
+  fi
   # gymnax imports seaborn and matplotlib at module level, for rendering only. An empty
   # seaborn always stands in; empty matplotlib modules only where the machine has none,
   # rather than ~25 MB of wheels.
