@@ -12,7 +12,15 @@ import os as _os
 # programs that must agree (lazy and every_step resets, one device and several, a swept lane
 # and its separate run). The classic emitters compile each operation the same way whatever
 # surrounds it, at the same speed on the runs measured.
-_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": "false"}
+# jaxlib 0.11 removed the second flag (XLA aborts on it there), so it is set for 0.10 only.
+_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+try:
+    from importlib.metadata import version as _version
+
+    if _version("jaxlib").startswith("0.10."):
+        _FLAGS["xla_cpu_use_fusion_emitters"] = "false"
+except Exception:  # no jaxlib metadata: leave XLA's default
+    pass
 for _flag, _value in _FLAGS.items():
     if _flag not in _os.environ.get("XLA_FLAGS", ""):
         _os.environ["XLA_FLAGS"] = f"{_os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()
