@@ -93,6 +93,17 @@ def _call(kernel, out_shape, name: str, interpret: bool, **kwargs):
         compiler_params=None if interpret else plgpu.CompilerParams(num_warps=4), **kwargs)
 
 
+def _children(arity: int, body, carry, interpret: bool, first: int = 0):
+    """``for j in range(first, arity): carry = body(j, carry)``. Unrolled for Triton
+    (straight-line code on the GPU); a loop in the interpreter, where XLA:CPU would compile the
+    unrolled chain of selects into one fusion that LLVM takes tens of seconds to optimise."""
+    if interpret:
+        return jax.lax.fori_loop(first, arity, body, carry)
+    for j in range(first, arity):
+        carry = body(j, carry)
+    return carry
+
+
 def _walk_down(levels, u: Array, arity: int, interpret: bool, fresh: bool = False,
                with_mass: bool = False):
     """Leaf index of each point ``u`` [P]; ``levels``: the refs below the root, root side
@@ -104,10 +115,9 @@ def _walk_down(levels, u: Array, arity: int, interpret: bool, fresh: bool = Fals
     for depth, level in enumerate(levels):
         last = with_mass and depth == len(levels) - 1
         base = node * arity
-        run, left, last_mass, hit_mass = zero, zero, zero, zero
-        first = jnp.full(u.shape, arity, jnp.int32)
-        last_positive = jnp.zeros(u.shape, jnp.int32)
-        for j in range(arity):
+
+        def child_step(j, carry, level=level, base=base, u=u, last=last):
+            run, left, last_mass, hit_mass, first, last_positive = carry
             child = _load(level, base + j, interpret, fresh)
             after = run + child
             positive = child > 0
@@ -118,7 +128,12 @@ def _walk_down(levels, u: Array, arity: int, interpret: bool, fresh: bool = Fals
                 hit_mass = jnp.where(hit, child, hit_mass)
             last_positive = jnp.where(positive, j, last_positive)
             last_mass = jnp.where(positive, child, last_mass)
-            run = after
+            return after, left, last_mass, hit_mass, first, last_positive
+
+        start = (zero, zero, zero, zero, jnp.full(u.shape, arity, jnp.int32),
+                 jnp.zeros(u.shape, jnp.int32))
+        _, left, last_mass, hit_mass, first, last_positive = _children(
+            arity, child_step, start, interpret)
         found = first < arity
         if last:
             mass = jnp.where(found, hit_mass, last_mass)
@@ -180,10 +195,11 @@ def _write_up(levels, index: Array, new: Array, arity: int, interpret: bool) -> 
         _barrier(interpret)  # level d + 1 was written by this kernel's threads: wait for all
         node = node // arity
         base = node * arity
-        total = _load(levels[d + 1], base, interpret, fresh=True)
-        for j in range(1, arity):
-            total = total + _load(levels[d + 1], base + j, interpret, fresh=True)
-        levels[d][node] = total
+        def add_child(j, total, level=levels[d + 1], base=base):
+            return total + _load(level, base + j, interpret, fresh=True)
+
+        levels[d][node] = _children(arity, add_child, _load(levels[d + 1], base, interpret,
+                                                            fresh=True), interpret, first=1)
 
 
 def _update_kernel(*refs, arity: int, n: int, op: str, floor, const, batch: int,
