@@ -12,7 +12,9 @@ import os as _os
 # programs that must agree (lazy and every_step resets, one device and several, a swept lane
 # and its separate run). The classic emitters compile each operation the same way whatever
 # surrounds it, at the same speed on the runs measured.
-# jaxlib 0.11 removed the second flag (XLA aborts on it there), so it is set for 0.10 only.
+# XLA retired the classic emitters after jaxlib 0.10: 0.11 has no such flag (and aborts on it),
+# so it is set for 0.10 only; on later jaxlibs a lane's last bits may depend on the program
+# around it (the CPU bit-identity tests run on 0.10).
 _FLAGS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 try:
     from importlib.metadata import version as _version
