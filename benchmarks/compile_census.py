@@ -1,0 +1,71 @@
+"""Where the test suite's compile time goes: a pytest plugin and the table it feeds.
+
+As a plugin, it records every XLA compile in each pytest process (workers included) against
+the test that ran it: jax.monitoring's trace, lowering and backend-compile durations. The
+CLI subprocesses that tests start are not counted.
+
+    CENSUS_DIR=/tmp/census PYTHONPATH=benchmarks pytest -p compile_census
+    python benchmarks/compile_census.py /tmp/census [--top 30]
+
+The second command prints the totals and the tests with the most compile time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+from pathlib import Path
+
+EVENTS = {"backend_compile_duration": "compile", "jaxpr_trace_duration": "trace",
+          "jaxpr_to_mlir_module_duration": "lower"}
+_current = ["<collection>"]
+_rows: list[tuple[str, str, float]] = []
+
+
+def _listener(name: str, seconds: float, **_) -> None:
+    kind = EVENTS.get(name.rsplit("/", 1)[-1])
+    if kind:
+        _rows.append((_current[0], kind, seconds))
+
+
+def pytest_configure(config) -> None:
+    from jax import monitoring
+
+    monitoring.register_event_duration_secs_listener(_listener)
+
+
+def pytest_runtest_logstart(nodeid: str, location) -> None:
+    _current[0] = nodeid
+
+
+def pytest_unconfigure(config) -> None:
+    out = Path(os.environ.get("CENSUS_DIR", "census"))
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / f"rows_{os.getpid()}.tsv", "w") as f:
+        f.writelines(f"{test}\t{kind}\t{seconds:.4f}\n" for test, kind, seconds in _rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("census_dir", type=Path)
+    parser.add_argument("--top", type=int, default=30)
+    args = parser.parse_args()
+    per_test: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    for path in sorted(args.census_dir.glob("rows_*.tsv")):
+        for line in path.read_text().splitlines():
+            test, kind, seconds = line.split("\t")
+            per_test[test][kind] += float(seconds)
+            per_test[test]["programs"] += kind == "compile"
+    total = sum(per_test.values(), collections.Counter())
+    print(f"# {int(total['programs'])} compiles: backend {total['compile']:.0f} s, trace "
+          f"{total['trace']:.0f} s, lower {total['lower']:.0f} s")
+    print("| test | compile s | trace s | lower s | compiles |\n|---|---:|---:|---:|---:|")
+    ranked = sorted(per_test.items(), key=lambda item: -item[1]["compile"])
+    for test, c in ranked[:args.top]:
+        print(f"| {test} | {c['compile']:.1f} | {c['trace']:.1f} | {c['lower']:.1f} | "
+              f"{int(c['programs'])} |")
+
+
+if __name__ == "__main__":
+    main()
