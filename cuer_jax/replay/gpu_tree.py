@@ -195,6 +195,7 @@ def _write_up(levels, index: Array, new: Array, arity: int, interpret: bool) -> 
         _barrier(interpret)  # level d + 1 was written by this kernel's threads: wait for all
         node = node // arity
         base = node * arity
+
         def add_child(j, total, level=levels[d + 1], base=base):
             return total + _load(level, base + j, interpret, fresh=True)
 
