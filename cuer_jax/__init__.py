@@ -1,6 +1,7 @@
 """cuer_jax: replay-centred off-policy RL in JAX (TD3/SAC; uniform, PER, CUER, CER replay)."""
 
 import os as _os
+from importlib import metadata as _metadata
 
 # XLA:CPU hands large reductions to YNNPACK fusions whose summation order depends on the whole
 # (vmapped) shape, so a seed's numbers would change with the number of seeds run beside it or
@@ -17,11 +18,9 @@ import os as _os
 # around it (the CPU bit-identity tests run on 0.10).
 _FLAGS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 try:
-    from importlib.metadata import version as _version
-
-    if _version("jaxlib").startswith("0.10."):
+    if _metadata.version("jaxlib").startswith("0.10."):
         _FLAGS["xla_cpu_use_fusion_emitters"] = "false"
-except Exception:  # no jaxlib metadata: leave XLA's default
+except _metadata.PackageNotFoundError:  # no jaxlib metadata: leave XLA's default
     pass
 for _flag, _value in _FLAGS.items():
     if _flag not in _os.environ.get("XLA_FLAGS", ""):
