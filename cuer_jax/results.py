@@ -45,11 +45,13 @@ def sampler_label(config: TrainConfig) -> str:
 
 def confidence_interval(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Mean and half-width of the 95% Student-t interval over ``axis`` (0 for one seed)."""
-    from scipy import stats as sps
+    # scipy.special's t quantile is scipy.stats.t.ppf's, and imports in a quarter of the time
+    # (every run's summary needs it).
+    from scipy import special
 
     n = values.shape[axis]
     mean = np.nanmean(values, axis=axis)
     if n < 2:
         return mean, np.zeros_like(mean)
     sem = np.nanstd(values, axis=axis, ddof=1) / math.sqrt(n)
-    return mean, sem * sps.t.ppf(0.975, n - 1)
+    return mean, sem * special.stdtrit(n - 1, 0.975)

@@ -85,6 +85,10 @@ def test_mean_ci_is_the_student_t_interval() -> None:
     mean, half = R.mean_ci(np.array([[0.0, 10.0], [2.0, 10.0]]))  # [2 seeds, 2 points]
     np.testing.assert_allclose(mean, [1.0, 10.0])
     np.testing.assert_allclose(half, [sps.t.ppf(0.975, 1) * 1.0, 0.0])
+    values = np.random.default_rng(0).normal(size=(16, 3))
+    _, half = R.mean_ci(values)
+    np.testing.assert_allclose(half, sps.t.ppf(0.975, 15) * sps.sem(values, axis=0),
+                               rtol=1e-12)
 
 
 def test_normalise_and_final_scores() -> None:

@@ -130,8 +130,8 @@ def test_chunks_are_traced_once() -> None:
 
 # The phase-schedule, draw-ahead and update_every tests below build their trainers from this
 # one config (TD3 with policy delay 3, 4 envs, 10 iterations per chunk, 2 seeds), so that the
-# trainers two tests share (the static-schedule CUER trainer at G = 1 and 4, the PER one at
-# G = 4) compile once per run: their programs are identical and come from the suite's
+# trainers two tests share (the static-schedule CUER trainer at G = 4, the PER one at G = 4)
+# compile once per run: their programs are identical and come from the suite's
 # compilation cache the second time. One xdist worker runs them, in order.
 PHASE_BASE = ["algo.hidden_sizes=[16,16]", "buffer_capacity=200", "batch_size=32",
               "algo.policy_delay=3", "env.num_envs=4", "log_every=40", "eval_every=1000",
@@ -140,11 +140,12 @@ shares_trainers = pytest.mark.xdist_group("train_phase_schedules")
 
 
 @shares_trainers
-@pytest.mark.parametrize("grad_steps", [1, 4, 10, 12])
-def test_static_update_schedule_matches_the_run_time_branch(grad_steps: int) -> None:
+def test_static_update_schedule_matches_the_run_time_branch() -> None:
     """The trainer hands TD3 each update's phase at trace time (loop.vmap_train_chunk): the
-    same actor steps (delay 3; G = 12 a multiple of it, the others not, 1 and 4 unrolled, 10
-    and 12 in a scan) and the same agent, to rounding, as branching on each seed's counter."""
+    same actor steps (delay 3, G = 4: every start phase, the run-time while loops) and the
+    same agent, to rounding, as branching on each seed's counter. The loop itself, for every
+    G, delay and start phase, is tested on a toy step in test_schedule.py."""
+    grad_steps = 4
     cfg = C.load([*PHASE_BASE, f"grad_steps={grad_steps}", "sampler=cuer"])
     trainer = loop.make_train(cfg)
     state = jax.jit(loop.map_seeds(trainer.init))(loop.seed_keys(0, 2))
