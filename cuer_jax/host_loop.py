@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cuer_jax import flat_random
 from cuer_jax import learner as shared
 from cuer_jax.agents import Agent, Transition
 from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, map_seeds, seed_keys
@@ -129,7 +130,7 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         policy = agent.act(state.agent, obs, key, False)
         if not may_explore_randomly:
             return policy
-        uniform = jax.random.uniform(key, (e, a), jnp.float32, -1.0, 1.0)
+        uniform = flat_random.uniform(key, (e, a), jnp.float32, -1.0, 1.0)
         return jnp.where(state.env_steps < config.warmup_steps, uniform, policy)
 
     def begin(state: TrainState, obs: Array) -> tuple[TrainState, Array]:

@@ -21,8 +21,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from cuer_jax import flat_random, replay, sweep
 from cuer_jax import learner as shared
-from cuer_jax import replay, sweep
 from cuer_jax import sharding as seed_sharding
 from cuer_jax.agents import Agent, Transition
 from cuer_jax.build import (
@@ -95,7 +95,7 @@ def make_train(config: TrainConfig) -> Trainer:
 
     def warmup_iteration(state: TrainState, _):
         key, k_act, k_env = jax.random.split(state.key, 3)
-        action = jax.random.uniform(k_act, (e, env.action_dim), jnp.float32, -1.0, 1.0)
+        action = flat_random.uniform(k_act, (e, env.action_dim), jnp.float32, -1.0, 1.0)
         state, transition, episodes = collect(state._replace(key=key), action, k_env)
         return learner.store(state, transition), episodes
 

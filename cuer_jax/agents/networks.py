@@ -11,14 +11,23 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from cuer_jax import flat_random
+
 LOG_STD_MIN = -20.0
 LOG_STD_MAX = 2.0
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
-# U(-1/sqrt(fan_in), 1/sqrt(fan_in)): the PyTorch ``nn.Linear`` kernel default used by the TD3
-# reference implementation (biases are zero here). Uniform sampling also compiles much faster
-# on CPU than flax's truncated-normal default.
-default_kernel_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+def default_kernel_init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32
+                        ) -> jax.Array:
+    """U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for a Dense kernel ``[fan_in, fan_out]``: the PyTorch
+    ``nn.Linear`` default used by the TD3 reference implementation (biases are zero here).
+
+    Exactly the numbers of ``nn.initializers.variance_scaling(1/3, "fan_in", "uniform")``,
+    drawn flat (``cuer_jax.flat_random``: a trainer's init compiles ~3x faster on CPU)."""
+    if len(shape) != 2:
+        raise ValueError(f"default_kernel_init is for Dense kernels [in, out], got {shape}")
+    variance = jnp.array((1.0 / 3.0) / shape[0], dtype=dtype)
+    return flat_random.uniform(key, shape, dtype, -1) * jnp.sqrt(3 * variance)
 
 
 class MLP(nn.Module):

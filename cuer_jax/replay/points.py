@@ -16,6 +16,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from cuer_jax import flat_random
+
 Array = jax.Array
 
 _LOW16 = 0xFFFF
@@ -23,7 +25,7 @@ _LOW16 = 0xFFFF
 
 def draw_words(key: Array, shape: tuple[int, ...]) -> Array:
     """uint32 ``[2, *shape]``: the (high, low) words of one 64-bit random number each."""
-    return jax.random.bits(key, (2, *shape), jnp.uint32)
+    return flat_random.bits(key, (2, *shape), jnp.uint32)
 
 
 def below(hi: Array, lo: Array, span: Array) -> Array:
