@@ -17,6 +17,7 @@ LOG_STD_MIN = -20.0
 LOG_STD_MAX = 2.0
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
+
 def default_kernel_init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32
                         ) -> jax.Array:
     """U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for a Dense kernel ``[fan_in, fan_out]``: the PyTorch
