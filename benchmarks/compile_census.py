@@ -9,8 +9,9 @@ CLI subprocesses that tests start are not counted.
 
 The second command prints the totals and the tests with the most compile time; ``--programs``
 lists the costliest single compiles by test and jitted function instead (a program compiled
-under two names, or by two tests, is a candidate to share). Loads from the persistent
-compilation cache are counted as ``cache hits``.
+under two names, or by two tests, is a candidate to share). jax times a load from the
+persistent compilation cache as a (short) backend compile, so the compiles include those
+loads; ``cache hits`` says how many they were.
 """
 
 from __future__ import annotations
