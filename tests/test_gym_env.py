@@ -397,7 +397,7 @@ def test_same_seed_reproduces_and_seeds_differ(count_runs) -> None:
 # Same fast settings as tests/test_train.py's JAX-Pendulum learning tests, and the same
 # threshold: a random policy scores about -1200..-1500, one that never swings up stays below
 # about -900, a learned one -150..-250.
-FAST = ["total_steps=12000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
+FAST = ["total_steps=9000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
         "algo.hidden_sizes=[64,64]", "algo.actor_lr=1e-3", "algo.critic_lr=1e-3",
         "eval_episodes=5", "buffer_capacity=20000", "batch_size=128", "seeds=2",
         "progress=false", "tensorboard=false"]

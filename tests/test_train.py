@@ -19,8 +19,10 @@ from cuer_jax import loop
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# Small, fast settings for Pendulum: 64x64 nets, lr 1e-3, 12k env steps, 2 seeds vmapped.
-FAST = ["total_steps=12000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
+# Small, fast settings for Pendulum: 64x64 nets, lr 1e-3, 9k env steps, 2 seeds vmapped. At
+# these settings every sampler with TD3 and SAC swings up by 6k-8k steps: the last three
+# evaluations (7k-9k) averaged -230..-350 (jax 0.10.2), against a threshold of -600.
+FAST = ["total_steps=9000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
         "algo.hidden_sizes=[64,64]", "algo.actor_lr=1e-3", "algo.critic_lr=1e-3",
         "eval_episodes=5", "buffer_capacity=20000", "batch_size=128", "seeds=2",
         "progress=false", "tensorboard=false"]
