@@ -561,6 +561,9 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
     finals = np.concatenate([scores[n] for n in order])
     low = np.array([random_level([cells[(t, n)].random_return for n in order], finals[:, k])
                     for k, t in enumerate(tasks)])
+    # Tasks whose runs saw no episode end in the warm-up fall back to the lowest final score.
+    no_random = [not any(math.isfinite(cells[(t, n)].random_return) for n in order)
+                 for t in tasks]
     high = np.max([scores[n].mean(axis=0) for n in order], axis=0)
     normed = normalise(scores, low, high)
     point, ci = interval_estimates(normed, reps, seed)
@@ -568,7 +571,8 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
                    f"{algo.upper()}: {len(tasks)} task(s)")
     md += [f"Aggregate over {len(tasks)} task(s) of normalised scores, (score − random) / "
            "(best − random) per task, with random = the mean training-episode return during the "
-           "uniformly random warm-up and best = the highest sampler mean on that task (so 1 is "
+           "uniformly random warm-up (a task where no warm-up episode ended uses its lowest "
+           "final score instead) and best = the highest sampler mean on that task (so 1 is "
            "the best sampler's mean; values are only comparable within this report):", "",
            "| sampler | IQM | mean |", "|---|---|---|"]
     for n in order:
@@ -576,8 +580,9 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
                   f"{fmt(point[n][1], ci[n][0, 1], ci[n][1, 1])} |")
     md += ["", f"![{algo} aggregate]({algo}_aggregate.png)", "",
            "Normalisation per task: " + ", ".join(
-               f"{t}: random {lo:.1f}, best {hi:.1f}" for t, lo, hi in zip(tasks, low, high,
-                                                                           strict=True)), ""]
+               f"{t}: " + (f"lowest final score {lo:.1f} (no warm-up episode ended)"
+                           if fallback else f"random {lo:.1f}") + f", best {hi:.1f}"
+               for t, lo, hi, fallback in zip(tasks, low, high, no_random, strict=True)), ""]
 
     if REFERENCE in scores and len(order) > 1:
         p_point, p_ci = improvement(scores, REFERENCE, reps, seed)

@@ -171,10 +171,13 @@ def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path) -> None:
                 "size": np.full(4, 1000, np.int32), "seed": np.arange(4, dtype=np.int32)}
     runs = []
     for task, offset in (("ant", 0.0), ("hopper", 100.0)):
-        runs += [make_run(task, "uniform", offset + np.array([1.0, 2.0, 3.0, 4.0])),
-                 make_run(task, "per", offset + np.array([0.0, 0.5, 1.0, 1.5])),
-                 make_run(task, "cuer", offset + np.array([10.0, 11.0, 12.0, 13.0]),
-                          counters=counters)]
+        task_runs = [make_run(task, "uniform", offset + np.array([1.0, 2.0, 3.0, 4.0])),
+                     make_run(task, "per", offset + np.array([0.0, 0.5, 1.0, 1.5])),
+                     make_run(task, "cuer", offset + np.array([10.0, 11.0, 12.0, 13.0]),
+                              counters=counters)]
+        if task == "hopper":  # no episode ended in its warm-ups
+            task_runs = [run._replace(random_return=math.nan) for run in task_runs]
+        runs += task_runs
     path = R.build_report(runs, tmp_path, reps=REPS)
     text = path.read_text()
     for name in ("td3_learning_curves.png", "td3_aggregate.png", "td3_improvement.png",
@@ -185,6 +188,8 @@ def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path) -> None:
     assert "| uniform | 1.00 [1.00, 1.00] |" in text and "| per | 1.00 [1.00, 1.00] |" in text
     # Per-task IQM of cuer on ant: mean of the middle two of 10..13.
     assert "| cuer | 4 | 11.5 [" in text
+    assert ("Normalisation per task: ant: random 0.0, best 11.5, hopper: lowest final score "
+            "100.0 (no warm-up episode ended), best 111.5") in text
     assert "No lifetime fairness" in text  # no lifetime rows in the synthetic diagnostics
     rows = (tmp_path / "final_scores.csv").read_text().splitlines()
     assert rows[0] == "algo,task,sampler,seed,final_score,run_dir" and len(rows) == 1 + 24
