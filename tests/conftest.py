@@ -8,12 +8,6 @@ program, the compile options and the jax/jaxlib versions, so it cannot change a 
 
 By default the cache is a fresh temporary directory per run (a fresh clone measures what a
 user waits). Set ``JAX_COMPILATION_CACHE_DIR`` to keep it across runs.
-
-Workers: ``--numprocesses=logical`` (pyproject's addopts) starts one pytest-xdist worker more
-than there are CPUs (``pytest_xdist_auto_num_workers``). A worker keeps a core only about
-three quarters busy (Python tracing, waits on its executions and subprocesses), so two
-workers left ~20% of a 2-core machine idle; ``PYTEST_XDIST_AUTO_NUM_WORKERS`` or ``-n N``
-overrides.
 """
 
 from __future__ import annotations
@@ -29,13 +23,6 @@ if _OWN_CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="cuer_jax_xla_cache_")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-
-
-def pytest_xdist_auto_num_workers(config) -> int | None:
-    if "PYTEST_XDIST_AUTO_NUM_WORKERS" in os.environ:
-        return None  # xdist reads it
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return (cpus or 1) + 1
 
 
 def pytest_unconfigure(config) -> None:
