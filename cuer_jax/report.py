@@ -559,11 +559,10 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
     md.append("")
 
     finals = np.concatenate([scores[n] for n in order])
-    low = np.array([random_level([cells[(t, n)].random_return for n in order], finals[:, k])
-                    for k, t in enumerate(tasks)])
+    warmup_returns = [[cells[(t, n)].random_return for n in order] for t in tasks]
+    low = np.array([random_level(r, finals[:, k]) for k, r in enumerate(warmup_returns)])
     # Tasks whose runs saw no episode end in the warm-up fall back to the lowest final score.
-    no_random = [not any(math.isfinite(cells[(t, n)].random_return) for n in order)
-                 for t in tasks]
+    no_random = [not any(map(math.isfinite, r)) for r in warmup_returns]
     high = np.max([scores[n].mean(axis=0) for n in order], axis=0)
     normed = normalise(scores, low, high)
     point, ci = interval_estimates(normed, reps, seed)
