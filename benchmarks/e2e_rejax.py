@@ -78,11 +78,15 @@ def rejax_config(total_steps: int) -> dict:
            "skip_initial_evaluation": True}
 
 
-def rejax_td3(seeds: int, total_steps: int) -> dict:
+def rejax_td3(seeds: int, total_steps: int, first_seed: int = 0, seed_pool: int = 0) -> dict:
+    """rejax's TD3 on ``seeds`` keys: seeds ``first_seed..first_seed+seeds-1`` of the
+    ``split(PRNGKey(0), seed_pool)`` set (``seed_pool`` 0: just ``seeds``), so a 16-seed run
+    made in two parts of 8 trains the same 16 agents as one call of 16."""
     from rejax import TD3
 
     algo = TD3.create(**rejax_config(total_steps))
-    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    pool = seed_pool or seeds
+    keys = jax.random.split(jax.random.PRNGKey(0), pool)[first_seed:first_seed + seeds]
     t0 = time.perf_counter()
     train = jax.jit(jax.vmap(algo.train)).lower(keys).compile()
     compile_s = time.perf_counter() - t0
@@ -92,6 +96,7 @@ def rejax_td3(seeds: int, total_steps: int) -> dict:
     returns = np.asarray(returns)  # [seeds, evals, episodes]
     return {"impl": "rejax 0.1.3 td3", "seeds": seeds, "compile_s": compile_s,
             "train_s": train_s, "env_steps": total_steps,
+            "seed_indices": list(range(first_seed, first_seed + seeds)), "seed_pool": pool,
             "final_return": returns[:, -1].mean(-1)}
 
 
@@ -101,10 +106,21 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1],
                         help="seed counts; each impl runs at each (vmapped)")
     parser.add_argument("--total-steps", type=int, default=1_048_576)
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="rejax only: start at this seed of the --seed-pool set")
+    parser.add_argument("--seed-pool", type=int, default=0,
+                        help="rejax only: keys are split(PRNGKey(0), POOL)[FIRST:FIRST+SEEDS]")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     if min(args.seeds) < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.first_seed or args.seed_pool:
+        if args.which != "rejax" or len(args.seeds) != 1:
+            parser.error("--first-seed/--seed-pool take one --seeds count and --which rejax")
+        if args.first_seed < 0 or args.first_seed + args.seeds[0] > (args.seed_pool or
+                                                                      args.seeds[0]):
+            parser.error(f"--first-seed {args.first_seed} + --seeds {args.seeds[0]} must fit "
+                         f"in --seed-pool {args.seed_pool}")
     device = jax.devices()[0]
     print(f"# TD3 brax hopper (positional), {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}, {time.strftime('%Y-%m-%d')}, {args.total_steps} env steps\n")
@@ -114,7 +130,8 @@ def main() -> None:
     rows = []
     for which in args.which.split(","):
         for seeds in args.seeds:
-            row = (rejax_td3(seeds, args.total_steps) if which == "rejax"
+            row = (rejax_td3(seeds, args.total_steps, args.first_seed, args.seed_pool)
+                   if which == "rejax"
                    else ours(which.removeprefix("ours-"), seeds, args.total_steps))
             ret = np.asarray(row["final_return"], np.float64)
             print(f"| {row['impl']} | {row['seeds']} | {row['compile_s']:.1f} | "
