@@ -78,26 +78,35 @@ def rejax_config(total_steps: int) -> dict:
            "skip_initial_evaluation": True}
 
 
-def rejax_td3(seeds: int, total_steps: int, first_seed: int = 0, seed_pool: int = 0) -> dict:
-    """rejax's TD3 on ``seeds`` keys: seeds ``first_seed..first_seed+seeds-1`` of the
-    ``split(PRNGKey(0), seed_pool)`` set (``seed_pool`` 0: just ``seeds``), so a 16-seed run
-    made in two parts of 8 trains the same 16 agents as one call of 16."""
+def rejax_td3(seeds: int, total_steps: int, first_seed: int = 0, seed_pool: int = 0,
+              one_at_a_time: bool = False):
+    """Rows of rejax's TD3 on seeds ``first_seed..first_seed+seeds-1`` of the
+    ``split(PRNGKey(0), seed_pool)`` set (``seed_pool`` 0: just ``seeds``), so a 16-seed
+    reference made over several calls trains the same 16 agents as one call of 16. One row
+    of all seeds vmapped, or with ``one_at_a_time`` one row per seed from one compiled program
+    (rejax's vmapped seeds cost about as much as the same seeds one by one, and a row per seed
+    lets a call cut short keep the seeds it finished)."""
     from rejax import TD3
 
     algo = TD3.create(**rejax_config(total_steps))
     pool = seed_pool or seeds
+    indices = list(range(first_seed, first_seed + seeds))
     keys = jax.random.split(jax.random.PRNGKey(0), pool)[first_seed:first_seed + seeds]
+    groups = ([np.array([i]) for i in range(seeds)] if one_at_a_time
+              else [np.arange(seeds)])
     t0 = time.perf_counter()
-    train = jax.jit(jax.vmap(algo.train)).lower(keys).compile()
+    train = jax.jit(jax.vmap(algo.train)).lower(keys[groups[0]]).compile()
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    _, (lengths, returns) = jax.block_until_ready(train(keys))
-    train_s = time.perf_counter() - t0
-    returns = np.asarray(returns)  # [seeds, evals, episodes]
-    return {"impl": "rejax 0.1.3 td3", "seeds": seeds, "compile_s": compile_s,
-            "train_s": train_s, "env_steps": total_steps,
-            "seed_indices": list(range(first_seed, first_seed + seeds)), "seed_pool": pool,
-            "final_return": returns[:, -1].mean(-1)}
+    for group in groups:
+        t0 = time.perf_counter()
+        _, (lengths, returns) = jax.block_until_ready(train(keys[group]))
+        train_s = time.perf_counter() - t0
+        returns = np.asarray(returns)  # [seeds, evals, episodes]
+        yield {"impl": "rejax 0.1.3 td3", "seeds": len(group), "compile_s": compile_s,
+               "train_s": train_s, "env_steps": total_steps,
+               "seed_indices": [indices[i] for i in group.tolist()], "seed_pool": pool,
+               "final_return": returns[:, -1].mean(-1)}
+        compile_s = 0.0  # compiled once for all the groups
 
 
 def main() -> None:
@@ -110,13 +119,16 @@ def main() -> None:
                         help="rejax only: start at this seed of the --seed-pool set")
     parser.add_argument("--seed-pool", type=int, default=0,
                         help="rejax only: keys are split(PRNGKey(0), POOL)[FIRST:FIRST+SEEDS]")
+    parser.add_argument("--one-at-a-time", action="store_true",
+                        help="rejax only: train the seeds one after another, a row each")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     if min(args.seeds) < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
-    if args.first_seed or args.seed_pool:
+    if args.first_seed or args.seed_pool or args.one_at_a_time:
         if args.which != "rejax" or len(args.seeds) != 1:
-            parser.error("--first-seed/--seed-pool take one --seeds count and --which rejax")
+            parser.error("--first-seed/--seed-pool/--one-at-a-time take one --seeds count and "
+                         "--which rejax")
         if args.first_seed < 0 or args.first_seed + args.seeds[0] > (args.seed_pool or
                                                                       args.seeds[0]):
             parser.error(f"--first-seed {args.first_seed} + --seeds {args.seeds[0]} must fit "
@@ -130,18 +142,19 @@ def main() -> None:
     rows = []
     for which in args.which.split(","):
         for seeds in args.seeds:
-            row = (rejax_td3(seeds, args.total_steps, args.first_seed, args.seed_pool)
-                   if which == "rejax"
-                   else ours(which.removeprefix("ours-"), seeds, args.total_steps))
-            ret = np.asarray(row["final_return"], np.float64)
-            print(f"| {row['impl']} | {row['seeds']} | {row['compile_s']:.1f} | "
-                  f"{row['train_s']:.1f} | "
-                  f"{row['env_steps'] * row['seeds'] / row['train_s']:.0f} | "
-                  f"{ret.mean():.0f} ({ret.min():.0f}..{ret.max():.0f}) |", flush=True)
-            rows.append({**row, "final_return": ret.tolist(), "device": device.device_kind})
-            if args.json:  # after every row: a call cut short keeps what it measured
-                with open(args.json, "w") as f:
-                    json.dump(rows, f, indent=1)
+            made = (rejax_td3(seeds, args.total_steps, args.first_seed, args.seed_pool,
+                              args.one_at_a_time) if which == "rejax"
+                    else [ours(which.removeprefix("ours-"), seeds, args.total_steps)])
+            for row in made:
+                ret = np.asarray(row["final_return"], np.float64)
+                print(f"| {row['impl']} | {row['seeds']} | {row['compile_s']:.1f} | "
+                      f"{row['train_s']:.1f} | "
+                      f"{row['env_steps'] * row['seeds'] / row['train_s']:.0f} | "
+                      f"{ret.mean():.0f} ({ret.min():.0f}..{ret.max():.0f}) |", flush=True)
+                rows.append({**row, "final_return": ret.tolist(), "device": device.device_kind})
+                if args.json:  # after every row: a call cut short keeps what it measured
+                    with open(args.json, "w") as f:
+                        json.dump(rows, f, indent=1)
     print_vs_rejax(rows)
     print_seed_scaling(rows)
 
@@ -164,7 +177,7 @@ def print_seed_scaling(rows: list[dict]) -> None:
     """Per impl run at several seed counts: train wall over the wall at its fewest seeds, and
     train seconds per agent."""
     impls = [i for i in dict.fromkeys(r["impl"] for r in rows)
-             if sum(r["impl"] == i for r in rows) > 1]
+             if len({r["seeds"] for r in rows if r["impl"] == i}) > 1]
     if not impls:
         return
     print("\n| impl | seeds | train s | vs fewest seeds | train s per agent |\n"

@@ -9,7 +9,7 @@
 #                                             configs/experiment/brax_td3_rejax.yaml, metrics
 #                                             and summaries to $OUT/fidelity_runs.tar.gz)
 #                                             fidelity_rejax (rejax's TD3, 16 seeds, 2^20 steps)
-#                                             fidelity_rejax_0 fidelity_rejax_8 (its seeds 0-7, 8-15)
+#                                             fidelity_rejax_part (FIRST=1 N=2: seeds 1, 2 of those 16)
 #                                             paper_feasibility (paper=td3_hopper, CUER, 10 seeds)
 #                                             sweep (benchmarks/sweep.py on brax hopper)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
@@ -86,9 +86,10 @@ for stage in "$@"; do
           "env.num_envs=128 grad_steps=128 batch_size=256 buffer_capacity=262144 algo.hidden_sizes=[64,64] warmup_steps=8192 log_every=8192 eval_every=65536 eval_episodes=10 tensorboard=false progress=false" ;;  # 4 quotas x 4 seeds: one program vs 4 runs
     fidelity_rejax) run fidelity_rejax 560 python3 benchmarks/e2e_rejax.py --seeds 16 \
           --which rejax --total-steps 1048576 --json "$OUT/fidelity_rejax.json" ;;
-    fidelity_rejax_0|fidelity_rejax_8)  # the same 16 seeds in two calls of 8
-          run $stage ${LIMIT:-570} python3 benchmarks/e2e_rejax.py --seeds 8 --seed-pool 16 \
-          --first-seed ${stage##*_} --which rejax --total-steps 1048576 --json "$OUT/$stage.json" ;;
+    fidelity_rejax_part)  # seeds FIRST..FIRST+N-1 of those 16, one by one: ~37 s + ~180 s a seed
+          run fidelity_rejax_${FIRST:-1}_${N:-2} ${LIMIT:-570} python3 benchmarks/e2e_rejax.py \
+          --seeds ${N:-2} --seed-pool 16 --first-seed ${FIRST:-1} --one-at-a-time --which rejax \
+          --total-steps 1048576 --json "$OUT/fidelity_rejax_${FIRST:-1}_${N:-2}.json" ;;
     paper_feasibility) run paper_feasibility ${LIMIT:-300} python3 -m cuer_jax.train \
           paper=td3_hopper sampler=cuer seeds=10 total_steps=${STEPS:-100000} progress=false \
           tensorboard=false checkpoint_every=0 run_root=/tmp/runs run_name=paper_feasibility
