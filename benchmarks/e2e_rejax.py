@@ -14,6 +14,8 @@ gives each impl's train wall at S seeds over its wall at the fewest, and the tim
     python benchmarks/e2e_rejax.py --which ours-cuer:pallas     # sampler.tree_kernel=pallas
     python benchmarks/e2e_rejax.py --which ours-cuer@iteration  # sampler.update_every=iteration
     python benchmarks/e2e_rejax.py --which ours-uniform+env.resets=every_step  # any override
+    python benchmarks/e2e_rejax.py --which rejax --seeds 2 --seed-pool 16 --first-seed 4 \
+        --one-at-a-time   # seeds 4 and 5 of a 16-seed reference, one after the other
 """
 
 from __future__ import annotations
