@@ -132,9 +132,9 @@ def test_chunks_are_traced_once() -> None:
 
 # The phase-schedule, draw-ahead and update_every tests below build their trainers from this
 # one config (TD3 with policy delay 3, 4 envs, 10 iterations per chunk, 2 seeds), so that the
-# trainers two tests share (the static-schedule CUER trainer at G = 4, the PER one at G = 4)
-# compile once per run: their programs are identical and come from the suite's
-# compilation cache the second time. One xdist worker runs them, in order.
+# trainer two tests share (the static-schedule CUER trainer at G = 4) compiles once per run:
+# its programs are identical and come from the suite's compilation cache the second time.
+# One xdist worker runs them, in order.
 PHASE_BASE = ["algo.hidden_sizes=[16,16]", "buffer_capacity=200", "batch_size=32",
               "algo.policy_delay=3", "env.num_envs=4", "log_every=40", "eval_every=1000",
               "warmup_steps=120", "total_steps=1000", "seeds=2"]
@@ -215,7 +215,8 @@ def test_iteration_update_every_trains(sampler: str, grad_steps: int) -> None:
     what it drew, and the losses stay finite."""
     base = [*PHASE_BASE, f"grad_steps={grad_steps}", f"sampler={sampler}"]
     states = []
-    for update in ("batch", "iteration"):
+    # The batch rule's run is compared only at G = 1 (at G = 4 the rules draw differently).
+    for update in ("batch", "iteration") if grad_steps == 1 else ("iteration",):
         trainer = loop.make_train(C.load([*base, f"sampler.update_every={update}"]))
         state = jax.jit(loop.map_seeds(trainer.init))(loop.seed_keys(0, 2))
         state, _ = jax.jit(jax.vmap(trainer.warmup_chunk))(state)
@@ -223,7 +224,7 @@ def test_iteration_update_every_trains(sampler: str, grad_steps: int) -> None:
         for _ in range(3):
             state, metrics = chunk(state)
         states.append(state)
-    batch_rule, iteration_rule = states
+    iteration_rule = states[-1]
     s = iteration_rule.sampler
     held = np.asarray(s.tree.levels[0][:, 0])
     if sampler == "cuer":
@@ -236,7 +237,7 @@ def test_iteration_update_every_trains(sampler: str, grad_steps: int) -> None:
     assert np.isfinite(np.asarray(metrics["critic_loss"])).all()
     assert int(s.stats.use_count.sum()) > 0
     if grad_steps == 1:
-        chex.assert_trees_all_close(batch_rule, iteration_rule)
+        chex.assert_trees_all_close(states[0], iteration_rule)
 
 
 @pytest.mark.parametrize("sampler,envs", [("cuer", 1), ("per", 1), ("uniform_cer", 4)])
