@@ -92,7 +92,6 @@ def rejax_td3(seeds: int, total_steps: int, first_seed: int = 0, seed_pool: int 
 
     algo = TD3.create(**rejax_config(total_steps))
     pool = seed_pool or seeds
-    indices = list(range(first_seed, first_seed + seeds))
     keys = jax.random.split(jax.random.PRNGKey(0), pool)[first_seed:first_seed + seeds]
     groups = ([np.array([i]) for i in range(seeds)] if one_at_a_time
               else [np.arange(seeds)])
@@ -106,7 +105,7 @@ def rejax_td3(seeds: int, total_steps: int, first_seed: int = 0, seed_pool: int 
         returns = np.asarray(returns)  # [seeds, evals, episodes]
         yield {"impl": "rejax 0.1.3 td3", "seeds": len(group), "compile_s": compile_s,
                "train_s": train_s, "env_steps": total_steps,
-               "seed_indices": [indices[i] for i in group.tolist()], "seed_pool": pool,
+               "seed_indices": (first_seed + group).tolist(), "seed_pool": pool,
                "final_return": returns[:, -1].mean(-1)}
         compile_s = 0.0  # compiled once for all the groups
 

@@ -148,11 +148,17 @@ def seeded(seed: int) -> Iterator[None]:
         np.random.set_state(saved)
 
 
+def warmup_episode_ended(random_returns: Sequence[float]) -> bool:
+    """Whether any run of a task saw a warm-up episode end (else its return is NaN)."""
+    return any(map(math.isfinite, random_returns))
+
+
 def random_level(random_returns: Sequence[float], finals: np.ndarray) -> float:
     """The normalisation's low end for one task: the mean warm-up (random-policy) return of
     its runs, or the lowest final score where no warm-up episode ended."""
-    finite = [v for v in random_returns if math.isfinite(v)]
-    return float(np.mean(finite)) if finite else float(np.min(finals))
+    if not warmup_episode_ended(random_returns):
+        return float(np.min(finals))
+    return float(np.mean([v for v in random_returns if math.isfinite(v)]))
 
 
 def gini(x: np.ndarray) -> float:
@@ -561,8 +567,7 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
     finals = np.concatenate([scores[n] for n in order])
     warmup_returns = [[cells[(t, n)].random_return for n in order] for t in tasks]
     low = np.array([random_level(r, finals[:, k]) for k, r in enumerate(warmup_returns)])
-    # Tasks whose runs saw no episode end in the warm-up fall back to the lowest final score.
-    no_random = [not any(map(math.isfinite, r)) for r in warmup_returns]
+    no_random = [not warmup_episode_ended(r) for r in warmup_returns]
     high = np.max([scores[n].mean(axis=0) for n in order], axis=0)
     normed = normalise(scores, low, high)
     point, ci = interval_estimates(normed, reps, seed)
