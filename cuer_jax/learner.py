@@ -41,6 +41,12 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
     plan = replay.step_plan(sampler)
     # XLA:CPU needs the read token (storage.read_token); on a GPU it costs a kernel a step.
     ordered_write = jax.default_backend() == "cpu"
+    # On CPU, G steps whose start phase is known only at run time are one loop whose step
+    # branches on its phase (schedule.conditional_schedule): the gradient step traced once
+    # instead of up to period + 3 times, which XLA:CPU compiles 2-2.5x faster (TD3, delay 3,
+    # G = 4) and runs no slower, with the same numbers. GPUs keep a static phase in every
+    # step, the schedule their timings in BENCHMARKS.md were measured with.
+    conditional_phase = jax.default_backend() == "cpu"
 
     def init(key: Array) -> tuple[Any, Any, replay_storage.Storage]:
         """``key -> (agent_state, sampler_state, storage)``; the storage holds transitions
@@ -88,7 +94,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
 
         (agent_state, plan_carry), rows = schedule.run(
             step, (agent_state, plan_carry), (update_keys, plan_inputs), g,
-            agent.update_period, phase)
+            agent.update_period, phase, conditional_phase)
         infos, records = schedule.unpack_rows(rows, layout[0])
         with jax.named_scope("replay_update"):
             sampler_state = plan.end(held, plan_carry, records)

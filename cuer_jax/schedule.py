@@ -4,7 +4,10 @@
 (carry, row)`` for t = 0 .. G-1 and returns the carry and the rows ``[G, k]`` (float32).
 ``phase_t`` is the update's phase (``Agent.update``: ``step % update_period``) as a Python
 int whenever it can be known while tracing, so TD3's delayed actor update is compiled only
-into the steps that take it; None where each update must branch at run time.
+into the steps that take it; None where each update must branch at run time. With
+``conditional`` (chosen when the learner is built, by backend) a phase that is known only at
+run time but is every seed's reaches the step as a traced int32 ``[]``, unbatched under the
+seed vmap, so the step's branch on it stays a conditional.
 """
 
 from __future__ import annotations
@@ -17,22 +20,28 @@ import jax
 import jax.numpy as jnp
 
 Array = jax.Array
-Step = Callable[[Any, Any, "int | None"], tuple[Any, Array]]
+Step = Callable[[Any, Any, "int | Array | None"], tuple[Any, Array]]
 
 # Up to this many gradient steps per iteration are unrolled; beyond, a scan keeps compile
 # time bounded and amortises its buffer copy over the steps.
 UNROLL_GRAD_STEPS = 8
 
 
-def run(step: Step, carry: Any, inputs: Any, g: int, period: int, phase: Array | None
-        ) -> tuple[Any, Array]:
-    """G steps from ``phase`` (int32 ``[]``, unbatched: every seed's phase; None: unknown)."""
+def run(step: Step, carry: Any, inputs: Any, g: int, period: int, phase: Array | None,
+        conditional: bool = False) -> tuple[Any, Array]:
+    """G steps from ``phase`` (int32 ``[]``, unbatched: every seed's phase; None: unknown).
+
+    ``conditional``: when the start phase is known only at run time, one loop whose step is
+    traced once and branches on its traced phase, instead of loops that give every step a
+    static phase (``run_time_schedule``: the step traced up to period + 3 times)."""
     if period == 1 or (phase is not None and g % period == 0):
         # Every iteration starts at phase 0: the agent's step advances by G from 0.
         return static_schedule(step, carry, inputs, g, period, 0)
     if phase is None:
         return static_schedule(step, carry, inputs, g, period, None)
     with jax.named_scope("update_schedule"):
+        if conditional:
+            return conditional_schedule(step, carry, inputs, g, period, phase)
         return run_time_schedule(step, carry, inputs, g, period, phase)
 
 
@@ -114,6 +123,21 @@ def run_time_schedule(step: Step, carry: Any, inputs: Any, g: int, period: int,
     if period > 2 and g > 1:
         state = loop(state, tail + 1, jnp.maximum(rest - 1, 0), (1,))
     return state
+
+
+def conditional_schedule(step: Step, carry: Any, inputs: Any, g: int, period: int,
+                         start_phase: Array) -> tuple[Any, Array]:
+    """G steps from ``start_phase`` (int32 ``[]``, unbatched) as one loop; step ``i`` gets
+    its phase ``(start_phase + i) % period`` as a traced int32 ``[]``, unbatched, and
+    branches on it (TD3: ``lax.cond``, which stays a conditional under the seed vmap)."""
+    width = jax.eval_shape(lambda c, x: step(c, x, 0)[1], carry, _row(inputs, 0)).shape[0]
+
+    def body(i, state):
+        carry, rows = state
+        carry, row = step(carry, _row(inputs, i), (start_phase + i) % period)
+        return carry, rows.at[i].set(row)
+
+    return jax.lax.fori_loop(0, g, body, (carry, jnp.zeros((g, width), jnp.float32)))
 
 
 class RowLayout(NamedTuple):

@@ -176,21 +176,26 @@ def test_update_shapes_and_dtypes(algo: str) -> None:
 
 
 @pytest.mark.parametrize("delay", [2, 3])
-@pytest.mark.parametrize("static_phase", [False, True])
-def test_td3_delayed_actor_and_polyak(delay: int, static_phase: bool) -> None:
-    """Both ways to pick the branch (run time from state.step; a static phase, as the learner
-    passes it) follow the schedule, and critic-only steps report the last actor loss."""
+@pytest.mark.parametrize("phase", ["run_time", "static", "traced"])
+def test_td3_delayed_actor_and_polyak(delay: int, phase: str) -> None:
+    """Every way to pick the branch (run time from state.step; a static phase, as the learner
+    passes it on a GPU; a traced phase, as it passes it on CPU) follows the schedule, and
+    critic-only steps report the last actor loss."""
     cfg = SMALL_TD3 if delay == 2 else TD3Config(hidden_sizes=(32, 32), policy_delay=delay)
     tau = cfg.tau
     agent, init, update, _ = _agent("td3", cfg)
     assert agent.update_period == delay
-    if static_phase:
+    phase_of = {"run_time": lambda t: (), "static": lambda t: (t % delay,),
+                "traced": lambda t: (jnp.int32(t % delay),)}[phase]
+    if phase == "static":
         update = jax.jit(agent.update, static_argnums=4)
+    elif phase == "traced":
+        update = jax.jit(agent.update)
     state = init(jax.random.PRNGKey(0))
     last_actor_loss = None
     for t in range(2 * delay):
         args = (state, _batch(10 + t), jnp.ones(B), jax.random.PRNGKey(100 + t))
-        new, info = update(*args, t % delay) if static_phase else update(*args)
+        new, info = update(*args, *phase_of(t))
         assert int(new.step) == t + 1
         if t % delay == 0:
             last_actor_loss = float(info["actor_loss"])

@@ -143,10 +143,11 @@ shares_trainers = pytest.mark.xdist_group("train_phase_schedules")
 
 @shares_trainers
 def test_static_update_schedule_matches_the_run_time_branch() -> None:
-    """The trainer hands TD3 each update's phase at trace time (loop.vmap_train_chunk): the
-    same actor steps (delay 3, G = 4: every start phase, the run-time while loops) and the
-    same agent, to rounding, as branching on each seed's counter. The loop itself, for every
-    G, delay and start phase, is tested on a toy step in test_schedule.py."""
+    """The trainer hands TD3 every seed's phase, unbatched (loop.vmap_train_chunk): the
+    same actor steps (delay 3, G = 4: every start phase; on CPU the conditional loop) and
+    the same agent, to rounding, as branching on each seed's counter. The loop itself, for
+    every G, delay and start phase and each of its forms, is tested on a toy step in
+    test_schedule.py."""
     grad_steps = 4
     cfg = C.load([*PHASE_BASE, f"grad_steps={grad_steps}", "sampler=cuer"])
     trainer = loop.make_train(cfg)
@@ -178,7 +179,7 @@ def test_sampler_plans_train_like_sampling_in_the_update_loop(monkeypatch, sampl
     PER: each step's batch drawn at the end of the step before, fused with its priority
     write) trains with the same batches, so the same agent (to rounding) and the same
     sampler state, as the sequential plan, sampling and updating the sampler inside the
-    update loop (G = 4: TD3's run-time phase schedule; 3: unrolled; CER over both)."""
+    update loop (G = 4: a start phase known at run time; 3: unrolled; CER over both)."""
     cfg = C.load([*PHASE_BASE, f"grad_steps={grad_steps}", f"sampler={sampler}"])
     ahead = loop.make_train(cfg)
     build = loop.build_sampler

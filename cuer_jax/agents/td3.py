@@ -127,11 +127,12 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
 
         Critic loss: ``mean_b(w_b * sum_i (y_b - Q_i(s_b, a_b))^2)``. Actor loss (unweighted):
         ``-mean_b Q1(s_b, pi(s_b))`` using the just-updated critic, on an actor step; other
-        steps report the last actor step's (``state.actor_loss``). ``phase``: static
-        ``state.step % policy_delay`` (0: an actor step) or None to branch on ``state.step``
-        at run time (see ``Agent.update``).
+        steps report the last actor step's (``state.actor_loss``). ``phase``:
+        ``state.step % policy_delay`` (0: an actor step), static or traced, or None to
+        branch on ``state.step`` at run time (see ``Agent.update``).
         """
-        if phase is not None and not 0 <= phase < cfg.policy_delay:
+        traced_phase = isinstance(phase, jax.Array)
+        if phase is not None and not traced_phase and not 0 <= phase < cfg.policy_delay:
             raise ValueError(f"phase must be in [0, policy_delay={cfg.policy_delay}), "
                              f"got {phase}")
         weights = jax.lax.stop_gradient(weights.astype(jnp.float32))
@@ -176,8 +177,8 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
                 state.actor_loss,  # not recomputed: that costs two forward passes a step
             )
 
-        if phase is None:
-            is_actor_step = state.step % cfg.policy_delay == 0
+        if phase is None or traced_phase:
+            is_actor_step = (state.step % cfg.policy_delay if phase is None else phase) == 0
             actor_params, actor_opt_state, target_actor, target_critic, actor_loss = (
                 jax.lax.cond(is_actor_step, do_actor, skip_actor, None))
         else:  # chosen while tracing: only this step's branch is compiled

@@ -122,11 +122,13 @@ class Agent(NamedTuple):
         update: ``(state, batch, weights [B], key, phase=None) -> (new_state, info)``;
             ``weights`` are importance weights multiplying the per-sample critic loss.
             ``info`` is a dict of float32 arrays, including ``td_error`` ``[B]`` for
-            prioritised replay. ``phase``: a static Python int, ``state.step %
-            update_period`` when the caller knows it at trace time, so a step-dependent
-            branch (TD3's delayed actor update) is chosen while tracing; None: chosen at run
-            time from ``state.step`` by ``lax.cond``, which under a vmap over seeds is a
-            select that computes both branches. Same phase, same update.
+            prioritised replay. ``phase``: ``state.step % update_period``, a static Python
+            int when the caller knows it at trace time, so a step-dependent branch (TD3's
+            delayed actor update) is chosen while tracing; a traced int32 ``[]`` that is
+            every seed's (unbatched under a vmap over seeds): chosen at run time by
+            ``lax.cond`` on it, which stays a conditional; None: chosen at run time from
+            ``state.step`` by ``lax.cond``, which under a vmap over seeds is a select that
+            computes both branches. Same phase, same update.
         update_period: the schedule's period in update calls (TD3: ``policy_delay``; SAC: 1,
             every update is the same). Phase 0 may differ from the others; phases 1 ..
             ``update_period - 1`` must be one and the same update (TD3: critic only), which
