@@ -12,6 +12,8 @@
 #                                             fidelity_rejax_part (FIRST=1 N=2: seeds 1, 2 of those 16)
 #                                             paper_feasibility (paper=td3_hopper, CUER, 10 seeds)
 #                                             sweep (benchmarks/sweep.py on brax hopper)
+#                                             phase_loop (train_step.py, rejax_hopper: the update
+#                                             loop with a static phase per step vs conditional)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
 # project's other packages: wheels in .whl/ (benchmarks/device_wheels.sh fetches them on a
 # machine with internet access; copy .whl/ there with the checkout) are installed into
@@ -65,6 +67,8 @@ for stage in "$@"; do
           --samplers ${SAMPLERS:-uniform,cuer,cuer@iteration,per} ;;
     profile) run profile 560 python3 benchmarks/train_step.py --preset rejax_hopper --profile \
           --repeats 1 --samplers ${SAMPLERS:-uniform,cuer,cuer@iteration,per} ;;
+    phase_loop) run phase_loop 560 python3 benchmarks/train_step.py --preset rejax_hopper \
+          --samplers ${SAMPLERS:-uniform@static,uniform@conditional,cuer@static,cuer@conditional} ;;
     trainstep_cmdbuf) XLA_FLAGS="$CMDBUF" run trainstep_cmdbuf 300 python3 \
           benchmarks/train_step.py --preset rejax_hopper --samplers ${SAMPLERS:-uniform,cuer,cuer:jax} ;;
     env) for e in ${ENVS:-ant hopper}; do  # one env per run: each mode compiles its own MJX step

@@ -11,16 +11,18 @@ gradient steps): what is left of a row's time is learning and sampling.
     python benchmarks/train_step.py --preset rejax_hopper            # rejax's tuned TD3 config
 
 Flags (before the Hydra overrides): ``--preset NAME``, ``--samplers a,b,c`` (each
-``name[:kernel][/arity][@mode]``: ``cuer:pallas`` sets ``sampler.tree_kernel``,
-``cuer/32`` ``sampler.arity``, ``@iteration`` ``sampler.update_every=iteration``, and
-``@interleaved`` gives the sampler the sequential step plan, so each
-gradient step samples, then updates the sampler, in the update loop; ``+KEY=VALUE`` adds an
-override to that row only, e.g. ``uniform+env.resets=every_step``), ``--repeats R``,
-``--profile`` (also trace one timed chunk per sampler and print where its device time goes,
-grouped by named scope: ``profile_step.py``; the compiled HLO is read from an XLA dump, so
-nothing is compiled twice). On a GPU ``--profile`` turns XLA's command buffers off: jax 0.11
-runs whole loops as one CUDA graph, and a trace then names graphs, not the HLO ops in them,
-so the timings of a profiled run are without command buffers.
+``name[:kernel][/arity][@mode]``: ``cuer:pallas`` sets ``sampler.tree_kernel``, ``cuer/32``
+``sampler.arity``, ``@iteration`` ``sampler.update_every=iteration``, and ``@interleaved``
+gives the sampler the sequential step plan, so each gradient step samples, then updates the
+sampler, in the update loop; ``@conditional`` and ``@static`` pick the update loop's form for
+a start phase known only at run time (one loop branching on the phase, CPU's default; a static
+phase in every step, a GPU's); ``+KEY=VALUE`` adds an override to that row only, e.g.
+``uniform+env.resets=every_step``), ``--repeats R``, ``--profile`` (also trace one timed chunk
+per sampler and print where its device time goes, grouped by named scope: ``profile_step.py``;
+the compiled HLO is read from an XLA dump, so nothing is compiled twice). On a GPU
+``--profile`` turns XLA's command buffers off: jax 0.11 runs whole loops as one CUDA graph,
+and a trace then names graphs, not the HLO ops in them, so the timings of a profiled run are
+without command buffers.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import time
 import jax
 
 from cuer_jax import config as C
-from cuer_jax import loop
+from cuer_jax import learner, loop
 
 BASE = ["total_steps=4000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
         "eval_episodes=1", "buffer_capacity=1000000", "progress=false"]
@@ -73,17 +75,26 @@ def make_train(cfg, spec: str):
     step plan (the update loop then samples, then updates the sampler, every gradient
     step)."""
     mode = spec.split("+")[0].partition("@")[2]
-    if mode not in ("", "interleaved", "iteration"):
-        raise SystemExit(f"unknown sampler mode @{mode} in {spec!r}: @interleaved or "
-                         "@iteration")
-    if mode != "interleaved":
+    if mode not in ("", "interleaved", "iteration", "conditional", "static"):
+        raise SystemExit(f"unknown sampler mode @{mode} in {spec!r}: @interleaved, "
+                         "@iteration, @conditional or @static")
+    if mode in ("", "iteration"):
         return loop.make_train(cfg)
-    build = loop.build_sampler
-    loop.build_sampler = lambda config: build(config)._replace(plan=None)
+    if mode == "interleaved":
+        build = loop.build_sampler
+        loop.build_sampler = lambda config: build(config)._replace(plan=None)
+        try:
+            return loop.make_train(cfg)
+        finally:
+            loop.build_sampler = build
+    # @conditional / @static: the update loop's form for a run-time start phase
+    # (learner.conditional_phase), whatever the backend's default.
+    default = learner.conditional_phase
+    learner.conditional_phase = lambda: mode == "conditional"
     try:
         return loop.make_train(cfg)
     finally:
-        loop.build_sampler = build
+        learner.conditional_phase = default
 
 
 def time_chunk(fns, state, chunk: str, repeats: int):

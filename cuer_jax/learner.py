@@ -34,6 +34,17 @@ class Learner(NamedTuple):
     grad_steps: int
 
 
+def conditional_phase() -> bool:
+    """Whether G steps whose start phase is known only at run time run as one loop whose
+    step branches on its phase (``schedule.conditional_schedule``), read when a learner is
+    built. On CPU: the gradient step is traced once instead of up to period + 3 times,
+    which XLA:CPU compiles 2-2.5x faster (TD3, delay 3, G = 4) and runs no slower, with the
+    same numbers. GPUs keep a static phase in every step, the schedule their timings in
+    BENCHMARKS.md were measured with (``benchmarks/train_step.py``'s ``@conditional``
+    rows measure the other)."""
+    return jax.default_backend() == "cpu"
+
+
 def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim: int,
                  num_envs: int, grad_steps: int, capacity: int) -> Learner:
     """Build the shared learner for E = ``num_envs`` transitions and G = ``grad_steps``."""
@@ -41,12 +52,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
     plan = replay.step_plan(sampler)
     # XLA:CPU needs the read token (storage.read_token); on a GPU it costs a kernel a step.
     ordered_write = jax.default_backend() == "cpu"
-    # On CPU, G steps whose start phase is known only at run time are one loop whose step
-    # branches on its phase (schedule.conditional_schedule): the gradient step traced once
-    # instead of up to period + 3 times, which XLA:CPU compiles 2-2.5x faster (TD3, delay 3,
-    # G = 4) and runs no slower, with the same numbers. GPUs keep a static phase in every
-    # step, the schedule their timings in BENCHMARKS.md were measured with.
-    conditional_phase = jax.default_backend() == "cpu"
+    conditional = conditional_phase()
 
     def init(key: Array) -> tuple[Any, Any, replay_storage.Storage]:
         """``key -> (agent_state, sampler_state, storage)``; the storage holds transitions
@@ -94,7 +100,7 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
 
         (agent_state, plan_carry), rows = schedule.run(
             step, (agent_state, plan_carry), (update_keys, plan_inputs), g,
-            agent.update_period, phase, conditional_phase)
+            agent.update_period, phase, conditional)
         infos, records = schedule.unpack_rows(rows, layout[0])
         with jax.named_scope("replay_update"):
             sampler_state = plan.end(held, plan_carry, records)
