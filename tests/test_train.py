@@ -241,16 +241,20 @@ def test_iteration_update_every_trains(sampler: str, grad_steps: int) -> None:
         chex.assert_trees_all_close(states[0], iteration_rule)
 
 
-@pytest.mark.parametrize("sampler,envs", [("cuer", 1), ("per", 1), ("uniform_cer", 4)])
-def test_train_chunk_copies_no_capacity_sized_array(sampler: str, envs: int) -> None:
+@pytest.mark.parametrize("sampler,envs,grad_steps", [("cuer", 1, 1), ("per", 1, 1),
+                                                      ("uniform_cer", 4, 4)])
+def test_train_chunk_copies_no_capacity_sized_array(sampler: str, envs: int,
+                                                    grad_steps: int) -> None:
     """The replay state is updated in place: the compiled chunk holds no copy of any array
     with a capacity-sized axis (XLA added such copies for one env per seed, ~6 per iteration,
-    until the one-slot writes were made two-element scatters)."""
+    until the one-slot writes were made two-element scatters; G = 4 at delay 3 reads the
+    buffer in a loop over the steps)."""
     import re
 
     capacity = 12_345  # no other axis of the program has this size
     cfg = C.load(["algo.hidden_sizes=[16,16]", f"buffer_capacity={capacity}", "batch_size=32",
                   f"sampler={sampler}", f"env.num_envs={envs}", "log_every=500",
+                  f"grad_steps={grad_steps}", f"algo.policy_delay={3 if grad_steps > 1 else 2}",
                   "eval_every=1000", "warmup_steps=1000", "total_steps=2000"])
     fns = loop.compile_trainer(loop.make_train(cfg))
     state = fns.init(loop.seed_keys(0, 1))
