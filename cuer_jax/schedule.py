@@ -130,14 +130,8 @@ def conditional_schedule(step: Step, carry: Any, inputs: Any, g: int, period: in
     """G steps from ``start_phase`` (int32 ``[]``, unbatched) as one loop; step ``i`` gets
     its phase ``(start_phase + i) % period`` as a traced int32 ``[]``, unbatched, and
     branches on it (TD3: ``lax.cond``, which stays a conditional under the seed vmap)."""
-    width = jax.eval_shape(lambda c, x: step(c, x, 0)[1], carry, _row(inputs, 0)).shape[0]
-
-    def body(i, state):
-        carry, rows = state
-        carry, row = step(carry, _row(inputs, i), (start_phase + i) % period)
-        return carry, rows.at[i].set(row)
-
-    return jax.lax.fori_loop(0, g, body, (carry, jnp.zeros((g, width), jnp.float32)))
+    phases = (start_phase + jnp.arange(g, dtype=jnp.int32)) % period
+    return jax.lax.scan(lambda carry, x: step(carry, x[0], x[1]), carry, (inputs, phases))
 
 
 class RowLayout(NamedTuple):

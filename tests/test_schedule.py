@@ -82,5 +82,5 @@ def test_every_start_phase_runs_the_steps_of_a_python_loop(period: int, g: int) 
                 np.testing.assert_array_equal(got, want)
         if g % period:  # the run-time while loops: period + 3 compiled copies of the step,
             assert len(traced) <= period + 4, traced  # and one trace that finds the row width
-            # the conditional loop: the step traced once (and once to find the row width)
+            # the conditional loop: the step traced once
             assert cond_traced.count("traced") == 1 and len(cond_traced) <= 2, cond_traced
