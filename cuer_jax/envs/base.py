@@ -188,7 +188,8 @@ def build_vec_env(
 
     Args:
         name: env name reported in ``VecEnv.name``.
-        obs_dim, action_dim: flat observation / action sizes.
+        obs_dim: flat observation size.
+        action_dim: flat action size.
         num_envs: E, static.
         episode_length: time limit; an episode that survives ``episode_length`` steps is
             truncated on its last step.

@@ -20,7 +20,13 @@ from cuer_jax.replay.base import (
 
 
 def cer(inner: Sampler, num_recent: int = 1) -> Sampler:
-    """Wrap ``inner`` so every batch contains the newest ``num_recent`` transitions."""
+    """Wrap ``inner`` so every batch contains the newest ``num_recent`` transitions.
+
+    Args:
+        inner: the sampler whose batches get the newest transitions as their last entries.
+        num_recent: how many of the batch's last entries are the newest transitions, in
+            ``[1, inner.batch_size]``.
+    """
     if not 1 <= num_recent <= inner.batch_size:
         raise ReplayConfigError(f"cer num_recent must be in [1, batch_size={inner.batch_size}], "
                                 f"got {num_recent}")

@@ -76,9 +76,21 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
          num_envs: int = 1, stratified: bool = False, arity: int = sumtree.DEFAULT_ARITY,
          hist_bins: int = 4096, tree_kernel: str = "auto", update_every: str = "batch"
          ) -> Sampler:
-    """CUER over an int32 sum-tree. ``initial_quota`` None means ``default_quota(B, G, E)``;
-    ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``);
-    ``update_every``: "batch" or "iteration" (module docstring)."""
+    """CUER over an int32 sum-tree.
+
+    Args:
+        capacity: M, the buffer's slots.
+        batch_size: B, slots per batch.
+        initial_quota: K, a new transition's quota; None means ``default_quota(B, G, E)``.
+        grad_steps: G, batches per iteration (for the default K).
+        num_envs: E, transitions added per iteration (for the default K).
+        stratified: one draw in each of B equal strata of the total (needs
+            ``batch_size < sumtree.STRATIFIED_INT_MAX_BATCH``).
+        arity: the sum-tree's fan-out.
+        hist_bins: bins of the per-slot lifetime-use histogram (``stats.init``).
+        tree_kernel: how the tree is read and written (``sumtree.KERNELS``).
+        update_every: "batch" or "iteration" (module docstring).
+    """
     validate_sizes(capacity, batch_size)
     if update_every not in UPDATE_EVERY:
         raise ReplayConfigError(f"update_every must be one of {UPDATE_EVERY}, got "

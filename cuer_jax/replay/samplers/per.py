@@ -72,9 +72,21 @@ def per(capacity: int, batch_size: int, alpha: float = 0.6, eps: float = 1e-6,
         beta_start: float = 0.4, beta_steps: int = 1_000_000, stratified: bool = True,
         arity: int = sumtree.DEFAULT_ARITY, hist_bins: int = 4096,
         tree_kernel: str = "auto", update_every: str = "batch") -> Sampler:
-    """PER over a float32 sum-tree. ``beta_steps``: batches over which beta reaches 1.
-    ``tree_kernel``: how the tree is read and written (``sumtree.KERNELS``);
-    ``update_every``: "batch" or "iteration" (module docstring)."""
+    """PER over a float32 sum-tree.
+
+    Args:
+        capacity: M, the buffer's slots.
+        batch_size: B, slots per batch.
+        alpha: priority exponent, ``(|delta| + eps) ** alpha``.
+        eps: added to ``|delta|`` so no transition's priority is 0.
+        beta_start: the importance-weight exponent at the first batch.
+        beta_steps: batches over which beta reaches 1.
+        stratified: one draw in each of B equal strata of the total (the LAP/PAL code's).
+        arity: the sum-tree's fan-out.
+        hist_bins: bins of the per-slot lifetime-use histogram (``stats.init``).
+        tree_kernel: how the tree is read and written (``sumtree.KERNELS``).
+        update_every: "batch" or "iteration" (module docstring).
+    """
     validate_sizes(capacity, batch_size)
     if update_every not in UPDATE_EVERY:
         raise ReplayConfigError(f"update_every must be 'batch' or 'iteration', got "

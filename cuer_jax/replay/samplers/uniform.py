@@ -27,7 +27,13 @@ class UniformState(NamedTuple):
 
 
 def uniform(capacity: int, batch_size: int, hist_bins: int = 4096) -> Sampler:
-    """Draw B slots uniformly (with replacement) from the filled part of the buffer."""
+    """Draw B slots uniformly (with replacement) from the filled part of the buffer.
+
+    Args:
+        capacity: M, the buffer's slots.
+        batch_size: B, slots per batch.
+        hist_bins: bins of the per-slot lifetime-use histogram (``stats.init``).
+    """
     validate_sizes(capacity, batch_size)
 
     def init() -> UniformState:
