@@ -15,6 +15,9 @@
 #                                             sweep (benchmarks/sweep.py on brax hopper)
 #                                             phase_loop (train_step.py, rejax_hopper: the update
 #                                             loop with a static phase per step vs conditional)
+#                                             mujoco_step (benchmarks/mujoco_step.py: Gymnasium vs
+#                                             MuJoCo's C step, threads) gym_loop (the Gymnasium
+#                                             host loop at 1, 6, 18 lanes, Hopper-v4, 1M buffers)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
 # project's other packages: wheels in .whl/ (benchmarks/device_wheels.sh fetches them on a
 # machine with internet access; copy .whl/ there with the checkout) are installed into
@@ -104,6 +107,11 @@ for stage in "$@"; do
           paper=td3_hopper sampler=cuer seeds=10 total_steps=${STEPS:-100000} progress=false \
           tensorboard=false checkpoint_every=0 run_root=/tmp/runs run_name=paper_feasibility
           python3 benchmarks/pack_runs.py /tmp/runs/paper_feasibility "$OUT/paper_feasibility.tar.gz" ;;
+    mujoco_step) run mujoco_step 300 python3 benchmarks/mujoco_step.py \
+          --env ${GYM_ENVS:-Hopper-v4} --num ${NUM:-1 6 18} --threads ${THREADS:-1 4 8 16} ;;
+    gym_loop) run gym_loop ${LIMIT:-560} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-1 6 18} \
+          --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} \
+          buffer_capacity=1000000 ${EXTRA:-} ;;  # the thesis protocol's host loop
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
 done

@@ -35,7 +35,7 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int) -> dict[
     cfg = C.load([*BASE, f"seeds={seeds}", *overrides])
     trainer = host_loop.make_host_train(cfg)
     fns = host_loop.compile_host(trainer)
-    envs = host_loop.make_train_envs(cfg, trainer.spec)
+    envs, eval_envs = host_loop.make_envs(cfg, trainer.spec)
     s, e = cfg.seeds, cfg.env.num_envs
     out: dict[str, float] = {}
     try:
@@ -55,6 +55,7 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int) -> dict[
             out[f"{phase}_device"] = statistics.median(device_times) / iters
     finally:
         envs.close()
+        eval_envs.close()
     out["env_steps_per_iter"] = s * e
     return out
 

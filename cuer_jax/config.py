@@ -10,7 +10,9 @@ its checks). :func:`validate` then refuses sizes that cannot work, naming the ke
 from __future__ import annotations
 
 import difflib
+import math
 import re
+from collections.abc import Iterator, Sequence
 from dataclasses import MISSING as MISSING_FIELD
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
@@ -44,6 +46,9 @@ class EnvConfig:
     # how finished JAX envs get fresh start states: pool | every_step | lazy (see
     # cuer_jax.envs.base.build_vec_env); every_step and lazy give the same numbers
     resets: str = "pool"
+    # Gymnasium host loop: worker processes stepping the sub-envs in parallel (0 = in this
+    # process; None = one per sub-env up to the CPUs less 4, 0 below 2; cuer_jax.envs.env_pool)
+    host_workers: int | None = None
 
 
 @dataclass
@@ -334,22 +339,70 @@ def upgrade(data: dict) -> dict:
     return data
 
 
+INT32_MAX = 2**31 - 1  # env steps, slots, quotas and counters are int32 on the device
+SEED_MAX = 2**32 - 1  # jax.random.PRNGKey keeps 32 bits of the seed
+# Integer keys of TrainConfig (and its sections) that may be 0; every other integer key is a
+# count or a size and must be >= 1 (a new key that may be 0 is added here).
+MAY_BE_ZERO = ("seed", "warmup_steps", "checkpoint_every", "distributed.process_id",
+               "env.host_workers")
+
+
+def fields_of(node: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """``(dotted key, value)`` of every field of the config dataclass ``node``, nested
+    dataclasses (sections) walked into."""
+    for f in fields(node):
+        value = getattr(node, f.name)
+        if is_dataclass(value):
+            yield from fields_of(value, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", value
+
+
+def check_numbers(node: Any, prefix: str = "", may_be_zero: Sequence[str] = (),
+                  int_max: int | None = None, skip: Sequence[str] = (), ints: bool = True
+                  ) -> None:
+    """Every float of a typed config (``node``, a dataclass; lists too) is finite and, with
+    ``ints``, every integer is >= 1 (>= 0 for the keys in ``may_be_zero``) and at most
+    ``int_max``: checked over the schema, so a new key is covered without a check of its
+    own. Raises ConfigError naming the key."""
+    for key, value in fields_of(node, prefix):
+        if key in skip:
+            continue
+        items = value if isinstance(value, (list, tuple)) else [value]
+        shown = list(value) if isinstance(value, (list, tuple)) else value
+        if any(isinstance(v, float) and not math.isfinite(v) for v in items):
+            raise ConfigError(f"{key} must be a finite number, got {shown}")
+        if not ints:
+            continue
+        whole = [v for v in items if isinstance(v, int) and not isinstance(v, bool)]
+        floor = 0 if key in may_be_zero else 1
+        if any(v < floor for v in whole):
+            raise ConfigError(f"{key} must be >= {floor}, got {shown}")
+        if int_max is not None and any(v > int_max for v in whole):
+            raise ConfigError(f"{key} must be at most {int_max}, got {shown}")
+
+
 def validate(c: TrainConfig) -> None:
     """Refuse settings that cannot work. Each message names the key to change."""
     def need(ok: bool, message: str) -> None:
         if not ok:
             raise ConfigError(message)
 
+    skip = ("paper", "sweep")  # a record of the protocol; checked by cuer_jax.sweep
+    # Non-finite floats first: a NaN passes no comparison, an inf passes most of them.
+    check_numbers(c, skip=skip, ints=False)
     try:  # each component checks its own section
         c.algo.validate()
         c.sampler.validate(c.batch_size)
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    for key in ("seeds", "total_steps", "batch_size", "grad_steps", "buffer_capacity",
-                "eval_every", "eval_episodes", "log_every"):
-        need(getattr(c, key) >= 1, f"{key} must be >= 1, got {getattr(c, key)}")
-    need(c.env.num_envs >= 1, f"env.num_envs must be >= 1, got {c.env.num_envs}")
-    need(c.warmup_steps >= 0, f"warmup_steps must be >= 0, got {c.warmup_steps}")
+    need(0 <= c.seed <= SEED_MAX,
+         f"seed must be in [0, {SEED_MAX}] (jax.random.PRNGKey keeps 32 bits), got {c.seed}")
+    # Every other integer key is a count or a size (int32 on the device), every float finite.
+    check_numbers(c, may_be_zero=MAY_BE_ZERO, int_max=INT32_MAX, skip=("seed", *skip))
+    for key in ("run_root", "run_name"):
+        need(getattr(c, key) != "", f"{key} must name a directory, got ''"
+             + (" (null: the generated name)" if key == "run_name" else ""))
     e = c.env.num_envs
     need(c.buffer_capacity >= e,
          f"buffer_capacity ({c.buffer_capacity}) is smaller than env.num_envs ({e}): one "
@@ -363,6 +416,14 @@ def validate(c: TrainConfig) -> None:
          "or lower batch_size")
     need(c.total_steps > c.warmup_steps,
          f"total_steps ({c.total_steps}) must exceed warmup_steps ({c.warmup_steps})")
+    from cuer_jax.build import replay_sizes
+    from cuer_jax.replay import ReplayConfigError
+
+    try:  # what the sampler's builder would refuse, before anything is built or written
+        c.sampler.check_sizes(replay_sizes(c))
+    except ReplayConfigError as err:
+        raise ConfigError(f"sampler: {err} (config keys: capacity is buffer_capacity; "
+                          "initial_quota is sampler.initial_quota)") from None
     need(c.log_every % e == 0,
          f"log_every ({c.log_every}) must be a multiple of env.num_envs ({e})")
     for key in ("warmup_steps", "total_steps", "eval_every"):
@@ -373,11 +434,9 @@ def validate(c: TrainConfig) -> None:
         need(c.checkpoint_every >= 0 and c.checkpoint_every % c.log_every == 0,
              f"checkpoint_every ({c.checkpoint_every}) must be 0 (only at the end) or a "
              f"multiple of log_every ({c.log_every})")
-    need(c.keep_checkpoints >= 1, f"keep_checkpoints must be >= 1, got {c.keep_checkpoints}")
     need(c.wandb_mode in WANDB_MODES,
          f"wandb_mode must be one of {', '.join(WANDB_MODES)}, got {c.wandb_mode!r}")
     d = c.distributed
-    need(d.num_processes >= 1, f"distributed.num_processes must be >= 1, got {d.num_processes}")
     need(0 <= d.process_id < d.num_processes,
          f"distributed.process_id ({d.process_id}) must be in [0, distributed.num_processes="
          f"{d.num_processes})")

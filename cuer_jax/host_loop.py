@@ -40,7 +40,7 @@ from cuer_jax import learner as shared
 from cuer_jax.agents import Agent, Transition
 from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, map_seeds, seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
-from cuer_jax.envs import gym_env
+from cuer_jax.envs import env_pool, gym_env
 from cuer_jax.learner import Learner
 from cuer_jax.metrics import episode_stats
 
@@ -56,20 +56,6 @@ class HostEnvState(NamedTuple):
     episode_return: Array  # [E] float32 return of the running episodes
     sums: dict[str, Array]  # per-iteration metrics summed since the last chunk summary
     iters: Array  # int32 [] iterations since the last chunk summary
-
-
-def pack(step: gym_env.HostStep, seeds: int, num_envs: int) -> np.ndarray:
-    """HostStep with leading axis ``S*E`` -> one float32 array ``[S, E, 2*obs_dim + 3]``."""
-    flat = np.concatenate([step.obs, step.next_obs, step.reward[:, None],
-                           step.terminated[:, None], step.truncated[:, None]], axis=1)
-    return flat.astype(np.float32, copy=False).reshape(seeds, num_envs, -1)
-
-
-def unpack(packed: Array, obs_dim: int) -> gym_env.HostStep:
-    """Inverse of :func:`pack` for one seed: ``[E, 2*obs_dim + 3]`` -> HostStep of arrays."""
-    d = obs_dim
-    return gym_env.HostStep(packed[:, :d], packed[:, d:2 * d], packed[:, 2 * d],
-                            packed[:, 2 * d + 1], packed[:, 2 * d + 2])
 
 
 class HostTrainer(NamedTuple):
@@ -144,7 +130,7 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
     def step(state: TrainState, packed: Array, learn: bool, grad_steps: Array | None = None
              ) -> tuple[TrainState, Array]:
         chex.assert_shape(packed, (e, 2 * d + 3))
-        host = unpack(packed, d)
+        host = gym_env.unpack(packed, d)
         env = state.env
         transition = Transition(obs=env.obs, action=env.action, reward=host.reward,
                                 next_obs=host.next_obs, terminal=host.terminated)
@@ -221,7 +207,7 @@ def compile_host(trainer: HostTrainer) -> CompiledHost:
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 
 
-def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: gym_env.EvalEnvs,
+def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: Any,
              config: TrainConfig, env_steps: int) -> np.ndarray:
     """K deterministic episodes per seed on the evaluation envs -> float32 ``[S, K]``."""
     s, k = config.seeds, config.eval_episodes
@@ -234,7 +220,7 @@ def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: gym_env.EvalEnvs,
     return eval_envs.run(policy, seeds).reshape(s, k).astype(np.float32)
 
 
-def iterate(step_fn: Callable, state: TrainState, action: np.ndarray, envs: gym_env.TrainEnvs,
+def iterate(step_fn: Callable, state: TrainState, action: np.ndarray, envs: Any,
             iters: int, seeds: int, num_envs: int
             ) -> tuple[TrainState, np.ndarray, float, float]:
     """``iters`` host-loop iterations: env step + pack (host), then one jitted call.
@@ -246,7 +232,7 @@ def iterate(step_fn: Callable, state: TrainState, action: np.ndarray, envs: gym_
     action_dim = action.shape[-1]
     for _ in range(iters):
         t0 = time.perf_counter()
-        packed = pack(envs.step(action), seeds, num_envs)
+        packed = envs.step_packed(action).reshape(seeds, num_envs, -1)
         t1 = time.perf_counter()
         state, action = step_fn(state, packed)
         action = np.asarray(action).reshape(seeds * num_envs, action_dim)
@@ -255,14 +241,16 @@ def iterate(step_fn: Callable, state: TrainState, action: np.ndarray, envs: gym_
     return state, action, env_seconds, device_seconds
 
 
-def make_train_envs(config: TrainConfig, spec: gym_env.EnvSpec) -> gym_env.TrainEnvs:
-    """The seeds x E training envs, seed-major, reset seeds from ``config.seed``."""
+def make_envs(config: TrainConfig, spec: gym_env.EnvSpec) -> tuple[Any, Any]:
+    """The seeds x E training envs (seed-major, reset seeds from ``config.seed``) and the
+    seeds x K evaluation envs, in this process or over ``env.host_workers`` processes."""
     s, e = config.seeds, config.env.num_envs
-    return gym_env.TrainEnvs(spec, s * e, gym_env.env_seeds(config.seed, s, e, TRAIN_STREAM),
-                             config.env.episode_length)
+    return env_pool.make_envs(spec, s * e, gym_env.env_seeds(config.seed, s, e, TRAIN_STREAM),
+                              s * config.eval_episodes, config.env.episode_length,
+                              config.env.host_workers)
 
 
-def start(config: TrainConfig, fns: CompiledHost, envs: gym_env.TrainEnvs
+def start(config: TrainConfig, fns: CompiledHost, envs: Any
           ) -> tuple[TrainState, np.ndarray]:
     """Initial state of all seeds and the first env action ``[S*E, A]`` (envs reset)."""
     s, e, spec = config.seeds, config.env.num_envs, envs.spec
@@ -277,7 +265,7 @@ def state_template(config: TrainConfig) -> TrainState:
     return jax.eval_shape(map_seeds(trainer.init), seed_keys(config.seed, config.seeds))
 
 
-def host_state(envs: gym_env.TrainEnvs, action: np.ndarray) -> dict[str, Any]:
+def host_state(envs: Any, action: np.ndarray) -> dict[str, Any]:
     """What a checkpoint keeps beside the train state: the train envs' snapshot and the
     action ``[S*E, A]`` they are about to be sent (JSON-able; bytes as base64)."""
     action = np.ascontiguousarray(action, np.float32)
@@ -285,7 +273,7 @@ def host_state(envs: gym_env.TrainEnvs, action: np.ndarray) -> dict[str, Any]:
             "action": base64.b64encode(action.tobytes()).decode("ascii")}
 
 
-def resume(config: TrainConfig, fns: CompiledHost, envs: gym_env.TrainEnvs, state: TrainState,
+def resume(config: TrainConfig, fns: CompiledHost, envs: Any, state: TrainState,
            host: dict[str, Any]) -> tuple[TrainState, np.ndarray]:
     """The restored state and the next env action, the train envs put back as ``host`` saved
     them. Where the simulator's state could not be saved (``host["envs"]["exact"]`` false)
@@ -322,9 +310,7 @@ def run(config: TrainConfig, on_chunk: Callable[..., None] | None = None,
     s, e = config.seeds, config.env.num_envs
     restored = None if resume_from is None else resume_from(
         jax.eval_shape(fns.init, seed_keys(config.seed, s)))
-    envs = make_train_envs(config, trainer.spec)
-    eval_envs = gym_env.EvalEnvs(trainer.spec, s * config.eval_episodes,
-                                 config.env.episode_length)
+    envs, eval_envs = make_envs(config, trainer.spec)
     history = []
     try:
         if restored is None:

@@ -107,10 +107,9 @@ def test_pack_roundtrip() -> None:
     rng = np.random.default_rng(0)
     step = gym_env.HostStep(*(rng.normal(size=s).astype(np.float32)
                               for s in ((6, 3), (6, 3), (6,), (6,), (6,))))
-    packed = host_loop.pack(step, 2, 3)
-    assert packed.shape == (2, 3, 9)
+    packed = gym_env.pack(step).reshape(2, 3, 9)
     for s in range(2):
-        back = host_loop.unpack(jnp.asarray(packed[s]), 3)
+        back = gym_env.unpack(jnp.asarray(packed[s]), 3)
         for got, want in zip(back, step, strict=True):
             np.testing.assert_array_equal(got, want[s * 3:(s + 1) * 3])
 

@@ -168,6 +168,21 @@ class HostStep(NamedTuple):
     truncated: np.ndarray  # [N] 1.0 = time limit without termination (bootstrap)
 
 
+def pack(step: HostStep) -> np.ndarray:
+    """HostStep -> one float32 array ``[N, 2*obs_dim + 3]``: obs, next obs, reward,
+    terminated, truncated (the host loop's one transfer per step)."""
+    flat = np.concatenate([step.obs, step.next_obs, step.reward[:, None],
+                           step.terminated[:, None], step.truncated[:, None]], axis=1)
+    return flat.astype(np.float32, copy=False)
+
+
+def unpack(packed: Any, obs_dim: int) -> HostStep:
+    """Inverse of :func:`pack` (NumPy or JAX arrays, ``[..., 2*obs_dim + 3]``)."""
+    d = obs_dim
+    return HostStep(packed[..., :d], packed[..., d:2 * d], packed[..., 2 * d],
+                    packed[..., 2 * d + 1], packed[..., 2 * d + 2])
+
+
 def split_final_obs(obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
                     info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """SAME_STEP autoreset output -> (obs to act on next, true next obs), both float32.
@@ -215,6 +230,10 @@ class TrainEnvs:
         term = np.asarray(terminated, np.float32)
         trunc = np.asarray(truncated & ~terminated, np.float32)
         return HostStep(obs, next_obs, np.asarray(reward, np.float32), term, trunc)
+
+    def step_packed(self, env_action: np.ndarray) -> np.ndarray:
+        """:meth:`step`, packed (:func:`pack`): ``[N, 2*obs_dim + 3]`` float32."""
+        return pack(self.step(env_action))
 
     def snapshot(self) -> dict[str, Any]:
         """The sub-envs' state as JSON-able data: per sub-env its generator, its time-limit
@@ -308,6 +327,29 @@ CAPTURE: dict[str, tuple[Callable[[Any], bytes], Callable[[Any, bytes], None]] |
 }
 
 
+def run_episodes(reset: Callable[[Sequence[int]], np.ndarray],
+                 step: Callable[[np.ndarray, np.ndarray],
+                                tuple[np.ndarray, np.ndarray, np.ndarray]],
+                 policy: Callable[[np.ndarray], np.ndarray], reset_seeds: Sequence[int],
+                 num: int) -> np.ndarray:
+    """One episode on each of ``num`` envs -> undiscounted returns, float64 ``[num]``.
+
+    ``reset(seeds) -> obs [num, d]``; ``step(env_action [num, A], active [num]) -> (obs,
+    reward, done)``, stepping the active envs only; ``policy(obs [num, d] float32) ->
+    env_action`` is called once per step for all envs (finished ones keep their last
+    observation)."""
+    obs = np.asarray(reset(reset_seeds), np.float32)
+    returns = np.zeros(num)
+    active = np.ones(num, bool)
+    while active.any():
+        action = np.asarray(policy(obs))
+        new_obs, reward, done = step(action, active)
+        obs = np.where(active[:, None], new_obs, obs)
+        returns += np.where(active, reward, 0.0)
+        active &= ~done
+    return returns
+
+
 class EvalEnvs:
     """Separate env instances for evaluation: one episode on each of ``num`` envs."""
 
@@ -315,26 +357,29 @@ class EvalEnvs:
         self.spec, self.num = spec, num
         self.envs = [_make_one(spec.env_id, episode_length) for _ in range(num)]
 
+    def reset(self, reset_seeds: Sequence[int]) -> np.ndarray:
+        """Reset env i with seed ``reset_seeds[i]`` -> observations ``[num, obs_dim]`` float32."""
+        return np.stack([np.asarray(env.reset(seed=int(s))[0], np.float32)
+                         for env, s in zip(self.envs, reset_seeds, strict=True)])
+
+    def step(self, env_action: np.ndarray, active: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step the active envs -> (obs float32 ``[num, d]``, reward float64 ``[num]``,
+        episode ended ``[num]``); inactive rows are zero."""
+        obs = np.zeros((self.num, self.spec.obs_dim), np.float32)
+        reward, done = np.zeros(self.num), np.zeros(self.num, bool)
+        for i in np.nonzero(active)[0]:
+            o, r, term, trunc, _ = self.envs[i].step(env_action[i])
+            obs[i], reward[i], done[i] = o, float(r), term or trunc
+        return obs, reward, done
+
     def run(self, policy: Callable[[np.ndarray], np.ndarray], reset_seeds: Sequence[int]
             ) -> np.ndarray:
-        """Undiscounted return of one episode per env, float64 ``[num]``.
-
-        ``policy(obs [num, obs_dim] float32) -> env_action [num, action_dim]`` is called once
-        per step for all envs (finished ones keep their last observation and are not
-        stepped)."""
-        obs = np.stack([np.asarray(env.reset(seed=int(s))[0], np.float32)
-                        for env, s in zip(self.envs, reset_seeds, strict=True)])
-        returns = np.zeros(self.num)
-        active = np.ones(self.num, bool)
-        while active.any():
-            action = np.asarray(policy(obs))
-            for i in np.nonzero(active)[0]:
-                o, r, term, trunc, _ = self.envs[i].step(action[i])
-                obs[i] = o
-                returns[i] += float(r)
-                active[i] = not (term or trunc)
-        return returns
+        """Undiscounted return of one episode per env, float64 ``[num]`` (see
+        :func:`run_episodes`)."""
+        return run_episodes(self.reset, self.step, policy, reset_seeds, self.num)
 
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
