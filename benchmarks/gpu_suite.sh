@@ -109,9 +109,9 @@ for stage in "$@"; do
           python3 benchmarks/pack_runs.py /tmp/runs/paper_feasibility "$OUT/paper_feasibility.tar.gz" ;;
     mujoco_step) run mujoco_step 300 python3 benchmarks/mujoco_step.py \
           --env ${GYM_ENVS:-Hopper-v4} --num ${NUM:-1 6 18} --threads ${THREADS:-1 4 8 16} ;;
-    gym_loop) run gym_loop ${LIMIT:-560} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-1 6 18} \
+    gym_loop) run gym_loop ${LIMIT:-560} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-1 6 18} --workers ${WORKERS:-0 null} \
           --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} \
-          buffer_capacity=1000000 ${EXTRA:-} ;;  # the thesis protocol's host loop
+          buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-} ;;  # the thesis protocol's host loop
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
 done

@@ -23,41 +23,53 @@ import time
 import jax
 
 from cuer_jax import config as C
-from cuer_jax import host_loop
+from cuer_jax import host_loop, sweep
 
 BASE = ["env=halfcheetah_v4", "algo=td3", "sampler=cuer", "batch_size=256",
         "buffer_capacity=100000", "total_steps=20000", "warmup_steps=10000",
         "log_every=5000", "eval_every=5000", "eval_episodes=1", "progress=false"]
 
 
-def measure(seeds: int, overrides: list[str], iters: int, repeats: int) -> dict[str, float]:
-    """Seconds per iteration (env part, device part) for warm-up and training iterations."""
+def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
+            workers: list[str]) -> list[dict[str, float]]:
+    """Per env-pool setting (``env.host_workers``): seconds per iteration (env part, device
+    part) for warm-up and training iterations, and of one evaluation. The device functions
+    are compiled once for all settings."""
     cfg = C.load([*BASE, f"seeds={seeds}", *overrides])
     trainer = host_loop.make_host_train(cfg)
     fns = host_loop.compile_host(trainer)
-    envs, eval_envs = host_loop.make_envs(cfg, trainer.spec)
-    s, e = cfg.seeds, cfg.env.num_envs
-    out: dict[str, float] = {}
-    try:
-        state, action = host_loop.start(cfg, fns, envs)
-        # Fill the buffer past batch_size with warm-up steps (compiles the warm-up call).
-        fill = max(cfg.batch_size // e + 1, iters)
-        state, action, _, _ = host_loop.iterate(fns.warmup_step, state, action, envs, fill, s, e)
-        for phase, fn in (("warmup", fns.warmup_step), ("train", fns.train_step)):
-            state, action, _, _ = host_loop.iterate(fn, state, action, envs, 2, s, e)  # compile
-            env_times, device_times = [], []
-            for _ in range(repeats):  # the state is donated: each repeat continues the run
-                state, action, env_s, device_s = host_loop.iterate(fn, state, action, envs,
-                                                                   iters, s, e)
-                env_times.append(env_s)
-                device_times.append(device_s)
-            out[f"{phase}_env"] = statistics.median(env_times) / iters
-            out[f"{phase}_device"] = statistics.median(device_times) / iters
-    finally:
-        envs.close()
-        eval_envs.close()
-    out["env_steps_per_iter"] = s * e
-    return out
+    s, e = sweep.num_lanes(cfg), cfg.env.num_envs
+    rows = []
+    for w in workers:
+        run_cfg = C.load([*BASE, f"seeds={seeds}", *overrides, f"env.host_workers={w}"])
+        envs, eval_envs = host_loop.make_envs(run_cfg, trainer.spec)
+        out: dict[str, float] = {"workers": getattr(envs, "workers", 0)}
+        try:
+            state, action = host_loop.start(run_cfg, fns, envs, trainer.agent)
+            # Fill the buffer past batch_size with warm-up steps (compiles the warm-up call).
+            fill = max(cfg.batch_size // e + 1, iters)
+            state, action, _, _ = host_loop.iterate(fns.warmup_step, state, action, envs, fill,
+                                                    s, e)
+            for phase, fn in (("warmup", fns.warmup_step), ("train", fns.train_step)):
+                state, action, _, _ = host_loop.iterate(fn, state, action, envs, 2, s, e)
+                env_times, device_times = [], []
+                for _ in range(repeats):  # the state is donated: each repeat continues the run
+                    state, action, env_s, device_s = host_loop.iterate(fn, state, action, envs,
+                                                                       iters, s, e)
+                    env_times.append(env_s)
+                    device_times.append(device_s)
+                out[f"{phase}_env"] = statistics.median(env_times) / iters
+                out[f"{phase}_device"] = statistics.median(device_times) / iters
+            host_loop.evaluate(fns, state.agent, eval_envs, run_cfg, 0)  # compiles act_eval
+            t0 = time.perf_counter()
+            host_loop.evaluate(fns, state.agent, eval_envs, run_cfg, 0)
+            out["eval"] = time.perf_counter() - t0
+        finally:
+            envs.close()
+            eval_envs.close()
+        out["env_steps_per_iter"] = s * e
+        rows.append(out)
+    return rows
 
 
 def main() -> None:
@@ -65,6 +77,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--iters", type=int, default=300)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workers", nargs="+", default=["null"],
+                        help="env.host_workers settings to time (0: in process; null: auto)")
     parser.add_argument("--capacities", type=int, nargs="*", default=[],
                         help="also time 1-seed training iterations at these buffer capacities")
     parser.add_argument("--capacity-iters", type=int, default=20)
@@ -74,26 +88,31 @@ def main() -> None:
     print(f"# Gymnasium host loop, {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}, {time.strftime('%Y-%m-%d')}; {args.iters} iterations x "
           f"{args.repeats} (median); config: {' '.join(BASE + args.overrides)}\n")
-    print("| seeds | phase | env-steps/s | ms / iteration | env step (host) | jitted call | "
-          "env share |")
-    print("|---|---|---|---|---|---|---|")
+    print("| lanes | env workers | phase | env-steps/s | ms / iteration | env step (host) | "
+          "jitted call | env share | one evaluation | eval share (every 5,000) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for seeds in args.seeds:
-        r = measure(seeds, args.overrides, args.iters, args.repeats)
-        for phase in ("warmup", "train"):
-            env_s, dev_s = r[f"{phase}_env"], r[f"{phase}_device"]
-            total = env_s + dev_s
-            print(f"| {seeds} | {phase} | {r['env_steps_per_iter'] / total:.0f} | "
-                  f"{total * 1e3:.2f} | {env_s * 1e3:.2f} ms | {dev_s * 1e3:.2f} ms | "
-                  f"{100 * env_s / total:.0f}% |", flush=True)
+        for r in measure(seeds, args.overrides, args.iters, args.repeats, args.workers):
+            for phase in ("warmup", "train"):
+                env_s, dev_s = r[f"{phase}_env"], r[f"{phase}_device"]
+                total = env_s + dev_s
+                share = r["eval"] / (r["eval"] + 5000 * total)
+                print(f"| {seeds} | {r['workers']} | {phase} | "
+                      f"{r['env_steps_per_iter'] / total:.0f} | {total * 1e3:.3f} | "
+                      f"{env_s * 1e3:.3f} ms | {dev_s * 1e3:.3f} ms | "
+                      f"{100 * env_s / total:.0f}% | {r['eval']:.2f} s | {100 * share:.0f}% |",
+                      flush=True)
     if args.capacities:
         print("\n| buffer_capacity | ms / training iteration (1 seed) | env step | jitted call |")
         print("|---|---|---|---|")
     for capacity in args.capacities:
-        r = measure(1, [*args.overrides, f"buffer_capacity={capacity}"], args.capacity_iters, 1)
+        r = measure(1, [*args.overrides, f"buffer_capacity={capacity}"], args.capacity_iters, 1,
+                    ["0"])[0]
         print(f"| {capacity} | {(r['train_env'] + r['train_device']) * 1e3:.1f} | "
               f"{r['train_env'] * 1e3:.2f} ms | {r['train_device'] * 1e3:.1f} ms |", flush=True)
-    print("\nenv step (host): SyncVectorEnv.step over seeds x E envs + final-obs extraction + "
-          "packing; jitted call: the vmapped jitted step incl. the wait for the action.")
+    print("\nenv step (host): the train envs' step (in process, or the env pool's worker "
+          "processes) + final-obs extraction + packing; jitted call: the vmapped jitted step "
+          "incl. the wait for the action; one evaluation: eval_episodes per lane.")
 
 
 if __name__ == "__main__":

@@ -35,10 +35,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cuer_jax import flat_random
+from cuer_jax import flat_random, sweep
 from cuer_jax import learner as shared
 from cuer_jax.agents import Agent, Transition
-from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, map_seeds, seed_keys
+from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, lane_keys, map_seeds
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import env_pool, gym_env
 from cuer_jax.learner import Learner
@@ -209,14 +209,14 @@ TRAIN_STREAM, EVAL_STREAM = 0, 1
 
 def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: Any,
              config: TrainConfig, env_steps: int) -> np.ndarray:
-    """K deterministic episodes per seed on the evaluation envs -> float32 ``[S, K]``."""
-    s, k = config.seeds, config.eval_episodes
+    """K deterministic episodes per lane on the evaluation envs -> float32 ``[L, K]``."""
+    s, k = sweep.num_lanes(config), config.eval_episodes
 
     def policy(obs: np.ndarray) -> np.ndarray:
         out = fns.act_eval(agent_state, obs.reshape(s, k, -1))
         return np.asarray(out).reshape(s * k, -1)
 
-    seeds = gym_env.env_seeds(config.seed, s, k, EVAL_STREAM, env_steps)
+    seeds = lane_env_seeds(config, k, EVAL_STREAM, env_steps)
     return eval_envs.run(policy, seeds).reshape(s, k).astype(np.float32)
 
 
@@ -241,28 +241,37 @@ def iterate(step_fn: Callable, state: TrainState, action: np.ndarray, envs: Any,
     return state, action, env_seconds, device_seconds
 
 
+def lane_env_seeds(config: TrainConfig, per_lane: int, stream: int, step: int = 0
+                   ) -> list[int]:
+    """Reset seeds of ``lanes x per_lane`` envs (lane-major): each lane's are its seed's
+    (``cuer_jax.sweep``: lane i runs seed i % seeds), as in a run without the sweep."""
+    by_seed = gym_env.env_seeds(config.seed, config.seeds, per_lane, stream, step)
+    return [by_seed[i * per_lane + j] for i in sweep.lane_seeds(config) for j in range(per_lane)]
+
+
 def make_envs(config: TrainConfig, spec: gym_env.EnvSpec) -> tuple[Any, Any]:
-    """The seeds x E training envs (seed-major, reset seeds from ``config.seed``) and the
-    seeds x K evaluation envs, in this process or over ``env.host_workers`` processes."""
-    s, e = config.seeds, config.env.num_envs
-    return env_pool.make_envs(spec, s * e, gym_env.env_seeds(config.seed, s, e, TRAIN_STREAM),
-                              s * config.eval_episodes, config.env.episode_length,
+    """The lanes x E training envs (lane-major, reset seeds from ``config.seed``) and the
+    lanes x K evaluation envs, in this process or over ``env.host_workers`` processes."""
+    lanes, e = sweep.num_lanes(config), config.env.num_envs
+    return env_pool.make_envs(spec, lanes * e, lane_env_seeds(config, e, TRAIN_STREAM),
+                              lanes * config.eval_episodes, config.env.episode_length,
                               config.env.host_workers)
 
 
-def start(config: TrainConfig, fns: CompiledHost, envs: Any
+def start(config: TrainConfig, fns: CompiledHost, envs: Any, agent: Agent
           ) -> tuple[TrainState, np.ndarray]:
-    """Initial state of all seeds and the first env action ``[S*E, A]`` (envs reset)."""
-    s, e, spec = config.seeds, config.env.num_envs, envs.spec
-    state = fns.init(seed_keys(config.seed, s))
+    """Initial state of all lanes (swept values written in, ``sweep.apply``) and the first
+    env action ``[L*E, A]`` (envs reset)."""
+    s, e, spec = sweep.num_lanes(config), config.env.num_envs, envs.spec
+    state = sweep.apply(fns.init(lane_keys(config)), config, agent)
     state, action = fns.begin(state, envs.reset().reshape(s, e, spec.obs_dim))
     return state, np.asarray(action).reshape(s * e, spec.action_dim)
 
 
 def state_template(config: TrainConfig) -> TrainState:
     """Shapes and dtypes of the vmapped train state ``config`` builds (nothing compiled)."""
-    trainer = make_host_train(config)
-    return jax.eval_shape(map_seeds(trainer.init), seed_keys(config.seed, config.seeds))
+    trainer = make_host_train(sweep.program_config(config))
+    return jax.eval_shape(map_seeds(trainer.init), lane_keys(config))
 
 
 def host_state(envs: Any, action: np.ndarray) -> dict[str, Any]:
@@ -279,7 +288,7 @@ def resume(config: TrainConfig, fns: CompiledHost, envs: Any, state: TrainState,
     them. Where the simulator's state could not be saved (``host["envs"]["exact"]`` false)
     the episodes in progress restart from fresh resets: their returns so far are dropped and
     the first actions are chosen anew."""
-    s, e, spec = config.seeds, config.env.num_envs, envs.spec
+    s, e, spec = sweep.num_lanes(config), config.env.num_envs, envs.spec
     envs.reset()
     fresh = envs.restore(host["envs"])
     state = jax.device_put(state)
@@ -302,19 +311,19 @@ def run(config: TrainConfig, on_chunk: Callable[..., None] | None = None,
     ``host/env_seconds`` (env steps + packing) and ``host/device_seconds`` (the jitted calls,
     including the wait for the action) and ``host/eval_seconds``.
     """
-    if where is not None and where.num_seeds != config.seeds:
+    s, e = sweep.num_lanes(config), config.env.num_envs
+    if where is not None and where.num_seeds != s:
         raise ConfigError("Gymnasium envs run in one process: leave "
                           "distributed.num_processes at 1")
-    trainer = make_host_train(config)
+    trainer = make_host_train(sweep.program_config(config))  # swept keys: see cuer_jax.sweep
     fns = compile_host(trainer)
-    s, e = config.seeds, config.env.num_envs
     restored = None if resume_from is None else resume_from(
-        jax.eval_shape(fns.init, seed_keys(config.seed, s)))
+        jax.eval_shape(fns.init, lane_keys(config)))
     envs, eval_envs = make_envs(config, trainer.spec)
     history = []
     try:
         if restored is None:
-            (state, action), steps = start(config, fns, envs), 0
+            (state, action), steps = start(config, fns, envs, trainer.agent), 0
         else:
             if restored.host is None:
                 raise ConfigError("the checkpoint holds no Gymnasium env state (a cuer_jax "

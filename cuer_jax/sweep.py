@@ -154,11 +154,6 @@ def check(config: TrainConfig) -> None:
     keys = swept(config)
     if not keys:
         return
-    from cuer_jax.envs import uses_host_loop
-
-    if uses_host_loop(config.env.name, config.env.backend):
-        raise ConfigError(f"sweep is built for the jitted loop; env.name={config.env.name} "
-                          f"trains in the Gymnasium host loop: run one value per run ({_HOW})")
     if config.distributed.num_processes > 1:
         raise ConfigError("sweep with distributed.num_processes > 1 is not built: run the "
                           "sweep in one process (devices= spreads its lanes over local GPUs)")

@@ -7,14 +7,17 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import loop, metrics, report, sweep
+from cuer_jax import loop, metrics, report, run_writer, sweep
 from cuer_jax import train as T
+from cuer_jax.replay import stats as replay_stats
 
 # Runs long enough that every buffer in the sweeps wraps (1500 env steps into 600 or 1000
 # slots) and two evaluations happen.
@@ -142,10 +145,38 @@ def test_cli_sweep_labels_lanes_and_report_groups_them(tmp_path: Path, quota_buf
         ("cuer initial_quota=32", 600), ("cuer initial_quota=32", 1000),
         ("cuer initial_quota=128", 600), ("cuer initial_quota=128", 1000)]
     assert [r.returns.shape[0] for r in runs] == [2] * 4
-    assert runs[1].counters["use_count"].shape[0] == 2
+    assert runs[1].counters["use_count"].shape == (2, 1000)
+    # Each lane's filled size is its own buffer's, not the allocated 1000 slots.
+    assert [r.counters["size"].tolist() for r in runs] == [[600, 600], [1000, 1000]] * 2
     code = report.main([str(run), "--out", str(tmp_path / "report"), "--reps", "50"])
     assert code == 0, capsys.readouterr().err
     assert "cuer initial_quota=128 600" in (tmp_path / "report" / "report.md").read_text()
+
+
+def test_replay_counters_give_each_lane_its_own_buffer_size(tmp_path: Path) -> None:
+    """A swept lane of 6 slots in a buffer allocated for 10: replay_counters.npz gives it
+    size 6, so the report's older-half fairness is its separate 6-slot run's."""
+    rng = np.random.default_rng(0)
+    lanes = []
+    for capacity in (6, 10):
+        lane = replay_stats.init(capacity, hist_bins=4)
+        # 15 transitions added: slot i holds one of the last `capacity` (order immaterial).
+        lanes.append(lane._replace(
+            num_added=jnp.int32(15), insert_step=jnp.arange(15 - capacity, 15, dtype=jnp.int32),
+            use_count=jnp.asarray(rng.integers(0, 50, capacity), jnp.int32)))
+    alone = lanes[0]
+    # The swept lane: the same 6 slots, then 4 of the allocation it never writes.
+    lanes[0] = alone._replace(use_count=jnp.pad(alone.use_count, (0, 4)),
+                              insert_step=jnp.pad(alone.insert_step, (0, 4), constant_values=-1))
+    swept = jax.tree.map(lambda *x: jnp.stack(x), *lanes)
+    run_writer.write_replay_counters(tmp_path / "replay_counters.npz",
+                                     SimpleNamespace(stats=swept), first_seed=0)
+    counters = report.load_counters(tmp_path)
+    np.testing.assert_array_equal(counters["size"], [6, 10])
+    swept_lane = report.count_fairness(counters["use_count"][:1], counters["insert_step"][:1],
+                                       counters["size"][:1])
+    assert swept_lane == report.count_fairness(np.asarray(alone.use_count)[None],
+                                               np.asarray(alone.insert_step)[None], [6])
 
 
 @pytest.mark.parametrize("override,message", [
@@ -169,6 +200,23 @@ def test_sweep_keys_that_cannot_run_are_refused(override: str, message: str) -> 
     assert message in str(err.value)
 
 
-def test_sweep_of_a_host_loop_run_is_refused() -> None:
-    with pytest.raises(C.ConfigError, match="sweep is built for the jitted loop"):
-        C.load(["env=pendulum_v1", "sampler=cuer", "sweep.sampler.initial_quota=[8,16]"])
+def test_host_loop_sweep_lanes_equal_separate_runs() -> None:
+    """The thesis's buffer ablation as one Gymnasium host-loop run: uniform replay at two
+    buffer sizes (the smaller ring wraps) x 2 seeds; each point's lanes equal its own run."""
+    from cuer_jax import host_loop
+
+    base = ["env=pendulum_v1", "sampler=uniform", "seeds=2", "warmup_steps=100",
+            "log_every=50", "eval_every=100", "total_steps=400", "algo.hidden_sizes=[8,8]",
+            "batch_size=16", "eval_episodes=2", "progress=false", "tensorboard=false",
+            "env.episode_length=40", "buffer_capacity=1000"]
+    swept = C.load([*base, "sweep.buffer_capacity=[300,1000]"])
+    assert sweep.num_lanes(swept) == 4
+    state, history = host_loop.run(swept)
+    np.testing.assert_array_equal(state.storage.limit, [300, 300, 1000, 1000])
+    strip = [{k: v for k, v in m.items() if not k.startswith("host/")} for m, _ in history]
+    separate = host_loop.run(sweep.point_config(swept, sweep.points(swept)[0]))
+    strip1 = [({k: v for k, v in m.items() if not k.startswith("host/")}, r)
+              for m, r in separate[1]]
+    assert_lanes_equal(swept, 0, (state, list(zip(strip, [r for _, r in history],
+                                                     strict=True))), (separate[0], strip1))
+    assert not np.array_equal(history[-1][1][:2], history[-1][1][2:])  # the points differ

@@ -18,5 +18,5 @@ batch_size: 256
 grad_steps: 1
 buffer_capacity: 1000000
 eval_every: 5000
-eval_episodes: 10
+eval_episodes: 5  # the thesis: "five test episodes" every 5,000 steps
 log_every: 5000
