@@ -358,17 +358,19 @@ def write_replay_counters(path: Path, sampler_state: Any, first_seed: int) -> No
 
     ``sampler_state.stats`` is a :class:`~cuer_jax.replay.stats.SlotStats` with a leading seed
     axis S. Writes ``use_count`` int32 [S, M], ``insert_step`` int32 [S, M] (-1: never
-    written), ``num_added`` int32 [S], ``size`` int32 [S] (filled slots), ``lifetime_hist``
-    int32 [S, H] and ``seed`` int32 [S] (global seed indices).
+    written), ``num_added`` int32 [S], ``size`` int32 [S] (filled slots of each lane's own
+    buffer), ``lifetime_hist`` int32 [S, H] and ``seed`` int32 [S] (global seed indices).
     """
     import jax
 
     stats = jax.device_get(sampler_state.stats)
     use_count = np.asarray(stats.use_count, np.int32)
     num_added = np.asarray(stats.num_added, np.int32)
+    # A lane's own ring length: in a buffer_capacity sweep, M is only the largest lane's.
+    size = np.minimum(num_added, np.asarray(stats.capacity, np.int32))
     np.savez_compressed(
         path, use_count=use_count, insert_step=np.asarray(stats.insert_step, np.int32),
-        num_added=num_added, size=np.minimum(num_added, use_count.shape[1]).astype(np.int32),
+        num_added=num_added, size=size.astype(np.int32),
         lifetime_hist=np.asarray(stats.lifetime_hist, np.int32),
         seed=np.arange(first_seed, first_seed + use_count.shape[0], dtype=np.int32))
 
