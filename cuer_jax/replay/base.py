@@ -168,6 +168,11 @@ class SamplerConfig:
                 "sampler.update_every=iteration with sampler.cer=true is not built (CER draws "
                 "its batches one after another): use update_every=batch with CER")
 
+    def check_sizes(self, sizes: ReplaySizes) -> None:
+        """Refuse what the sampler's builder would refuse for ``sizes`` (a quota total past
+        int32, say), checked when a config is loaded, before anything is built or written.
+        Nothing by default."""
+
 
 @dataclass
 class TreeSamplerConfig(SamplerConfig):

@@ -72,6 +72,22 @@ def default_quota(batch_size: int, grad_steps: int = 1, num_envs: int = 1) -> in
     return max(1, math.ceil(batch_size * grad_steps / num_envs))
 
 
+def check_sizes(capacity: int, batch_size: int, quota: int, stratified: bool) -> None:
+    """Refuse sizes the int32 tree cannot hold: the quota total ``capacity x quota`` past
+    int32, a stratified draw of ``batch_size >= sumtree.STRATIFIED_INT_MAX_BATCH``."""
+    if stratified and batch_size >= sumtree.STRATIFIED_INT_MAX_BATCH:
+        raise ReplayConfigError(f"stratified CUER draws need batch_size < "
+                                f"{sumtree.STRATIFIED_INT_MAX_BATCH}, got {batch_size}: lower "
+                                "batch_size or set stratified=false")
+    if not isinstance(quota, int) or quota < 1:
+        raise ReplayConfigError(f"initial_quota must be an integer >= 1, got {quota!r}")
+    if capacity * quota > INT32_MAX:
+        raise ReplayConfigError(
+            f"capacity x initial_quota = {capacity} x {quota} = {capacity * quota} can overflow "
+            f"the int32 quota total (max {INT32_MAX}): lower initial_quota (or batch_size) or "
+            f"capacity to at most {INT32_MAX // quota}")
+
+
 def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_steps: int = 1,
          num_envs: int = 1, stratified: bool = False, arity: int = sumtree.DEFAULT_ARITY,
          hist_bins: int = 4096, tree_kernel: str = "auto", update_every: str = "batch"
@@ -101,19 +117,9 @@ def cuer(capacity: int, batch_size: int, initial_quota: int | None = None, grad_
     if grad_steps < 1 or num_envs < 1:
         raise ReplayConfigError(f"grad_steps and num_envs must be >= 1, got {grad_steps}, "
                                 f"{num_envs}")
-    if stratified and batch_size >= sumtree.STRATIFIED_INT_MAX_BATCH:
-        raise ReplayConfigError(f"stratified CUER draws need batch_size < "
-                                f"{sumtree.STRATIFIED_INT_MAX_BATCH}, got {batch_size}: lower "
-                                "batch_size or set stratified=false")
     quota = default_quota(batch_size, grad_steps, num_envs) if initial_quota is None \
         else initial_quota
-    if not isinstance(quota, int) or quota < 1:
-        raise ReplayConfigError(f"initial_quota must be an integer >= 1, got {quota!r}")
-    if capacity * quota > INT32_MAX:
-        raise ReplayConfigError(
-            f"capacity x initial_quota = {capacity} x {quota} = {capacity * quota} can overflow "
-            f"the int32 quota total (max {INT32_MAX}): lower initial_quota (or batch_size) or "
-            f"capacity to at most {INT32_MAX // quota}")
+    check_sizes(capacity, batch_size, quota, stratified)
 
     # Kernels chosen now, for the default backend (traced code never asks).
     prefix, update = sumtree.kernel_methods(tree_kernel, arity)
@@ -238,6 +244,11 @@ class CUERConfig(TreeSamplerConfig):
         if self.initial_quota is not None and self.initial_quota < 1:
             raise ReplayConfigError(f"sampler.initial_quota must be >= 1, got "
                                     f"{self.initial_quota}")
+
+    def check_sizes(self, sizes: ReplaySizes) -> None:
+        quota = (default_quota(sizes.batch_size, sizes.grad_steps, sizes.num_envs)
+                 if self.initial_quota is None else self.initial_quota)
+        check_sizes(sizes.capacity, sizes.batch_size, quota, self.stratified)
 
 
 def build(config: CUERConfig, sizes: ReplaySizes) -> Sampler:
