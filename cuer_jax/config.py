@@ -472,9 +472,33 @@ def check_wandb(c: TrainConfig) -> None:
     config that logged to W&B stays readable (for the report) where wandb is not installed."""
     import importlib.util
 
-    if c.wandb and importlib.util.find_spec("wandb") is None:
+    if not c.wandb:
+        return
+    if importlib.util.find_spec("wandb") is None:
         raise ConfigError("wandb=true needs the wandb package, which is not installed: "
                           "pip install -e '.[wandb]' (or set wandb=false)")
+    if not c.wandb_project.strip():
+        raise ConfigError("wandb_project must name a W&B project, got ''")
+    import wandb
+
+    # W&B's own checks of what a run's start would refuse (a project name with '/', a tag
+    # over 64 characters), made without a run or the network.
+    ours = {"project": "wandb_project", "entity": "wandb_entity", "run_group": "wandb_group",
+            "run_tags": "wandb_tags", "mode": "wandb_mode"}
+    try:
+        wandb.Settings(project=c.wandb_project, entity=c.wandb_entity, run_group=c.wandb_group,
+                       run_tags=tuple(c.wandb_tags), mode=c.wandb_mode)
+    except Exception as err:  # wandb's UsageError, pydantic's ValidationError
+        details = getattr(err, "errors", None)
+        if callable(details) and details():
+            first = details()[0]
+            key = ours.get(str(first.get("loc", ("",))[0]), "a wandb_* key")
+            why = str(first.get("msg", err)).removeprefix("Value error, ")
+        else:
+            key = next((k for field, k in ours.items() if field in str(err).lower()),
+                       "a wandb_* key")
+            why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError(f"W&B refuses {key}: {why}") from None
 
 
 def _validate_gym_env(env: EnvConfig) -> None:

@@ -21,6 +21,7 @@ stop by a second signal.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sys
 import time
@@ -28,6 +29,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cuer_jax.cli import exit_with, print_stdout
 from cuer_jax.config import ConfigError, TrainConfig, load, to_yaml
 from cuer_jax.results import sampler_label
 from cuer_jax.run_writer import RunWriter, Stopped, TrainingError
@@ -91,9 +93,43 @@ def train(config: TrainConfig) -> Path:
     start_distributed(config)
     check_placement(config)
     run_dir = make_run_dir(config)
-    if config.distributed.process_id == 0:
-        (run_dir / "config.yaml").write_text(to_yaml(config))
-    return _train(config, run_dir, resuming=False)
+    try:
+        if config.distributed.process_id == 0:
+            (run_dir / "config.yaml").write_text(to_yaml(config))
+        return _train(config, run_dir, resuming=False)
+    except ConfigError:
+        # Refused before training began (W&B would not start, say): the directory this call
+        # made holds nothing of value, so none is left behind. A shared one is left alone.
+        if config.distributed.num_processes == 1 and not _trained(run_dir):
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+
+
+def _trained(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds a metrics row or a checkpoint."""
+    rows = any(p.stat().st_size for p in run_dir.glob("metrics_seed*.jsonl"))
+    ckpts = run_dir / "checkpoints"
+    return rows or (ckpts.is_dir() and any(p.name.isdigit() for p in ckpts.rglob("*")))
+
+
+def resume_target(argv: list[str]) -> str | None:
+    """The run directory ``resume=DIR`` names, or None for a new run. A ConfigError for what
+    a resume would otherwise ignore: a second ``resume=``, an empty one, and ``run_name=`` or
+    ``run_root=`` (the run directory is ``DIR`` itself)."""
+    given = [a.partition("=")[2] for a in argv if a.startswith("resume=")]
+    if not given:
+        return None
+    if len(given) > 1:
+        raise ConfigError(f"resume= is given {len(given)} times ({', '.join(given)}): name one "
+                          "run directory")
+    if not given[0].strip():
+        raise ConfigError("resume= needs a run directory: resume=runs/NAME (a directory "
+                          "written by python -m cuer_jax.train)")
+    for key in ("run_name", "run_root"):
+        if any(a.startswith(f"{key}=") for a in argv):
+            raise ConfigError(f"{key}= has no effect with resume=: the run continues in "
+                              f"{given[0]}; drop {key}=")
+    return given[0]
 
 
 def check_placement(config: TrainConfig) -> None:
@@ -237,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
-        print(__doc__ + "\n" + options_help())
+        print_stdout(__doc__ + "\n" + options_help())
         return 0
     if "--cfg" in argv:  # Hydra's flag: print the composed config, run nothing
         i = argv.index("--cfg")
@@ -251,9 +287,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"config error: {err}", file=sys.stderr)
             return 2
         return 0
-    resume_dir = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
+    resume_dir = None
     try:
-        if resume_dir:
+        resume_dir = resume_target(argv)
+        if resume_dir is not None:
             resume(Path(resume_dir), argv)
         else:
             train(load(argv))
@@ -286,4 +323,4 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    sys.exit(main())
+    exit_with(main)

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+import functools
+import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -159,6 +164,22 @@ def test_cfg_job_prints_the_composed_config(capsys) -> None:
     (["seeds=2", "devices=2"], "config error: devices=2 but only 1 cpu device(s) are visible"),
     (["sampler.tree_kernel=pallas"], "config error: sampler.tree_kernel=pallas needs a GPU, "
                                      "and JAX runs on cpu here"),
+    # issue 46: non-finite numbers, sizes that are not positive (a JAX and a Gymnasium env),
+    # values that could only fail later, empty names
+    (["algo.critic_lr=inf"], "config error: algo.critic_lr must be a finite number, got inf"),
+    (["algo=sac", "algo.target_entropy=nan"],
+     "config error: algo.target_entropy must be a finite number, got nan"),
+    (["env.episode_length=0"], "config error: env.episode_length must be >= 1, got 0"),
+    (["env=pendulum_v1", "env.episode_length=0"],
+     "config error: env.episode_length must be >= 1, got 0"),
+    (["total_steps=3000000000"], "config error: total_steps must be at most 2147483647"),
+    (["seed=4294967296"], "config error: seed must be in [0, 4294967295] (jax.random.PRNGKey "
+                          "keeps 32 bits), got 4294967296"),
+    (["buffer_capacity=20000000"], "config error: sampler: capacity x initial_quota = "
+                                   "20000000 x 256 = 5120000000 can overflow the int32 quota"),
+    (["wandb=true", "wandb_project=a/b"],
+     "config error: W&B refuses wandb_project: Invalid project name 'a/b'"),
+    (["run_name="], "config error: run_name must name a directory, got ''"),
 ])
 def test_refused_before_a_run_directory_exists(tmp_path: Path, capsys, overrides: list[str],
                                                 message: str) -> None:
@@ -168,3 +189,94 @@ def test_refused_before_a_run_directory_exists(tmp_path: Path, capsys, overrides
     err = capsys.readouterr().err
     assert err.startswith(message) and err.count("\n") == 1, err
     assert not any(tmp_path.iterdir())  # no run directory was made
+
+
+# --- every key of the schema: non-finite floats and sizes that are not positive ---------------
+
+def _schema_keys(kind: str) -> list[tuple[str, str]]:
+    """``(group override or "", dotted key)`` of every ``float`` (``kind="float"``) or ``int``
+    key of the schema (``X | None`` too): TrainConfig's, its sections' and every registered
+    agent's and sampler's (keys several components share, once)."""
+    pattern = re.compile(rf"{kind}( \| None)?")
+    out, seen = [], set()
+
+    def walk(cls: type, prefix: str, group: str) -> None:
+        for f in dataclasses.fields(cls):
+            key = f"{prefix}{f.name}"
+            if f.name in C._SECTIONS and not prefix:
+                walk(C._SECTIONS[f.name], f"{f.name}.", group)
+            elif pattern.fullmatch(str(f.type)) and key not in seen:
+                seen.add(key)
+                out.append((group, key))
+
+    walk(C.TrainConfig, "", "")
+    for section in C._COMPONENTS:
+        for name, cls in C._components(section).items():
+            walk(cls, f"{section}.", f"{section}={name}")
+    return out
+
+
+@functools.cache
+def _loaded(group: str) -> C.TrainConfig:
+    return C.load([group] if group else [])
+
+
+def _with(group: str, key: str, value: object) -> C.TrainConfig:
+    """The config of ``group`` (a component choice) with ``key`` set to ``value``, unchecked."""
+    config = copy.deepcopy(_loaded(group))
+    *parents, last = key.split(".")
+    node = config
+    for part in parents:
+        node = getattr(node, part)
+    setattr(node, last, value)
+    return config
+
+
+FLOAT_KEYS = _schema_keys("float")
+INT_KEYS = _schema_keys("int")
+
+
+def test_the_schema_walk_finds_the_keys() -> None:
+    assert {"algo.actor_lr", "algo.target_entropy", "sampler.eps", "sampler.beta_start"} <= {
+        k for _, k in FLOAT_KEYS}
+    assert {"seeds", "devices", "env.episode_length", "distributed.process_id",
+            "sampler.initial_quota", "algo.policy_delay"} <= {k for _, k in INT_KEYS}
+
+
+@pytest.mark.parametrize("group,key", FLOAT_KEYS, ids=[k for _, k in FLOAT_KEYS])
+def test_every_float_key_refuses_non_finite_numbers(group: str, key: str) -> None:
+    """Checked over the schema, not key by key: a float key added later is covered too."""
+    for value in (math.inf, -math.inf, math.nan):
+        with pytest.raises(C.ConfigError) as info:
+            C.validate(_with(group, key, value))
+        assert str(info.value) == f"{key} must be a finite number, got {value}"
+
+
+@pytest.mark.parametrize("group,key", INT_KEYS, ids=[k for _, k in INT_KEYS])
+def test_every_int_key_refuses_sizes_out_of_range(group: str, key: str) -> None:
+    """A count or size below 1 (below 0 where 0 means something), or past int32 (the seed:
+    past 32 bits), whatever the key; the message names it."""
+    low = -1 if key in C.MAY_BE_ZERO else 0
+    high = C.SEED_MAX + 1 if key == "seed" else C.INT32_MAX + 1
+    for value in (low, high):
+        with pytest.raises(C.ConfigError) as info:
+            C.validate(_with(group, key, value))
+        assert str(info.value).startswith(key) and "\n" not in str(info.value), info.value
+
+
+@pytest.mark.parametrize("args,message", [
+    (["resume="], "resume= needs a run directory"),
+    (["resume=runs/a", "resume=runs/b"], "resume= is given 2 times (runs/a, runs/b)"),
+    (["resume=runs/a", "run_name=b"], "run_name= has no effect with resume=: the run continues "
+                                      "in runs/a; drop run_name="),
+    (["resume=runs/a", "run_root=elsewhere"], "run_root= has no effect with resume="),
+])
+def test_resume_refuses_keys_it_would_ignore(tmp_path: Path, capsys, monkeypatch,
+                                             args: list[str], message: str) -> None:
+    from cuer_jax import train as T
+
+    monkeypatch.chdir(tmp_path)
+    assert T.main([*args, "progress=false"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"config error: {message}") and err.count("\n") == 1, err
+    assert not any(tmp_path.iterdir())
