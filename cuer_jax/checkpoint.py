@@ -232,10 +232,34 @@ def stored_config(run_dir: Path) -> TrainConfig:
     if not path.is_file():
         raise ConfigError(f"resume={run_dir}: no config.yaml there; point resume= at a run "
                           "directory written by python -m cuer_jax.train (runs/<name>/)")
+    text = config_text(path)
     try:
-        return load_over(path.read_text(), [])
+        return load_over(text, [])
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
+
+
+def config_text(path: Path) -> str:
+    """The text of a run's ``config.yaml``; a ConfigError when it is unreadable, not YAML,
+    empty or not a mapping of keys (an empty one would otherwise read as the defaults)."""
+    import yaml
+
+    fix = "put back the config.yaml the run wrote, or start a new run"
+    try:
+        text = path.read_text()
+        data = yaml.safe_load(text)
+    except OSError as err:
+        raise ConfigError(f"{path} cannot be read ({err.strerror}): make it readable") from None
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        where = getattr(err, "problem_mark", None)
+        at = f" at line {where.line + 1}" if where is not None else ""
+        raise ConfigError(f"{path} is not valid YAML{at}: {fix}") from None
+    if data is None:
+        raise ConfigError(f"{path} is empty: {fix}")
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} holds a {type(data).__name__}, not a mapping of config "
+                          f"keys: {fix}")
+    return text
 
 
 def read_run_config(run_dir: Path, overrides: list[str]) -> tuple[TrainConfig, TrainConfig]:
@@ -252,7 +276,7 @@ def read_run_config(run_dir: Path, overrides: list[str]) -> tuple[TrainConfig, T
     except OSError as err:
         raise ConfigError(f"cannot write the run directory {run_dir} ({err.strerror}): make "
                           "it writable to resume") from None
-    new = load_over((run_dir / "config.yaml").read_text(),
+    new = load_over(config_text(run_dir / "config.yaml"),
                     [o for o in overrides if not o.startswith("resume=")])
     check_resumable(stored, new, run_dir)
     return stored, new

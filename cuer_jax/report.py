@@ -25,6 +25,7 @@ import contextlib
 import csv
 import math
 import re
+import shutil
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -34,6 +35,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from omegaconf import OmegaConf
 
+from cuer_jax.cli import exit_with, print_stdout, unwritable
 from cuer_jax.config import ConfigError
 
 REFERENCE = "cuer"  # the sampler whose probability of improvement over the others is reported
@@ -312,7 +314,12 @@ def load_run(run_dir: Path) -> Run:
     from cuer_jax.results import load_metrics, sampler_label
 
     config = stored_config(run_dir)
-    metrics = load_metrics(run_dir)
+    try:
+        metrics = load_metrics(run_dir)
+    except ValueError as err:  # json's error: a line cut short by a killed run, say
+        raise ReportError(f"{run_dir}: a metrics_seed*.jsonl line is not JSON ({err}): resume "
+                          f"the run (python -m cuer_jax.train resume={run_dir}), which "
+                          "rewrites its metrics files, or leave it out") from None
     if not metrics:
         raise ReportError(f"{run_dir}: no metrics_seed*.jsonl rows yet")
     seeds = sorted(metrics)
@@ -703,19 +710,18 @@ def main(argv: list[str] | None = None,
     parser.add_argument("--seed", type=int, default=0, help="bootstrap random seed")
     parser.add_argument("--last", type=int, default=1,
                         help="evaluations averaged into a seed's final score (default 1)")
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print_stdout(parser.format_help())
+        return 0
     args = parser.parse_args(argv)
     if args.reps < 1 or args.last < 1:
         bad = "--reps" if args.reps < 1 else "--last"
         print(f"report error: {bad} must be >= 1, got {getattr(args, bad[2:])}",
               file=sys.stderr)
         return 2
-    out = Path(args.out)
-    created = not out.exists()
-    try:  # before any run is read: a report that cannot be written is refused at once
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        print(f"report error: cannot write the report directory {out} "
-              f"({err.strerror or type(err).__name__}): pass --out a writable directory",
+    if not 0 <= args.seed < 2**32:  # NumPy's legacy seeding, which rliable draws from
+        print(f"report error: --seed must be in [0, {2**32 - 1}], got {args.seed}",
               file=sys.stderr)
         return 2
     try:
@@ -724,18 +730,25 @@ def main(argv: list[str] | None = None,
         print(f"report error: rliable cannot be imported ({type(err).__name__}: {err}): "
               "pip install -e '.[report]' (rliable 1.2, arch<8, pandas<3)", file=sys.stderr)
         return 2
+    out = Path(args.out)
+    # Before any run is read: a report that cannot be written is refused at once.
+    problem = unwritable(out)
+    if problem:
+        print(f"report error: cannot write the report directory {out} ({problem}): pass --out "
+              "a writable directory", file=sys.stderr)
+        return 2
+    created = not out.exists()
     try:
         runs = [run for d in run_dirs(args.run_dirs) for run in load(d)]
         path = build_report(runs, out, args.reps, args.seed, args.last)
     except ConfigError as err:
         print(f"report error: {err}", file=sys.stderr)
-        if created:  # leave no empty report directory behind
-            with contextlib.suppress(OSError):
-                out.rmdir()
+        if created:  # leave no report directory behind (build_report may have made it)
+            shutil.rmtree(out, ignore_errors=True)
         return 2
     print(f"report written to {path}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)

@@ -429,3 +429,27 @@ def test_stop_request_first_signal_asks_second_forces() -> None:
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.05)
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+BAD_CONFIG_YAML = {  # config.yaml as a user may hand it over: what it is -> the message's end
+    "empty": (b"", "is empty: put back the config.yaml the run wrote, or start a new run"),
+    "blank": (b"\n  \n", "is empty: put back the config.yaml the run wrote, or start a new run"),
+    "not YAML": (b"seed: 0\nalgo: {name: td3\n", "is not valid YAML at line 3: put back"),
+    "not UTF-8": (b"seed: \xff\xfe\n", "is not valid YAML: put back"),
+    "a list": (b"- seed\n- 0\n", "holds a list, not a mapping of config keys: put back"),
+}
+
+
+@pytest.mark.parametrize("what", list(BAD_CONFIG_YAML))
+def test_resume_of_a_run_whose_config_yaml_is_broken_is_one_error(
+        tmp_path: Path, capsys: pytest.CaptureFixture, what: str) -> None:
+    text, message = BAD_CONFIG_YAML[what]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_bytes(text)
+    assert T.main([f"resume={run}", "progress=false"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"config error: {run / 'config.yaml'} {message}"), err
+    assert err.count("\n") == 1
+    assert [p.name for p in run.iterdir()] == ["config.yaml"]  # nothing written
+    assert (run / "config.yaml").read_bytes() == text

@@ -252,6 +252,8 @@ def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
     assert capsys.readouterr().err == "report error: --reps must be >= 1, got -5\n"
     assert R.main([str(tmp_path / "a"), "--last", "0"]) == 2
     assert capsys.readouterr().err == "report error: --last must be >= 1, got 0\n"
+    assert R.main([str(tmp_path / "a"), "--seed", "-1"]) == 2  # NumPy's seeding would raise
+    assert capsys.readouterr().err == "report error: --seed must be in [0, 4294967295], got -1\n"
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
     for out in (blocker, blocker / "report"):  # an existing file; a path under a file
@@ -289,3 +291,32 @@ def test_settings_line_names_shared_and_differing_keys() -> None:
     line = R.settings_line([a, b])
     assert "`seed` 0" in line and "`algo.hidden_sizes` [64, 64]" in line
     assert "Differing between runs: `batch_size` 256 / 128" in line
+
+
+@pytest.mark.parametrize("text,message", [
+    (b"", "is empty"), (b"seed: [0\n", "is not valid YAML at line 2"),
+    (b"just a string\n", "holds a str, not a mapping of config keys")])
+def test_a_run_whose_config_yaml_is_broken_is_one_report_error(
+        tmp_path: Path, capsys, text: bytes, message: str) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_bytes(text)
+    out = tmp_path / "out"
+    assert R.main([str(run), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"report error: {run / 'config.yaml'} {message}: put back"), err
+    assert err.count("\n") == 1 and not out.exists()
+
+
+def test_a_metrics_file_cut_short_is_one_report_error(tmp_path: Path, capsys) -> None:
+    from cuer_jax import config as C
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text(C.to_yaml(C.load([])))
+    (run / "metrics_seed0.jsonl").write_text('{"env_steps": 1000}\n{"env_st')  # a killed write
+    assert R.main([str(run), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"report error: {run}: a metrics_seed*.jsonl line is not JSON (")
+    assert f"resume the run (python -m cuer_jax.train resume={run})" in err
+    assert err.count("\n") == 1 and not (tmp_path / "out").exists()
