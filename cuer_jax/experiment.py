@@ -42,6 +42,7 @@ from typing import NamedTuple
 from omegaconf import MISSING, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from cuer_jax.cli import exit_with, print_stdout, unwritable
 from cuer_jax.config import CONFIG_DIR, ConfigError, TrainConfig
 
 EXPERIMENT_DIR = CONFIG_DIR / "experiment"
@@ -265,6 +266,14 @@ def run_cell(config: TrainConfig, run_dir: Path, record: RunRecord | None, state
     return "resumed" if state == "incomplete" else "extended"
 
 
+def flag(own: dict[str, str], key: str) -> bool:
+    """The command's boolean key ``key`` (false when not given)."""
+    value = own.get(key, "false").lower()
+    if value not in ("true", "false", "1", "0", "yes", "no"):
+        raise ConfigError(f"{key} must be true or false, got {own[key]!r}")
+    return value in ("true", "1", "yes")
+
+
 def parse_args(argv: list[str]) -> tuple[dict[str, str], list[str]]:
     """Split ``key=value`` arguments into the command's own keys and the cells' overrides."""
     own, extra = {}, []
@@ -273,6 +282,11 @@ def parse_args(argv: list[str]) -> tuple[dict[str, str], list[str]]:
         if not sep:
             raise ConfigError(f"arguments are key=value, got {item!r} (see --help)")
         if key in OWN_KEYS or key.startswith("launcher."):
+            if key in own:  # the later one would silently win
+                raise ConfigError(f"{key}= is given twice ({own[key]!r}, {value!r}): give it "
+                                  "once")
+            if not value.strip() and key in ("experiment", "run_root", "only", "launcher"):
+                raise ConfigError(f"{key}= is empty: give it a value (see --help)")
             own[key] = value
         elif key in ("resume", "run_name"):
             raise ConfigError(f"{key}= is set by the experiment for each cell; leave it out")
@@ -289,17 +303,23 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
+        print_stdout(__doc__)
         return 0
     try:
         own, extra = parse_args(argv)
+        dry = flag(own, "dry_run")
         path = experiment_file(own["experiment"])
         spec = parse_spec(path.read_text(), str(path))
         root = Path(own.get("run_root", "runs"))
         cells = select(grid(spec, extra), own.get("only"))
         configs = [cell_config(root, spec, c) for c in cells]  # every cell checked up front
-        dry = own.get("dry_run", "false").lower() in ("1", "true", "yes")
         launcher = launchers.from_args(own)
+        if not dry:  # a dry run writes nothing and starts nothing
+            launchers.check_machine(launcher)
+            problem = unwritable(root / spec.name)
+            if problem:
+                raise ConfigError(f"cannot write the experiment's directory {root / spec.name} "
+                                  f"({problem}): set run_root to a writable directory")
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
@@ -344,4 +364,4 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    sys.exit(main())
+    exit_with(main)

@@ -51,7 +51,14 @@ import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
-from cuer_jax.config import CONFIG_DIR, ConfigError, TrainConfig, from_dict, to_yaml
+from cuer_jax.config import (
+    CONFIG_DIR,
+    ConfigError,
+    TrainConfig,
+    check_numbers,
+    from_dict,
+    to_yaml,
+)
 
 LAUNCHER_DIR = CONFIG_DIR / "launcher"
 
@@ -188,6 +195,11 @@ def validate(c: LauncherConfig) -> None:
         value = getattr(c, key)
         need(value is None or value >= low, f"launcher.{key} must be >= {low}, got {value}")
 
+    # Every float finite, every count >= 1 (>= 0 where 0 means none), over the schema.
+    check_numbers(c, "launcher.", may_be_zero=tuple(f"launcher.{k}" for k in (
+        "gpus", "cpus_per_worker", "gpus_per_job", "cpus_per_job", "max_num_timeout",
+        "signal_delay_s")))
+
     if isinstance(c, LocalLauncher):
         for key, low in (("workers", 1), ("gpus_per_worker", 1), ("cpus_per_worker", 0)):
             at_least(key, low)
@@ -207,6 +219,60 @@ def validate(c: LauncherConfig) -> None:
     if isinstance(c, (SubmititLocalLauncher, SlurmLauncher)):
         for key, low in (("timeout_min", 1), ("gpus_per_job", 0), ("max_num_timeout", 0)):
             at_least(key, low)
+
+
+def machine_gpus() -> int:
+    """The NVIDIA GPUs this machine has, counted without starting CUDA in this process:
+    ``nvidia-smi -L``, else ``/proc/driver/nvidia/gpus``; 0 where neither finds one."""
+    smi = shutil.which("nvidia-smi")
+    if smi:
+        with contextlib.suppress(OSError, subprocess.SubprocessError):
+            listed = subprocess.run([smi, "-L"], capture_output=True, text=True, timeout=30)
+            if listed.returncode == 0:
+                return sum(ln.startswith("GPU ") for ln in listed.stdout.splitlines())
+    proc = Path("/proc/driver/nvidia/gpus")
+    return len(list(proc.iterdir())) if proc.is_dir() else 0
+
+
+def usable_cpus() -> int:
+    """The CPU cores this command may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def check_machine(c: LauncherConfig) -> None:
+    """Refuse what this machine cannot give the launcher, before anything is written or
+    started: GPU ids or counts beyond its GPUs, more pinned CPU cores than this command may
+    use, a launcher's missing extra (submitit) or tool (SLURM's srun)."""
+    if isinstance(c, LocalLauncher) and c.gpus:
+        if os.environ.get("CUDA_VISIBLE_DEVICES", "").strip():
+            _device_shares(c)  # the ids index into CUDA_VISIBLE_DEVICES
+        elif max(c.gpus) >= (have := machine_gpus()):
+            raise ConfigError(f"launcher.gpus={c.gpus} names GPU {max(c.gpus)}, but this machine "
+                              f"has {have} NVIDIA GPU(s): name GPUs it has, or "
+                              "launcher.gpus=[] for none")
+    if isinstance(c, SubmititLocalLauncher) and c.gpus_per_job > (have := machine_gpus()):
+        raise ConfigError(f"launcher.gpus_per_job={c.gpus_per_job}, but this machine has {have} "
+                          "NVIDIA GPU(s): lower launcher.gpus_per_job (0: CPU only)")
+    per = {LocalLauncher: "cpus_per_worker", SubmititLocalLauncher: "cpus_per_job"}
+    key = per.get(type(c))
+    if key and getattr(c, key):
+        cpus, want = usable_cpus(), getattr(c, key) * c.workers
+        if want > cpus:
+            raise ConfigError(f"launcher.workers ({c.workers}) x launcher.{key} "
+                              f"({getattr(c, key)}) = {want} CPU cores, but this command may "
+                              f"use {cpus}: lower one of them (launcher.{key}=0: no pinning)")
+    if isinstance(c, (SubmititLocalLauncher, SlurmLauncher)):
+        import importlib.util
+
+        if importlib.util.find_spec("submitit") is None:
+            raise ConfigError(f"launcher kind {c.kind} needs submitit, which is not installed: "
+                              "pip install -e '.[cluster]'")
+    if isinstance(c, SlurmLauncher) and shutil.which("srun") is None:
+        raise ConfigError('launcher kind slurm: Could not detect "srun" on this machine (run '
+                          "the command on a machine that submits SLURM jobs, e.g. a login "
+                          "node)")
 
 
 def _first_line(err: BaseException) -> str:

@@ -172,3 +172,50 @@ def test_runner_moves_aside_what_it_cannot_resume(tmp_path: Path, monkeypatch) -
     names = sorted(p.name for p in (root / "tiny").iterdir())
     assert names[0] == "pointmass__gym" and names[1].startswith("pointmass__jax.empty-")
     assert (root / "tiny" / names[1] / "stray.txt").is_file()
+
+
+@pytest.mark.parametrize("args,message", [
+    (["run_root={blocker}/runs"], "cannot write the experiment's directory {blocker}/runs/tiny "
+                                  "(Not a directory): set run_root to a writable directory"),
+    (["run_root={blocker}"], "cannot write the experiment's directory {blocker}/tiny (Not a "
+                             "directory)"),
+    (["run_root="], "run_root= is empty: give it a value"),
+    (["only="], "only= is empty: give it a value"),
+    (["dry_run=maybe"], "dry_run must be true or false, got 'maybe'"),
+    (["only=*uniform", "only=*cuer"], "only= is given twice ('*uniform', '*cuer'): give it once"),
+])
+def test_the_runner_refuses_bad_own_keys_before_writing(tmp_path: Path, capsys, monkeypatch,
+                                                       args: list[str], message: str) -> None:
+    """An unwritable or impossible run_root, and own keys that would be ignored (empty,
+    given twice, a flag that is not one): one line, exit 2, nothing made."""
+    monkeypatch.chdir(tmp_path)
+    spec = write_spec(tmp_path / "tiny.yaml", {"uniform": ["sampler=uniform"]})
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    before = sorted(tmp_path.rglob("*"))
+    args = [a.format(blocker=blocker) for a in args]
+    assert X.main([f"experiment={spec}", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"config error: {message.format(blocker=blocker)}")
+    assert err.count("\n") == 1 and sorted(tmp_path.rglob("*")) == before
+
+
+def test_help_survives_a_reader_that_stops_early(monkeypatch, capsys) -> None:
+    """``--help | head``: each command's help into a pipe whose reader is gone is no
+    BrokenPipeError (exit 0), and the command's exit flushes nothing into it again."""
+    import os
+    import sys
+
+    from cuer_jax import cli
+    from cuer_jax import report as R
+
+    for main in (train.main, X.main, R.main):
+        read, write = os.pipe()
+        os.close(read)  # the reader stopped (head exited)
+        pipe = open(write, "w")  # noqa: SIM115
+        monkeypatch.setattr(sys, "stdout", pipe)
+        with pytest.raises(SystemExit) as stop:
+            cli.exit_with(lambda main=main: main(["--help"]))
+        assert stop.value.code == 0
+        pipe.close()  # what is left goes to /dev/null, not into the closed pipe
+    assert "Traceback" not in capsys.readouterr().err

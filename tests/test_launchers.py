@@ -346,3 +346,57 @@ def test_job_signals_checkpoint_then_hand_over_to_submitit(monkeypatch) -> None:
     finally:
         signal.signal(signal.SIGUSR2, before)
         signal.signal(signal.SIGTERM, term)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["launcher=local", "launcher.workers=1", "launcher.gpus=[0,2]"],
+     "launcher.gpus=[0, 2] names GPU 2, but this machine has 2 NVIDIA GPU(s)"),
+    (["launcher=local", "launcher.cpus_per_worker={too_many}"],
+     "launcher.workers (2) x launcher.cpus_per_worker ({too_many}) = {want} CPU cores, but this "
+     "command may use {cpus}"),
+    (["launcher=submitit_local", "launcher.gpus_per_job=3"],
+     "launcher.gpus_per_job=3, but this machine has 2 NVIDIA GPU(s)"),
+    (["launcher=submitit_local", "launcher.cpus_per_job={too_many}"],
+     "launcher.workers (2) x launcher.cpus_per_job ({too_many}) = {want} CPU cores"),
+    (["launcher=submitit_local", "no_submitit"],
+     "launcher kind submitit_local needs submitit, which is not installed: pip install -e "
+     "'.[cluster]'"),
+])
+def test_what_this_machine_lacks_is_refused_before_anything_starts(
+        tmp_path: Path, capsys, monkeypatch, args: list[str], message: str) -> None:
+    """GPU ids or counts this machine does not have (two GPUs, as far as the launcher knows),
+    more pinned cores than this command may use, a launcher's missing extra: one line, exit
+    2, no run or job directory."""
+    import importlib.util
+
+    monkeypatch.setattr(L, "machine_gpus", lambda: 2)
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    if "no_submitit" in args:
+        args.remove("no_submitit")
+        find_spec = importlib.util.find_spec
+        monkeypatch.setattr(importlib.util, "find_spec",
+                            lambda name, *a: None if name == "submitit" else find_spec(name, *a))
+    cpus = L.usable_cpus()
+    fill = {"too_many": cpus, "want": 2 * cpus, "cpus": cpus}
+    spec = tiny_spec(tmp_path / "tiny.yaml")
+    runs = tmp_path / "runs"
+    argv = [f"experiment={spec}", f"run_root={runs}", *(a.format(**fill) for a in args)]
+    assert X.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"config error: {message.format(**fill)}"), err
+    assert err.count("\n") == 1 and not runs.exists()
+    if "launcher.gpus=[0,2]" in args:  # a dry run starts nothing: not refused
+        assert X.main([*argv, "dry_run=true"]) == 0 and not runs.exists()
+
+
+@pytest.mark.parametrize("name,override,message", [
+    ("slurm", "mem_gb=inf", "launcher.mem_gb must be a finite number, got inf"),
+    ("slurm", "timeout_min=0", "launcher.timeout_min must be >= 1, got 0"),
+    ("submitit_local", "workers=0", "launcher.workers must be >= 1, got 0"),
+    ("local", "gpus=[-1]", "launcher.gpus must be >= 0, got [-1]"),
+])
+def test_launcher_numbers_are_checked_over_the_schema(name: str, override: str,
+                                                      message: str) -> None:
+    with pytest.raises(C.ConfigError) as err:
+        L.load(name, [override])
+    assert str(err.value) == message
