@@ -112,6 +112,19 @@ for stage in "$@"; do
     gym_loop) run gym_loop ${LIMIT:-560} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-1 6 18} --workers ${WORKERS:-0 null} \
           --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} \
           buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-} ;;  # the thesis protocol's host loop
+    gym_loop_x3)  # uniform, PER, CUER x 6 seeds as three processes sharing the card, 5-6
+          # CPUs each (taskset), timed over the same window (--barrier)
+          samplers=(uniform per cuer); cores=(0-4 5-9 10-15); bar=/tmp/gym_loop_x3_$$
+          echo "=== gym_loop_x3"; t0=$SECONDS
+          for i in 0 1 2; do
+            XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 taskset -c ${cores[$i]} timeout ${LIMIT:-560} \
+              python3 benchmarks/gym_loop.py --seeds 6 --workers null --iters ${ITERS:-500} \
+              --repeats 3 --barrier $bar:3 -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} \
+              sampler=${samplers[$i]} buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-} \
+              > "$OUT/gym_loop_x3_${samplers[$i]}.log" 2>&1 &
+          done; wait
+          for i in 0 1 2; do grep -E '^(\||#)' "$OUT/gym_loop_x3_${samplers[$i]}.log" || tail -5 "$OUT/gym_loop_x3_${samplers[$i]}.log"; done
+          echo "=== gym_loop_x3 $((SECONDS - t0)) s" ;;
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
 done

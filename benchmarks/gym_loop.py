@@ -17,6 +17,7 @@ The capacity table shows the cost of the replay layer's per-call buffer copies o
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -30,8 +31,21 @@ BASE = ["env=halfcheetah_v4", "algo=td3", "sampler=cuer", "batch_size=256",
         "log_every=5000", "eval_every=5000", "eval_episodes=1", "progress=false"]
 
 
+def wait_for_peers(barrier: str | None) -> None:
+    """``DIR:N``: wait until N processes (this one included) reached this point, so that
+    processes sharing the machine time the same window."""
+    if not barrier:
+        return
+    folder, _, count = barrier.rpartition(":")
+    os.makedirs(folder, exist_ok=True)
+    open(os.path.join(folder, str(os.getpid())), "w").close()
+    t0 = time.time()
+    while len(os.listdir(folder)) < int(count) and time.time() - t0 < 600:
+        time.sleep(0.05)
+
+
 def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
-            workers: list[str]) -> list[dict[str, float]]:
+            workers: list[str], barrier: str | None = None) -> list[dict[str, float]]:
     """Per env-pool setting (``env.host_workers``): seconds per iteration (env part, device
     part) for warm-up and training iterations, and of one evaluation. The device functions
     are compiled once for all settings."""
@@ -50,6 +64,8 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
             fill = max(cfg.batch_size // e + 1, iters)
             state, action, _, _ = host_loop.iterate(fns.warmup_step, state, action, envs, fill,
                                                     s, e)
+            state, action, _, _ = host_loop.iterate(fns.train_step, state, action, envs, 2, s, e)
+            wait_for_peers(barrier)
             for phase, fn in (("warmup", fns.warmup_step), ("train", fns.train_step)):
                 state, action, _, _ = host_loop.iterate(fn, state, action, envs, 2, s, e)
                 env_times, device_times = [], []
@@ -61,9 +77,19 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
                 out[f"{phase}_env"] = statistics.median(env_times) / iters
                 out[f"{phase}_device"] = statistics.median(device_times) / iters
             host_loop.evaluate(fns, state.agent, eval_envs, run_cfg, 0)  # compiles act_eval
+            calls = []
+
+            def act_eval(*args, _act=fns.act_eval, calls=calls):
+                calls.append(1)
+                return _act(*args)
+
             t0 = time.perf_counter()
-            host_loop.evaluate(fns, state.agent, eval_envs, run_cfg, 0)
+            host_loop.evaluate(fns._replace(act_eval=act_eval), state.agent, eval_envs,
+                               run_cfg, 0)
             out["eval"] = time.perf_counter() - t0
+            # A barely trained policy falls within tens of steps: the evaluation of one whose
+            # episodes all run to the time limit, scaled from the cost per policy step.
+            out["eval_full"] = out["eval"] / len(calls) * trainer.spec.episode_length
         finally:
             envs.close()
             eval_envs.close()
@@ -79,6 +105,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", nargs="+", default=["null"],
                         help="env.host_workers settings to time (0: in process; null: auto)")
+    parser.add_argument("--barrier", default=None,
+                        help="DIR:N: start timing once N processes have compiled (peers)")
     parser.add_argument("--capacities", type=int, nargs="*", default=[],
                         help="also time 1-seed training iterations at these buffer capacities")
     parser.add_argument("--capacity-iters", type=int, default=20)
@@ -89,18 +117,21 @@ def main() -> None:
           f"{jax.__version__}, {time.strftime('%Y-%m-%d')}; {args.iters} iterations x "
           f"{args.repeats} (median); config: {' '.join(BASE + args.overrides)}\n")
     print("| lanes | env workers | phase | env-steps/s | ms / iteration | env step (host) | "
-          "jitted call | env share | one evaluation | eval share (every 5,000) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "jitted call | env share | one evaluation (measured) | one evaluation (full-length "
+          "episodes) | its share (every 5,000) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for seeds in args.seeds:
-        for r in measure(seeds, args.overrides, args.iters, args.repeats, args.workers):
+        for r in measure(seeds, args.overrides, args.iters, args.repeats, args.workers,
+                         args.barrier):
             for phase in ("warmup", "train"):
                 env_s, dev_s = r[f"{phase}_env"], r[f"{phase}_device"]
                 total = env_s + dev_s
-                share = r["eval"] / (r["eval"] + 5000 * total)
+                share = r["eval_full"] / (r["eval_full"] + 5000 * total)
                 print(f"| {seeds} | {r['workers']} | {phase} | "
                       f"{r['env_steps_per_iter'] / total:.0f} | {total * 1e3:.3f} | "
                       f"{env_s * 1e3:.3f} ms | {dev_s * 1e3:.3f} ms | "
-                      f"{100 * env_s / total:.0f}% | {r['eval']:.2f} s | {100 * share:.0f}% |",
+                      f"{100 * env_s / total:.0f}% | {r['eval']:.2f} s | {r['eval_full']:.2f} s | "
+                      f"{100 * share:.0f}% |",
                       flush=True)
     if args.capacities:
         print("\n| buffer_capacity | ms / training iteration (1 seed) | env step | jitted call |")
@@ -112,7 +143,8 @@ def main() -> None:
               f"{r['train_env'] * 1e3:.2f} ms | {r['train_device'] * 1e3:.1f} ms |", flush=True)
     print("\nenv step (host): the train envs' step (in process, or the env pool's worker "
           "processes) + final-obs extraction + packing; jitted call: the vmapped jitted step "
-          "incl. the wait for the action; one evaluation: eval_episodes per lane.")
+          "incl. the wait for the action; one evaluation: eval_episodes per lane, as measured "
+          "and scaled to episodes that all run to the time limit.")
 
 
 if __name__ == "__main__":

@@ -91,11 +91,11 @@ def test_worker_count_is_chosen_from_the_cpus(monkeypatch) -> None:
     monkeypatch.setattr(env_pool.os, "sched_getaffinity", lambda _: set(range(16)),
                         raising=False)
     monkeypatch.setattr(env_pool.platform, "machine", lambda: "x86_64")
-    assert env_pool.pool_workers(None, 18) == 12
+    assert env_pool.pool_workers(None, 18) == 14
     assert env_pool.pool_workers(None, 6) == 6
     assert env_pool.pool_workers(None, 1) == 0
-    monkeypatch.setattr(env_pool.os, "sched_getaffinity", lambda _: {0, 1}, raising=False)
-    assert env_pool.pool_workers(None, 18) == 0  # 2 CPUs: in process
+    monkeypatch.setattr(env_pool.os, "sched_getaffinity", lambda _: {0, 1, 2}, raising=False)
+    assert env_pool.pool_workers(None, 18) == 0  # 3 CPUs: in process
 
 
 def test_host_loop_run_is_the_same_with_the_pool() -> None:

@@ -37,14 +37,15 @@ POLL_SECONDS = 0.0005
 
 def pool_workers(requested: int | None, num: int) -> int:
     """Worker processes for ``num`` sub-envs: ``requested`` (0 = in process), or for None
-    one per sub-env up to the CPUs this process may use less 4 (the trainer's own threads),
-    and 0 where that leaves fewer than 2 or on a processor other than x86-64."""
+    one per sub-env up to the CPUs this process may use less 2 (the training loop's thread
+    and the device runtime's), and 0 where that leaves fewer than 2 or on a processor other
+    than x86-64."""
     if requested is not None:
         return max(0, min(int(requested), num))
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if platform.machine().lower() not in ("x86_64", "amd64") or num < 2:
         return 0
-    workers = min(num, (cpus or 1) - 4)
+    workers = min(num, (cpus or 1) - 2)
     return workers if workers >= 2 else 0
 
 
