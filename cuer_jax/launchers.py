@@ -77,7 +77,8 @@ class LocalLauncher:
     kind: str = "local"
     workers: int = 2  # cells running at once
     # GPU ids the workers share out, gpus_per_worker each: worker i gets
-    # gpus[i*gpus_per_worker:(i+1)*gpus_per_worker] as CUDA_VISIBLE_DEVICES; [] = leave it as is
+    # gpus[i*gpus_per_worker:(i+1)*gpus_per_worker] as CUDA_VISIBLE_DEVICES; [] = leave it as
+    # is. An id listed for k workers is shared: each may allocate 1/k of its memory.
     gpus: list[int] = field(default_factory=list)
     gpus_per_worker: int = 1
     # CPU cores each worker is pinned to (XLA:CPU sizes its thread pool by them); None = an
@@ -203,8 +204,13 @@ def validate(c: LauncherConfig) -> None:
     if isinstance(c, LocalLauncher):
         for key, low in (("workers", 1), ("gpus_per_worker", 1), ("cpus_per_worker", 0)):
             at_least(key, low)
-        need(len(set(c.gpus)) == len(c.gpus) and all(g >= 0 for g in c.gpus),
-             f"launcher.gpus must list distinct GPU ids >= 0, got {c.gpus}")
+        need(all(g >= 0 for g in c.gpus), f"launcher.gpus must list GPU ids >= 0, got {c.gpus}")
+        g = c.gpus_per_worker
+        slices = [c.gpus[i * g:(i + 1) * g] for i in range(c.workers)]
+        need(all(len(set(ids)) == len(ids) for ids in slices),
+             f"launcher.gpus={c.gpus} gives one worker the same GPU twice (gpus_per_worker="
+             f"{g}): a repeated id shares a GPU between workers, e.g. gpus=[0,0,0] for three "
+             "workers on GPU 0")
         need(not c.gpus or len(c.gpus) >= c.workers * c.gpus_per_worker,
              f"launcher.gpus lists {len(c.gpus)} GPU(s), fewer than launcher.workers "
              f"({c.workers}) x launcher.gpus_per_worker ({c.gpus_per_worker}): name more GPUs "
@@ -523,6 +529,21 @@ def _device_shares(config: LocalLauncher) -> list[str | None]:
     return [",".join(ids[i * g:(i + 1) * g]) for i in range(config.workers)]
 
 
+def _memory_fractions(config: LocalLauncher) -> list[str | None]:
+    """Each worker's ``XLA_PYTHON_CLIENT_MEM_FRACTION`` where its GPUs are shared with other
+    workers (``launcher.gpus=[0,0,0]``): JAX's default preallocation takes 75% of a GPU, so
+    a second process on it would fail to allocate. None where no GPU is shared."""
+    g = config.gpus_per_worker
+    slices = [config.gpus[i * g:(i + 1) * g] for i in range(config.workers)] if config.gpus \
+        else [[] for _ in range(config.workers)]
+    sharers = {gpu: sum(gpu in ids for ids in slices) for gpu in config.gpus}
+    fractions: list[str | None] = []
+    for ids in slices:
+        most = max((sharers[gpu] for gpu in ids), default=1)
+        fractions.append(None if most == 1 else f"{0.9 / most:.3f}")
+    return fractions
+
+
 class _LocalHandle:
     def __init__(self, process: subprocess.Popen, result: Path, log: Path,
                  gpus: str | None) -> None:
@@ -540,6 +561,7 @@ class _LocalProcesses:
         self.config, self.folder, self.slots = config, folder, config.workers
         self.cpus = _cpu_shares(config.workers, config.cpus_per_worker)
         self.devices = _device_shares(config)
+        self.memory = _memory_fractions(config)
 
     def describe(self) -> str:
         c = self.config
@@ -561,6 +583,8 @@ class _LocalProcesses:
         gpus = self.devices[slot]
         if gpus is not None:
             env["CUDA_VISIBLE_DEVICES"] = gpus
+        if self.memory[slot] is not None:  # a GPU shared with other workers
+            env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", self.memory[slot])
         with log.open("w") as out:
             process = subprocess.Popen(
                 [sys.executable, "-m", "cuer_jax.launchers", str(spec), str(result)],

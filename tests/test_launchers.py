@@ -299,6 +299,13 @@ def test_local_workers_share_out_gpus_and_cpus(monkeypatch) -> None:
     assert L._device_shares(L.load("local", ["gpus=[0,1]"])) == ["4", "6"]
     with pytest.raises(C.ConfigError, match=r"names GPU 3, but this command sees 2"):
         L._device_shares(four)
+    assert L._memory_fractions(four) == [None, None]  # no GPU shared
+    # A repeated id shares a GPU: each of its workers may allocate 1/k of its memory.
+    shared = L.load("local", ["workers=3", "gpus=[0,0,1]"])
+    assert L._device_shares(shared) == ["4", "4", "6"]
+    assert L._memory_fractions(shared) == ["0.450", "0.450", None]
+    with pytest.raises(C.ConfigError, match=r"gives one worker the same GPU twice"):
+        L.load("local", ["workers=1", "gpus=[0,0]", "gpus_per_worker=2"])
     cores = sorted(os.sched_getaffinity(0))
     shares = L._cpu_shares(2, None)
     assert all(len(s) == max(1, len(cores) // 2) for s in shares)
