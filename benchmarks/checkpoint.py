@@ -33,7 +33,9 @@ import numpy as np
 
 from cuer_jax import checkpoint as ck
 from cuer_jax import config as C
-from cuer_jax import loop
+from cuer_jax import loop, xla_flags
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 
 def scrambled(state: loop.TrainState, seed: int = 0) -> loop.TrainState:

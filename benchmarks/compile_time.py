@@ -21,7 +21,9 @@ os.environ.setdefault("JAX_ENABLE_COMPILATION_CACHE", "false")
 import jax  # noqa: E402
 
 from cuer_jax import config as C  # noqa: E402
-from cuer_jax import loop  # noqa: E402
+from cuer_jax import loop, xla_flags  # noqa: E402
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 TINY = "algo.hidden_sizes=[16,16] buffer_capacity=3000 batch_size=32 log_every=250"
 CONFIGS = {

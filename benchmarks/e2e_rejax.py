@@ -28,7 +28,9 @@ import jax
 import numpy as np
 
 from cuer_jax import config as C
-from cuer_jax import loop
+from cuer_jax import loop, xla_flags
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 EVAL_EVERY = 262_144
 EVAL_EPISODES = 128

@@ -20,7 +20,10 @@ import time
 import jax
 import jax.numpy as jnp
 
+from cuer_jax import xla_flags
 from cuer_jax.envs import RESET_MODES, make_env
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 
 def scan_runner(step, carry, steps: int):

@@ -25,7 +25,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cuer_jax import xla_flags
 from cuer_jax.replay import gpu_tree, points, sumtree
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 
 def case(arity: int, dtype, capacity: int, batch: int, seeds: int) -> tuple[bool, str]:

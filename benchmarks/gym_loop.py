@@ -24,7 +24,9 @@ import time
 import jax
 
 from cuer_jax import config as C
-from cuer_jax import host_loop, sweep
+from cuer_jax import host_loop, sweep, xla_flags
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 BASE = ["env=halfcheetah_v4", "algo=td3", "sampler=cuer", "batch_size=256",
         "buffer_capacity=100000", "total_steps=20000", "warmup_steps=10000",

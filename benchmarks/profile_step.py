@@ -27,7 +27,9 @@ import time
 import jax
 
 from cuer_jax import config as C
-from cuer_jax import loop
+from cuer_jax import loop, xla_flags
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 SCOPES = ("env_step", "agent_act", "replay_add", "replay_sample", "replay_gather",
           "agent_update", "replay_update")

@@ -27,7 +27,10 @@ import time
 import jax
 import jax.numpy as jnp
 
+from cuer_jax import xla_flags
 from cuer_jax.replay import sumtree
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 try:  # optional peer, in the `bench` extra
     from flashbax.buffers import sum_tree as fbx_tree

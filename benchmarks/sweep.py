@@ -23,7 +23,9 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cuer_jax import config as C  # noqa: E402
-from cuer_jax import loop, sweep  # noqa: E402
+from cuer_jax import loop, sweep, xla_flags  # noqa: E402
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
                   "/jax/core/compile/jaxpr_to_mlir_module_duration",

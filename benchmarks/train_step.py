@@ -37,7 +37,9 @@ import time
 import jax
 
 from cuer_jax import config as C
-from cuer_jax import learner, loop
+from cuer_jax import learner, loop, xla_flags
+
+xla_flags.apply()  # the training command's XLA:CPU flags
 
 BASE = ["total_steps=4000", "warmup_steps=1000", "log_every=1000", "eval_every=1000",
         "eval_episodes=1", "buffer_capacity=1000000", "progress=false"]

@@ -42,6 +42,7 @@ from typing import NamedTuple
 from omegaconf import MISSING, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from cuer_jax import xla_flags
 from cuer_jax.cli import exit_with, print_stdout, unwritable
 from cuer_jax.config import CONFIG_DIR, ConfigError, TrainConfig
 
@@ -302,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     from cuer_jax import launchers
 
     argv = sys.argv[1:] if argv is None else argv
+    xla_flags.apply()  # cells run in this process with the sequential launcher
     if any(a in ("-h", "--help") for a in argv):
         print_stdout(__doc__)
         return 0

@@ -51,6 +51,7 @@ import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
+from cuer_jax import xla_flags
 from cuer_jax.config import (
     CONFIG_DIR,
     ConfigError,
@@ -387,6 +388,7 @@ class CellJob:
 
     def __call__(self) -> str:
         _pin(self.cpus)
+        xla_flags.apply()  # before this process's first JAX computation
         with _JobSignals() as signals:
             outcome = self.run()
         if signals.preempted and outcome.startswith("stopped"):

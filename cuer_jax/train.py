@@ -29,6 +29,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cuer_jax import xla_flags
 from cuer_jax.cli import exit_with, print_stdout
 from cuer_jax.config import ConfigError, TrainConfig, load, to_yaml
 from cuer_jax.results import sampler_label
@@ -272,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     from cuer_jax.checkpoint import CheckpointError, CheckpointWriteError
 
     argv = sys.argv[1:] if argv is None else argv
+    xla_flags.apply()  # before the first JAX computation
     if any(a in ("-h", "--help") for a in argv):
         print_stdout(__doc__ + "\n" + options_help())
         return 0

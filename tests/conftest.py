@@ -16,6 +16,8 @@ import os
 import shutil
 import tempfile
 
+from cuer_jax import xla_flags
+
 # Set before any test module imports jax: jax reads these when it is first imported, and the
 # subprocesses the tests start inherit them through os.environ.
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
@@ -23,6 +25,9 @@ if _OWN_CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="cuer_jax_xla_cache_")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# The commands' XLA:CPU flags, for the tests that train in this process (and the
+# subprocesses, which inherit them): a test compares its numbers with a command's.
+xla_flags.apply()
 
 
 def pytest_unconfigure(config) -> None:

@@ -13,7 +13,9 @@ import jax
 import numpy as np
 
 from cuer_jax import config as C
-from cuer_jax import loop, sharding
+from cuer_jax import loop, sharding, xla_flags
+
+xla_flags.apply()  # the commands' flags, beside the test's device count
 
 OVER = ["total_steps=1000", "warmup_steps=500", "log_every=250", "eval_every=500",
         "algo.hidden_sizes=[16,16]", "buffer_capacity=3000", "batch_size=32",

@@ -29,7 +29,7 @@ def test_sharded_and_split_runs_equal_the_single_device_run(tmp_path: Path) -> N
     """Where a seed runs does not change its numbers.
 
     Bit for bit: 4 seeds on one device == 2 devices x 2 seeds == 2 + 2 seeds on one device
-    (cuer_jax/__init__.py turns off the XLA:CPU fusions whose summation order depends on the
+    (cuer_jax.xla_flags turns off the XLA:CPU fusions whose summation order depends on the
     number of seeds), and two processes x 2 devices == one process x 4 devices. One seed per
     device is a batch of one, which XLA compiles differently: rounding-level agreement only.
     """
