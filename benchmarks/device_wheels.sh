@@ -3,9 +3,10 @@
 # access whose Python has jax 0.11.2 with CUDA, numpy, scipy, pillow, packaging, matplotlib and
 # PyTorch, but not brax, mujoco, rejax, gymnax or hydra (flax/optax/chex come too, at the
 # versions the CPU tests use). About 49 MB: only what the benchmarks import (orbax-checkpoint
-# and tensorboardX for the training CLI, but not tensorstore, matplotlib or jax, which that
-# machine has; gpu_suite.sh stubs gymnax's seaborn import, and matplotlib's where it is
-# missing). Run once per checkout, from the repo root, on a machine with internet access:
+# and tensorboardX for the training CLI, SBX and Stable-Baselines3 for the peers of issue 43,
+# but not tensorstore, matplotlib, PyTorch or jax, which that machine has; gpu_suite.sh stubs
+# gymnax's seaborn import, and matplotlib's where it is missing). Run once per checkout, from
+# the repo root, on a machine with internet access:
 #   bash benchmarks/device_wheels.sh
 # then copy the checkout with .whl/ to the GPU machine and run benchmarks/gpu_suite.sh there.
 set -euo pipefail
@@ -24,12 +25,18 @@ python3 -m pip download -q --only-binary=:all: --python-version 3.12 --implement
   mujoco-mjx==3.17.0 flax==0.12.8 optax==0.2.9 chex==0.1.92 flashbax==0.1.3 rejax==0.1.3 \
   gymnax==0.0.9 hydra-core==1.3.8 omegaconf==2.3.1 orbax-checkpoint==0.12.13 tensorboardx==2.6.5 \
   rich tqdm
+# SBX's TD3, a peer of issue 43 (benchmarks/peer_sbx.py): sbx-rl and Stable-Baselines3 alone
+# (~250 kB). Resolving their dependencies would fetch PyTorch, which that machine has; SBX's
+# jax, flax, optax, tfp-nightly and SB3's gymnasium and cloudpickle come above, and SB3 imports
+# pandas and matplotlib only inside its plotting and monitor-file helpers.
+python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+  "${plat[@]}" -d "$tmp" sbx-rl==0.28.0 stable-baselines3==2.9.2
 mkdir -p .whl
 for name in brax mujoco-3 mujoco_mjx flax optax chex flashbax rejax gymnax distrax tfp_nightly \
             dm_tree gast decorator six hydra_core omegaconf antlr4 etils jaxopt trimesh msgpack \
             glfw rich pygments markdown_it_py mdurl toolz treescope ml_collections absl_py \
             gymnasium cloudpickle farama_notifications pyyaml typing_extensions orbax_checkpoint \
-            tensorboardx; do
+            tensorboardx sbx_rl stable_baselines3; do
   cp "$tmp"/"$name"*.whl .whl/
 done
 rm -rf "$tmp"

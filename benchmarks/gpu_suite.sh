@@ -18,6 +18,8 @@
 #                                             mujoco_step (benchmarks/mujoco_step.py: Gymnasium vs
 #                                             MuJoCo's C step, threads) gym_loop (the Gymnasium
 #                                             host loop at 1, 6, 18 lanes, Hopper-v4, 1M buffers)
+#                                             peers (issue 43 goal 4: SBX's TD3 and a JAX TD3 in
+#                                             CleanRL's style, PEER_PROCS processes at once)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
 # project's other packages: wheels in .whl/ (benchmarks/device_wheels.sh fetches them on a
 # machine with internet access; copy .whl/ there with the checkout) are installed into
@@ -125,6 +127,17 @@ for stage in "$@"; do
           done; wait
           for i in 0 1 2; do grep -E '^(\||#)' "$OUT/gym_loop_x3_${samplers[$i]}.log" || tail -5 "$OUT/gym_loop_x3_${samplers[$i]}.log"; done
           echo "=== gym_loop_x3 $((SECONDS - t0)) s" ;;
+    peers)  # issue 43 goal 4: SBX's TD3 and benchmarks/peer_td3.py on Hopper-v4, thesis
+          # settings, 1 and more processes sharing the card (benchmarks/peers.py: taskset, 0.9/N
+          # of the GPU memory each, one compilation cache); the training phase is timed over
+          # PEER_STEPS - PEER_WARMUP - 100 env steps, after the random warm-up (timed on its
+          # own) and 100 compile steps. An H200 (2026-12-24) took 419 s for 1, 4, 8 processes
+          # without the cache (compiling on 2 cores: 40 s): PEER_PROCS="4" is one more call
+          python3 -c "import torch, sbx, stable_baselines3 as s; print('torch', torch.__version__, 'sbx', sbx.__version__, 'sb3', s.__version__)" 2>&1 | tail -1
+          run peers ${LIMIT:-500} python3 benchmarks/peers.py --peers ${PEERS:-td3 sbx} \
+          --procs ${PEER_PROCS:-1 8 16} --steps ${PEER_STEPS:-27000} \
+          --warmup ${PEER_WARMUP:-25000} --total $(( ${LIMIT:-500} - 15 )) --out "$OUT/peers" \
+          --json "$OUT/peers.json" ;;
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
 done
