@@ -18,6 +18,11 @@
 #                                             mujoco_step (benchmarks/mujoco_step.py: Gymnasium vs
 #                                             MuJoCo's C step, threads) gym_loop (the Gymnasium
 #                                             host loop at 1, 6, 18 lanes, Hopper-v4, 1M buffers)
+#                                             gym_loop_cmdbuf (the same, command buffers on)
+#                                             gym_loop_x3 (uniform, PER, CUER x 6 seeds: three
+#                                             processes sharing the card) host_call
+#                                             host_call_cmdbuf (benchmarks/host_call.py: the
+#                                             host loop's jitted call taken apart)
 #                                             peers (issue 43 goal 4: SBX's TD3 and a JAX TD3 in
 #                                             CleanRL's style, PEER_PROCS processes at once)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
@@ -114,6 +119,14 @@ for stage in "$@"; do
     gym_loop) run gym_loop ${LIMIT:-560} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-1 6 18} --workers ${WORKERS:-0 null} \
           --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} \
           buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-} ;;  # the thesis protocol's host loop
+    gym_loop_cmdbuf) XLA_FLAGS="$CMDBUF" run gym_loop_cmdbuf ${LIMIT:-560} python3 benchmarks/gym_loop.py \
+          --seeds ${SEEDS:-1 6 18} --workers ${WORKERS:-null} --iters ${ITERS:-200} --repeats 3 -- \
+          env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-} ;;
+    host_call) run host_call ${LIMIT:-300} python3 benchmarks/host_call.py --seeds ${SEEDS:-1 18} \
+          --samplers ${SAMPLERS:-uniform cuer} -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;
+    host_call_cmdbuf) XLA_FLAGS="$CMDBUF" run host_call_cmdbuf ${LIMIT:-300} python3 \
+          benchmarks/host_call.py --seeds ${SEEDS:-1 18} --samplers ${SAMPLERS:-uniform cuer} -- \
+          env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;
     gym_loop_x3)  # uniform, PER, CUER x 6 seeds as three processes sharing the card, 5-6
           # CPUs each (taskset), timed over the same window (--barrier)
           samplers=(uniform per cuer); cores=(0-4 5-9 10-15); bar=/tmp/gym_loop_x3_$$

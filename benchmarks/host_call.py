@@ -1,0 +1,128 @@
+"""Where a Gymnasium host-loop iteration's jitted call spends its time (no env step).
+
+    python benchmarks/host_call.py --seeds 1 18 --samplers uniform cuer -- env=hopper_v4
+
+Per sampler and lane count: the warm-up and the training call with the same packed env
+output each time, blocked on the action (device time + dispatch); the same call with the
+action copied to the host (what the host loop does); a donated identity over the same state
+(the per-call cost of the state's buffers alone); a tiny call (host->device->host round trip);
+the number of state leaves and of kernels (fusions, custom calls, library calls) in the
+compiled training program.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cuer_jax import config as C
+from cuer_jax import host_loop, sweep, xla_flags
+
+xla_flags.apply()  # the training command's XLA:CPU flags
+
+BASE = ["env=hopper_v4", "algo=td3", "batch_size=256", "buffer_capacity=1000000",
+        "total_steps=20000", "warmup_steps=10000", "log_every=5000", "eval_every=5000",
+        "eval_episodes=1", "progress=false"]
+
+
+def per_call(fn, repeats: int = 5, iters: int = 100) -> float:
+    """Median over ``repeats`` of the mean seconds per call of ``fn()``."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            fn()
+        times.append((time.perf_counter() - t0) / iters)
+    return statistics.median(times)
+
+
+def kernels(compiled_text: str) -> int:
+    """Kernel launches of a compiled XLA program, roughly: the fusions, custom calls, copies,
+    scatters, gathers and dots of every computation that is not itself a fusion's body."""
+    count, in_fusion = 0, False
+    for line in compiled_text.splitlines():
+        head = HEADER.match(line)
+        if head:
+            in_fusion = "fused" in head.group(1) or "fusion" in head.group(1)
+        elif not in_fusion and OP.search(line):
+            count += 1
+    return count
+
+
+HEADER = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+OP = re.compile(r"=\s*\S+\s+(fusion|custom-call|copy|scatter|gather|dot|dynamic-update-slice)\(")
+
+
+def measure(seeds: int, overrides: list[str]) -> dict[str, float]:
+    cfg = C.load([*BASE, f"seeds={seeds}", "env.host_workers=0", *overrides])
+    trainer = host_loop.make_host_train(cfg)
+    fns = host_loop.compile_host(trainer)
+    s, e = sweep.num_lanes(cfg), cfg.env.num_envs
+    envs, eval_envs = host_loop.make_envs(cfg, trainer.spec)
+    state, action = host_loop.start(cfg, fns, envs, trainer.agent)
+    state, action, _, _ = host_loop.iterate(fns.warmup_step, state, action, envs,
+                                            cfg.batch_size // e + 2, s, e)
+    packed = jnp.asarray(envs.step_packed(action).reshape(s, e, -1))
+    packed_host = np.asarray(packed)
+    envs.close()
+    eval_envs.close()
+    box = {"state": state}
+
+    def call(fn, to_host: bool, arg=packed):
+        def go():
+            box["state"], act = fn(box["state"], arg)
+            (np.asarray(act) if to_host else act.block_until_ready())
+        return go
+
+    out = {"leaves": len(jax.tree_util.tree_leaves(state))}
+    out["warmup"] = per_call(call(fns.warmup_step, False))
+    out["warmup_host"] = per_call(call(fns.warmup_step, True, packed_host))
+    out["train"] = per_call(call(fns.train_step, False))
+    out["train_host"] = per_call(call(fns.train_step, True, packed_host))
+    identity = jax.jit(lambda st: st, donate_argnums=0)
+
+    def noop():
+        box["state"] = identity(box["state"])
+        jax.block_until_ready(box["state"].env_steps)
+    out["identity"] = per_call(noop)
+    tiny = jax.jit(lambda p: p[..., :3] * 2.0)
+    out["roundtrip"] = per_call(lambda: np.asarray(tiny(packed_host)))
+    text = fns.train_step.lower(box["state"], packed).compile().as_text()
+    out["kernels"] = kernels(text)
+    text = fns.warmup_step.lower(box["state"], packed).compile().as_text()
+    out["warmup_kernels"] = kernels(text)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 18])
+    parser.add_argument("--samplers", nargs="+", default=["uniform", "cuer"])
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args()
+    device = jax.devices()[0]
+    print(f"# host-loop jitted call, {device.platform} ({device.device_kind}), jax "
+          f"{jax.__version__}, {time.strftime('%Y-%m-%d')}; {' '.join(BASE + args.overrides)}\n")
+    print("| sampler | lanes | warm-up call | + action to host | training call | + action to "
+          "host | donated identity | tiny round trip | state leaves | kernels (train / "
+          "warm-up) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for sampler in args.samplers:
+        for seeds in args.seeds:
+            r = measure(seeds, [f"sampler={sampler}", *args.overrides])
+            ms = {k: f"{v * 1e3:.3f} ms" for k, v in r.items() if isinstance(v, float)}
+            print(f"| {sampler} | {seeds} | {ms['warmup']} | {ms['warmup_host']} | "
+                  f"{ms['train']} | {ms['train_host']} | {ms['identity']} | "
+                  f"{ms['roundtrip']} | {r['leaves']} | {r['kernels']} / "
+                  f"{r['warmup_kernels']} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
