@@ -89,6 +89,7 @@ nav:
       - Sweeps: sweeps.md
       - Scaling: scaling.md
       - GPU: gpu.md
+      - The thesis protocol on a GPU: thesis-gpu.md
       - Testing: testing.md
   - Example: examples/td3_cuer.md
   - Results:
