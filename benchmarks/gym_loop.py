@@ -53,7 +53,7 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
     are compiled once for all settings."""
     cfg = C.load([*BASE, f"seeds={seeds}", *overrides])
     trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer)
+    fns = host_loop.compile_host(trainer, host_loop.state_template(cfg))
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
     rows = []
     for w in workers:
@@ -64,16 +64,15 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
             state, action = host_loop.start(run_cfg, fns, envs, trainer.agent)
             # Fill the buffer past batch_size with warm-up steps (compiles the warm-up call).
             fill = max(cfg.batch_size // e + 1, iters)
-            state, action, _, _ = host_loop.iterate(fns.warmup_step, state, action, envs, fill,
-                                                    s, e)
-            state, action, _, _ = host_loop.iterate(fns.train_step, state, action, envs, 2, s, e)
+            state, action, _, _ = host_loop.iterate(fns, False, state, action, envs, fill, s, e)
+            state, action, _, _ = host_loop.iterate(fns, True, state, action, envs, 2, s, e)
             wait_for_peers(barrier)
-            for phase, fn in (("warmup", fns.warmup_step), ("train", fns.train_step)):
-                state, action, _, _ = host_loop.iterate(fn, state, action, envs, 2, s, e)
+            for phase, learn in (("warmup", False), ("train", True)):
+                state, action, _, _ = host_loop.iterate(fns, learn, state, action, envs, 2, s, e)
                 env_times, device_times = [], []
                 for _ in range(repeats):  # the state is donated: each repeat continues the run
-                    state, action, env_s, device_s = host_loop.iterate(fn, state, action, envs,
-                                                                       iters, s, e)
+                    state, action, env_s, device_s = host_loop.iterate(
+                        fns, learn, state, action, envs, iters, s, e)
                     env_times.append(env_s)
                     device_times.append(device_s)
                 out[f"{phase}_env"] = statistics.median(env_times) / iters

@@ -4,8 +4,9 @@
 
 Per sampler and lane count: the warm-up and the training call with the same packed env
 output each time, blocked on the action (device time + dispatch); the same call with the
-action copied to the host (what the host loop does); a donated identity over the same state
-(the per-call cost of the state's buffers alone); a tiny call (host->device->host round trip);
+action copied to the host (what the host loop does); a donated identity over the state as
+the steps take it (``host_loop.PackedState``) and over its leaves (the per-call cost of the
+buffers alone); a tiny call (host->device->host round trip);
 the number of state leaves and of kernels (fusions, custom calls, library calls) in the
 compiled training program.
 """
@@ -63,17 +64,26 @@ OP = re.compile(r"=\s*\S+\s+(fusion|custom-call|copy|scatter|gather|dot|dynamic-
 def measure(seeds: int, overrides: list[str]) -> dict[str, float]:
     cfg = C.load([*BASE, f"seeds={seeds}", "env.host_workers=0", *overrides])
     trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer)
+    fns = host_loop.compile_host(trainer, host_loop.state_template(cfg))
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
     envs, eval_envs = host_loop.make_envs(cfg, trainer.spec)
     state, action = host_loop.start(cfg, fns, envs, trainer.agent)
-    state, action, _, _ = host_loop.iterate(fns.warmup_step, state, action, envs,
+    state, action, _, _ = host_loop.iterate(fns, False, state, action, envs,
                                             cfg.batch_size // e + 2, s, e)
     packed = jnp.asarray(envs.step_packed(action).reshape(s, e, -1))
     packed_host = np.asarray(packed)
     envs.close()
     eval_envs.close()
+    identity = jax.jit(lambda st: st, donate_argnums=0)
     box = {"state": state}
+
+    def noop():
+        box["state"] = identity(box["state"])
+        jax.block_until_ready(box["state"])
+
+    identity_leaves = per_call(noop)  # the state's leaves, as the call took them unpacked
+    state = box["state"]
+    box = {"state": fns.pack(state)}
 
     def call(fn, to_host: bool, arg=packed):
         def go():
@@ -81,17 +91,14 @@ def measure(seeds: int, overrides: list[str]) -> dict[str, float]:
             (np.asarray(act) if to_host else act.block_until_ready())
         return go
 
-    out = {"leaves": len(jax.tree_util.tree_leaves(state))}
+    out = {"leaves": len(jax.tree_util.tree_leaves(state)),
+           "buffers": len(jax.tree_util.tree_leaves(box["state"]))}
     out["warmup"] = per_call(call(fns.warmup_step, False))
     out["warmup_host"] = per_call(call(fns.warmup_step, True, packed_host))
     out["train"] = per_call(call(fns.train_step, False))
     out["train_host"] = per_call(call(fns.train_step, True, packed_host))
-    identity = jax.jit(lambda st: st, donate_argnums=0)
-
-    def noop():
-        box["state"] = identity(box["state"])
-        jax.block_until_ready(box["state"].env_steps)
     out["identity"] = per_call(noop)
+    out["identity_leaves"] = identity_leaves
     tiny = jax.jit(lambda p: p[..., :3] * 2.0)
     out["roundtrip"] = per_call(lambda: np.asarray(tiny(packed_host)))
     text = fns.train_step.lower(box["state"], packed).compile().as_text()
@@ -111,16 +118,17 @@ def main() -> None:
     print(f"# host-loop jitted call, {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}, {time.strftime('%Y-%m-%d')}; {' '.join(BASE + args.overrides)}\n")
     print("| sampler | lanes | warm-up call | + action to host | training call | + action to "
-          "host | donated identity | tiny round trip | state leaves | kernels (train / "
-          "warm-up) |")
+          "host | donated identity, packed (leaves) | tiny round trip | state leaves (buffers "
+          "passed) | kernels (train / warm-up) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for sampler in args.samplers:
         for seeds in args.seeds:
             r = measure(seeds, [f"sampler={sampler}", *args.overrides])
             ms = {k: f"{v * 1e3:.3f} ms" for k, v in r.items() if isinstance(v, float)}
             print(f"| {sampler} | {seeds} | {ms['warmup']} | {ms['warmup_host']} | "
-                  f"{ms['train']} | {ms['train_host']} | {ms['identity']} | "
-                  f"{ms['roundtrip']} | {r['leaves']} | {r['kernels']} / "
+                  f"{ms['train']} | {ms['train_host']} | {ms['identity']} "
+                  f"({ms['identity_leaves']}) | "
+                  f"{ms['roundtrip']} | {r['leaves']} ({r['buffers']}) | {r['kernels']} / "
                   f"{r['warmup_kernels']} |", flush=True)
 
 

@@ -175,7 +175,10 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
 
 
 class CompiledHost(NamedTuple):
-    """The vmapped (over seeds), jitted functions; state arguments are donated."""
+    """The vmapped (over seeds), jitted functions; state arguments are donated.
+
+    ``warmup_step`` and ``train_step`` take and return the state as :class:`PackedState`
+    (``pack`` / ``unpack`` convert; :func:`iterate` does it once per call of it)."""
 
     init: Callable
     begin: Callable
@@ -184,23 +187,112 @@ class CompiledHost(NamedTuple):
     summarise_warmup: Callable
     summarise_train: Callable
     act_eval: Callable
+    pack: Callable
+    unpack: Callable
 
 
-def compile_host(trainer: HostTrainer) -> CompiledHost:
+class PackedState(NamedTuple):
+    """A train state as few device buffers: the leaves of at most ``SMALL_LEAF`` elements
+    per lane concatenated into one ``[S, n]`` buffer per dtype, the others as they are. A
+    call costs time per buffer passed in and out (dispatch, donation, and on a GPU events
+    per buffer), and most of a train state's leaves are scalars, biases and keys."""
+
+    small: tuple[Array, ...]
+    large: tuple[Array, ...]
+
+
+SMALL_LEAF = 1024  # elements per lane; larger leaves would be copied every call
+
+
+class StatePacker:
+    """Packs states shaped like ``template`` (leaves ``[S, ...]``) into :class:`PackedState`
+    and back. ``pack`` / ``unpack`` are traceable (used inside the jitted steps);
+    ``pack_on_host`` / ``unpack_on_host`` jit only the small leaves' part and pass the large
+    ones through, so no large buffer is copied or donated."""
+
+    def __init__(self, template: Any) -> None:
+        leaves, self.treedef = jax.tree_util.tree_flatten(template)
+        self.shapes = [x.shape[1:] for x in leaves]
+        self.sizes = [int(np.prod(shape, dtype=np.int64)) for shape in self.shapes]
+        groups: dict[str, list[int]] = {}
+        self.large = []
+        for i, (x, size) in enumerate(zip(leaves, self.sizes, strict=True)):
+            if size <= SMALL_LEAF:
+                groups.setdefault(str(x.dtype), []).append(i)
+            else:
+                self.large.append(i)
+        self.small = list(groups.values())
+        self._concat = jax.jit(self.concat)
+        self._split = jax.jit(self.split)
+
+    def concat(self, small: tuple[tuple[Array, ...], ...]) -> tuple[Array, ...]:
+        """Each dtype group's leaves -> one ``[S, n]`` buffer."""
+        return tuple(jnp.concatenate([x.reshape(x.shape[0], -1) for x in group], axis=1)
+                     for group in small)
+
+    def split(self, buffers: tuple[Array, ...]) -> tuple[tuple[Array, ...], ...]:
+        """The inverse of :meth:`concat`."""
+        out = []
+        for group, buffer in zip(self.small, buffers, strict=True):
+            offsets = np.cumsum([0] + [self.sizes[i] for i in group])
+            out.append(tuple(buffer[:, offsets[k]:offsets[k + 1]].reshape(
+                (buffer.shape[0], *self.shapes[i])) for k, i in enumerate(group)))
+        return tuple(out)
+
+    def _pack(self, state: Any, concat: Callable) -> PackedState:
+        flat = jax.tree_util.tree_leaves(state)
+        return PackedState(concat(tuple(tuple(flat[i] for i in g) for g in self.small)),
+                           tuple(flat[i] for i in self.large))
+
+    def _unpack(self, packed: PackedState, split: Callable) -> Any:
+        flat: list[Any] = [None] * len(self.sizes)
+        for group, leaves in zip(self.small, split(packed.small), strict=True):
+            for i, x in zip(group, leaves, strict=True):
+                flat[i] = x
+        for i, x in zip(self.large, packed.large, strict=True):
+            flat[i] = x
+        return jax.tree_util.tree_unflatten(self.treedef, flat)
+
+    def pack(self, state: Any) -> PackedState:
+        return self._pack(state, self.concat)
+
+    def unpack(self, packed: PackedState) -> Any:
+        return self._unpack(packed, self.split)
+
+    def pack_on_host(self, state: Any) -> PackedState:
+        return self._pack(state, self._concat)
+
+    def unpack_on_host(self, packed: PackedState) -> Any:
+        return self._unpack(packed, self._split)
+
+
+def compile_host(trainer: HostTrainer, template: Any) -> CompiledHost:
+    """The jitted functions; ``template`` is the vmapped state's shape (:func:`state_template`
+    or ``jax.eval_shape`` of ``init``)."""
+    packer = StatePacker(template)
+
     def donated(fn: Callable) -> Callable:
         return jax.jit(jax.vmap(fn), donate_argnums=0)
+
+    def packed_step(step: Callable) -> Callable:
+        def run(packed: PackedState, host: Array) -> tuple[PackedState, Array]:
+            state, action = step(packer.unpack(packed), host)
+            return packer.pack(state), action
+        return jax.jit(run, donate_argnums=0)
 
     return CompiledHost(
         init=jax.jit(map_seeds(trainer.init)),
         begin=donated(trainer.begin),
-        warmup_step=donated(trainer.warmup_step),
+        warmup_step=packed_step(jax.vmap(trainer.warmup_step)),
         # Seeds run in lockstep: seed 0's grad-step count, unbatched, fixes the agent's update
         # schedule while tracing (see loop.vmap_train_chunk).
-        train_step=jax.jit(lambda s, p: jax.vmap(trainer.train_step, in_axes=(0, 0, None))(
-            s, p, s.grad_steps[0]), donate_argnums=0),
+        train_step=packed_step(lambda s, p: jax.vmap(trainer.train_step, in_axes=(0, 0, None))(
+            s, p, s.grad_steps[0])),
         summarise_warmup=donated(trainer.summarise_warmup),
         summarise_train=donated(trainer.summarise_train),
         act_eval=jax.jit(jax.vmap(trainer.act_eval)),
+        pack=packer.pack_on_host,
+        unpack=packer.unpack_on_host,
     )
 
 
@@ -220,25 +312,28 @@ def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: Any,
     return eval_envs.run(policy, seeds).reshape(s, k).astype(np.float32)
 
 
-def iterate(step_fn: Callable, state: TrainState, action: np.ndarray, envs: Any,
-            iters: int, seeds: int, num_envs: int
+def iterate(fns: CompiledHost, learn: bool, state: TrainState, action: np.ndarray,
+            envs: Any, iters: int, seeds: int, num_envs: int
             ) -> tuple[TrainState, np.ndarray, float, float]:
-    """``iters`` host-loop iterations: env step + pack (host), then one jitted call.
+    """``iters`` host-loop iterations (warm-up steps, or training steps if ``learn``): env
+    step + pack (host), then one jitted call.
 
     ``action`` [S*E, A] is in the env's bounds. Returns the state, the next action and the
     seconds spent in the env step (with packing) and in the jitted call (with the wait for
     the action, so the device's compute is all counted there)."""
+    step_fn = fns.train_step if learn else fns.warmup_step
     env_seconds = device_seconds = 0.0
     action_dim = action.shape[-1]
+    packed_state = fns.pack(state)
     for _ in range(iters):
         t0 = time.perf_counter()
         packed = envs.step_packed(action).reshape(seeds, num_envs, -1)
         t1 = time.perf_counter()
-        state, action = step_fn(state, packed)
+        packed_state, action = step_fn(packed_state, packed)
         action = np.asarray(action).reshape(seeds * num_envs, action_dim)
         env_seconds += t1 - t0
         device_seconds += time.perf_counter() - t1
-    return state, action, env_seconds, device_seconds
+    return fns.unpack(packed_state), action, env_seconds, device_seconds
 
 
 def lane_env_seeds(config: TrainConfig, per_lane: int, stream: int, step: int = 0
@@ -316,9 +411,9 @@ def run(config: TrainConfig, on_chunk: Callable[..., None] | None = None,
         raise ConfigError("Gymnasium envs run in one process: leave "
                           "distributed.num_processes at 1")
     trainer = make_host_train(sweep.program_config(config))  # swept keys: see cuer_jax.sweep
-    fns = compile_host(trainer)
-    restored = None if resume_from is None else resume_from(
-        jax.eval_shape(fns.init, lane_keys(config)))
+    template = jax.eval_shape(map_seeds(trainer.init), lane_keys(config))
+    fns = compile_host(trainer, template)
+    restored = None if resume_from is None else resume_from(template)
     envs, eval_envs = make_envs(config, trainer.spec)
     history = []
     try:
@@ -333,9 +428,8 @@ def run(config: TrainConfig, on_chunk: Callable[..., None] | None = None,
             steps = restored.steps
         while steps < config.total_steps:
             warm = steps < config.warmup_steps
-            step_fn = fns.warmup_step if warm else fns.train_step
             state, action, env_seconds, device_seconds = iterate(
-                step_fn, state, action, envs, trainer.iters_per_chunk, s, e)
+                fns, not warm, state, action, envs, trainer.iters_per_chunk, s, e)
             state, metrics = (fns.summarise_warmup if warm else fns.summarise_train)(state)
             steps += config.log_every
             metrics = jax.device_get(metrics)
