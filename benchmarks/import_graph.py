@@ -5,6 +5,7 @@
 
 Prints each module's imports of other ``cuer_jax`` modules and every strongly connected
 component with more than one module (an import circle); exit status 1 if there is one.
+Imports under ``if TYPE_CHECKING:`` are left out: they never run.
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ def module_name(path: Path) -> str:
 
 def imports(path: Path, modules: set[str], everywhere: bool) -> set[str]:
     tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):  # `if TYPE_CHECKING:` imports are for type checkers only
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            node.body = []
     nodes = ast.walk(tree) if everywhere else iter(tree.body)
     found = set()
     for node in nodes:

@@ -15,7 +15,7 @@ import jax
 
 from cuer_jax import registry, replay
 from cuer_jax.agents import Agent
-from cuer_jax.config import ConfigError, TrainConfig
+from cuer_jax.config import ConfigError, TrainConfig, replay_sizes
 from cuer_jax.replay import storage as replay_storage
 
 Array = jax.Array
@@ -46,15 +46,6 @@ class Restored(NamedTuple):
 def build_agent(config: TrainConfig, obs_dim: int, action_dim: int) -> Agent:
     """The agent ``config.algo.name`` names, from its own config section."""
     return registry.agent(config.algo.name).build(config.algo, obs_dim, action_dim)
-
-
-def total_grad_steps(config: TrainConfig) -> int:
-    return (config.total_steps - config.warmup_steps) // config.env.num_envs * config.grad_steps
-
-
-def replay_sizes(config: TrainConfig) -> replay.ReplaySizes:
-    return replay.ReplaySizes(config.buffer_capacity, config.batch_size, config.env.num_envs,
-                              config.grad_steps, total_grad_steps(config))
 
 
 def build_sampler(config: TrainConfig) -> replay.Sampler:

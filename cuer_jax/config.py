@@ -24,15 +24,14 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
+from cuer_jax import sweep
+from cuer_jax.errors import ConfigError
+
 # A checkout's top-level configs/ (the one a user edits); in an installed wheel, the copy
 # shipped inside the package.
 _CHECKOUT_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 CONFIG_DIR = (_CHECKOUT_CONFIGS if (_CHECKOUT_CONFIGS / "config.yaml").is_file()
               else Path(__file__).resolve().parent / "configs")
-
-
-class ConfigError(ValueError):
-    """A configuration that cannot run; the message names the key and the fix."""
 
 
 @dataclass
@@ -382,6 +381,19 @@ def check_numbers(node: Any, prefix: str = "", may_be_zero: Sequence[str] = (),
             raise ConfigError(f"{key} must be at most {int_max}, got {shown}")
 
 
+def total_grad_steps(config: TrainConfig) -> int:
+    """Gradient steps of the whole run."""
+    return (config.total_steps - config.warmup_steps) // config.env.num_envs * config.grad_steps
+
+
+def replay_sizes(config: TrainConfig) -> Any:
+    """The sizes a sampler is built for (``cuer_jax.replay.ReplaySizes``)."""
+    from cuer_jax.replay import ReplaySizes
+
+    return ReplaySizes(config.buffer_capacity, config.batch_size, config.env.num_envs,
+                       config.grad_steps, total_grad_steps(config))
+
+
 def validate(c: TrainConfig) -> None:
     """Refuse settings that cannot work. Each message names the key to change."""
     def need(ok: bool, message: str) -> None:
@@ -416,7 +428,6 @@ def validate(c: TrainConfig) -> None:
          "or lower batch_size")
     need(c.total_steps > c.warmup_steps,
          f"total_steps ({c.total_steps}) must exceed warmup_steps ({c.warmup_steps})")
-    from cuer_jax.build import replay_sizes
     from cuer_jax.replay import ReplayConfigError
 
     try:  # what the sampler's builder would refuse, before anything is built or written
@@ -458,9 +469,7 @@ def validate(c: TrainConfig) -> None:
         except ValueError as err:
             raise ConfigError(f"env: {err} (config keys env.name, env.backend)") from None
     if c.sweep:
-        from cuer_jax import sweep
-
-        sweep.check(c)  # every value point is validated as the run it equals
+        sweep.check(c, validate)  # every value point is validated as the run it equals
 
 
 WANDB_MODES = ("offline", "online")

@@ -18,11 +18,15 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cuer_jax.config import ConfigError, TrainConfig
+from cuer_jax.errors import ConfigError
+
+if TYPE_CHECKING:  # type only: cuer_jax.config imports this module
+    from cuer_jax.config import TrainConfig
 
 # Keys that change array shapes or the program itself: refused in sweep., with the reason.
 _NOT_TRACED = {
@@ -146,11 +150,9 @@ def program_config(config: TrainConfig) -> TrainConfig:
     return _with(config, {key: max(values) for key, values in swept(config).items()})
 
 
-def check(config: TrainConfig) -> None:
-    """Refuse a sweep that cannot run, naming the key: every point must be a valid run."""
-    from cuer_jax import build
-    from cuer_jax.config import validate
-
+def check(config: TrainConfig, validate: Callable[[TrainConfig], None]) -> None:
+    """Refuse a sweep that cannot run, naming the key: every point must be a valid run
+    (``validate``, ``cuer_jax.config.validate``: it refuses what a sampler's builder would)."""
     keys = swept(config)
     if not keys:
         return
@@ -161,7 +163,6 @@ def check(config: TrainConfig) -> None:
         try:
             one = point_config(config, point)
             validate(one)
-            build.build_sampler(one)
         except ConfigError as err:
             raise ConfigError(f"sweep point {label(point)}: {err}") from None
 
