@@ -34,7 +34,6 @@ import fnmatch
 import itertools
 import os
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -43,6 +42,7 @@ from omegaconf import MISSING, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from cuer_jax import xla_flags
+from cuer_jax.cells import bring_to_complete
 from cuer_jax.cli import exit_with, print_stdout, unwritable
 from cuer_jax.config import CONFIG_DIR, ConfigError, TrainConfig
 
@@ -65,15 +65,6 @@ class ExperimentSpec:
 class Cell(NamedTuple):
     name: str  # the axis labels joined by "__": the run directory's name
     overrides: tuple[str, ...]  # train overrides, in order (later wins)
-
-
-class RunRecord(NamedTuple):
-    """What a run directory holds (see :func:`read_run`)."""
-
-    config: TrainConfig | None  # its config.yaml; None if the directory has none
-    finished: bool  # a summary*.txt exists (written once training returned)
-    last_steps: dict[int, int]  # seed -> env_steps of its last metrics row
-    has_checkpoint: bool
 
 
 def available() -> list[str]:
@@ -130,51 +121,6 @@ def select(cells: list[Cell], only: str | None) -> list[Cell]:
     return chosen
 
 
-def status(record: RunRecord | None, config: TrainConfig) -> str:
-    """``missing`` | ``complete`` | ``extend`` (finished, but below ``total_steps``) |
-    ``incomplete`` (started, not finished)."""
-    if record is None or record.config is None:
-        return "missing"
-    from cuer_jax import sweep
-
-    reached = (len(record.last_steps) == sweep.num_lanes(config)  # one file per lane
-               and all(s >= config.total_steps for s in record.last_steps.values()))
-    if record.finished and reached:
-        return "complete"
-    if record.finished and record.config.total_steps < config.total_steps:
-        return "extend"
-    return "incomplete"
-
-
-def read_run(run_dir: Path) -> RunRecord | None:
-    """The state of ``run_dir`` on disk; None if it does not exist."""
-    from cuer_jax import checkpoint
-    from cuer_jax.results import load_metrics
-
-    if not run_dir.is_dir():
-        return None
-    config = checkpoint.stored_config(run_dir) if (run_dir / "config.yaml").is_file() else None
-    metrics = load_metrics(run_dir)
-    last = {seed: int(rows[-1]["env_steps"]) for seed, rows in metrics.items() if rows}
-    finished = any(run_dir.glob("summary*.txt"))
-    ckpt_dir = run_dir / "checkpoints"
-    has_ckpt = ckpt_dir.is_dir() and any(p.name.isdigit() for p in ckpt_dir.rglob("*"))
-    return RunRecord(config, finished, last, has_ckpt)
-
-
-def resume_overrides(stored: TrainConfig, config: TrainConfig) -> list[str]:
-    """The ``key=value`` list that brings a stored run to ``config`` on resume (allowed keys)."""
-    from cuer_jax.checkpoint import RESUME_ALLOWED
-
-    out = []
-    for key in RESUME_ALLOWED:
-        new = getattr(config, key)
-        if getattr(stored, key) != new:
-            value = "null" if new is None else str(new).lower() if isinstance(new, bool) else new
-            out.append(f"{key}={value}")
-    return out
-
-
 def cell_config(root: Path, spec: ExperimentSpec, cell: Cell) -> TrainConfig:
     from cuer_jax.config import load
 
@@ -182,89 +128,6 @@ def cell_config(root: Path, spec: ExperimentSpec, cell: Cell) -> TrainConfig:
         return load([*cell.overrides, f"run_root={root / spec.name}", f"run_name={cell.name}"])
     except ConfigError as err:
         raise ConfigError(f"cell {cell.name}: {err}") from None
-
-
-def stamp() -> str:
-    return time.strftime("%Y%m%d-%H%M%S")
-
-
-def check_same_run(record: RunRecord | None, config: TrainConfig, run_dir: Path) -> None:
-    """Refuse a run directory whose config differs from the cell's in a result-changing key."""
-    from cuer_jax import checkpoint
-
-    if record is None or record.config is None:
-        return
-    try:
-        checkpoint.check_resumable(record.config, config, run_dir)
-    except ConfigError as err:
-        why = str(err).partition(": the config differs from its config.yaml in ")[2]
-        why = why.partition("; only ")[0] or str(err)
-        raise ConfigError(f"{run_dir} holds a run with another config ({why}): remove it or "
-                          "choose another run_root") from None
-
-
-def assess(run_dir: Path, config: TrainConfig) -> tuple[RunRecord | None, str]:
-    """What ``run_dir`` holds and the cell's :func:`status`; ConfigError if it holds a run
-    with another config (:func:`check_same_run`)."""
-    record = read_run(run_dir)
-    check_same_run(record, config, run_dir)
-    return record, status(record, config)
-
-
-def bring_to_complete(root: Path, experiment: str, cell: str, config: TrainConfig,
-                      dry: bool = False, tag: str = "") -> str:
-    """Bring one cell to complete: the unit every launcher runs, in this process or in a job.
-
-    Holds the cell's lock (``cuer_jax.launchers.cell_lock``) while it reads the run directory
-    and trains. Returns the outcome for the summary: ``complete (skipped)``, what
-    :func:`run_cell` did, ``{state} (dry run)``, ``failed: {why}``, or ``stopped ...`` (a stop
-    signal; the run can be continued by rerunning the command).
-    """
-    import contextlib
-
-    from cuer_jax.checkpoint import CheckpointError
-    from cuer_jax.launchers import CellBusy, cell_lock, lock_path
-    from cuer_jax.train import ForcedStop, Stopped, TrainingError
-
-    run_dir, tag = root / experiment / cell, tag or cell
-    with contextlib.ExitStack() as stack:
-        try:
-            if not dry:
-                stack.enter_context(cell_lock(lock_path(root, experiment, cell)))
-            record, state = assess(run_dir, config)
-        except (ConfigError, CellBusy) as err:
-            print(f"{tag} failed: {err}", file=sys.stderr)
-            return f"failed: {err}"
-        print(f"{tag}: {state}", flush=True)
-        if state == "complete":
-            return "complete (skipped)"
-        if dry:
-            return f"{state} (dry run)"
-        try:
-            return run_cell(config, run_dir, record, state)
-        except (ConfigError, CheckpointError, TrainingError) as err:
-            print(f"  {cell} failed: {err}", file=sys.stderr)
-            return f"failed: {err}"
-        except (Stopped, ForcedStop, KeyboardInterrupt) as err:
-            if str(err):
-                print(err, file=sys.stderr)
-            if isinstance(err, Stopped):  # "stopped by SIGINT after env step N; ..."
-                return str(err).split(";")[0]
-            return ("stopped at once (the last complete checkpoint is kept)"
-                    if isinstance(err, ForcedStop) else "stopped (interrupted)")
-
-
-def run_cell(config: TrainConfig, run_dir: Path, record: RunRecord | None, state: str) -> str:
-    """Bring one cell to complete; returns what was done. Raises the trainer's errors."""
-    from cuer_jax import train
-
-    if state == "missing":
-        if record is not None:  # a directory without config.yaml: moved aside, not deleted
-            run_dir.rename(run_dir.with_name(f"{run_dir.name}.empty-{stamp()}"))
-        train.train(config)
-        return "ran"
-    train.resume(run_dir, resume_overrides(record.config, config))
-    return "resumed" if state == "incomplete" else "extended"
 
 
 def flag(own: dict[str, str], key: str) -> bool:

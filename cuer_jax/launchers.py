@@ -12,7 +12,7 @@
 the schema below, so a mistyped key or a wrong type is one error naming it.
 
 Whatever the launcher, one function brings a cell to complete:
-:func:`cuer_jax.experiment.bring_to_complete` (skip a complete cell, resume an incomplete one,
+:func:`cuer_jax.cells.bring_to_complete` (skip a complete cell, resume an incomplete one,
 extend a shorter one, refuse a run directory with another config), in this process or in a
 job (:class:`CellJob`), which returns its outcome to this process for the summary. While it
 works, a cell holds a lock (``{run_root}/.jobs/{experiment}/locks/{cell}.lock``), so a second
@@ -36,7 +36,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -52,6 +51,15 @@ from omegaconf import OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
 from cuer_jax import xla_flags
+from cuer_jax.cells import (
+    CellBusy,
+    _file_name,
+    assess,
+    bring_to_complete,
+    jobs_root,
+    lock_holder,
+    lock_path,
+)
 from cuer_jax.config import (
     CONFIG_DIR,
     ConfigError,
@@ -287,96 +295,12 @@ def _first_line(err: BaseException) -> str:
     return text.splitlines()[0] if text else type(err).__name__
 
 
-# --- the cell's lock --------------------------------------------------------------------------
-
-class CellBusy(Exception):
-    """Another process holds the cell's lock; the message names it."""
-
-
-def jobs_root(root: Path, experiment: str) -> Path:
-    """``{run_root}/.jobs/{experiment}``: locks and job files (outside the cells' directory, so
-    ``python -m cuer_jax.report {run_root}/{experiment}/*`` sees only runs)."""
-    return Path(root) / ".jobs" / experiment
-
-
-def lock_path(root: Path, experiment: str, cell: str) -> Path:
-    return jobs_root(root, experiment) / "locks" / f"{_file_name(cell)}.lock"
-
-
-def _file_name(cell: str) -> str:
-    return cell.replace(os.sep, "_")
-
-
-def _holder(text: str) -> str:
-    try:
-        info = json.loads(text)
-        job = f", job {info['job']}" if info.get("job") else ""
-        return (f"another process is running this cell (pid {info['pid']} on {info['host']}"
-                f"{job}, since {info['since']}): wait for it to end, or stop it")
-    except (ValueError, KeyError, TypeError):
-        return "another process is running this cell: wait for it to end, or stop it"
-
-
-@contextlib.contextmanager
-def cell_lock(path: Path) -> Iterator[None]:
-    """Hold the cell's lock (``flock``) while the cell runs; raises :class:`CellBusy` naming the
-    holder. Where the file system has no locks, a warning, and the cell runs unguarded."""
-    try:
-        import fcntl
-    except ImportError:  # not a POSIX system: nothing to lock with
-        yield
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a+") as file:
-        try:
-            fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            file.seek(0)
-            raise CellBusy(_holder(file.read())) from None
-        except OSError as err:
-            print(f"warning: cannot lock {path} ({err.strerror}): nothing stops a second job "
-                  "from running this cell at the same time", file=sys.stderr)
-            yield
-            return
-        job = os.environ.get("SLURM_JOB_ID") or os.environ.get("SUBMITIT_LOCAL_JOB_ID")
-        if os.environ.get("SLURM_ARRAY_JOB_ID"):
-            job = f"{os.environ['SLURM_ARRAY_JOB_ID']}_{os.environ.get('SLURM_ARRAY_TASK_ID')}"
-        file.seek(0)
-        file.truncate()
-        file.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "job": job,
-                               "since": time.strftime("%Y-%m-%d %H:%M:%S")}) + "\n")
-        file.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(file, fcntl.LOCK_UN)
-
-
-def lock_holder(path: Path) -> str | None:
-    """Who holds the cell's lock now (see :func:`cell_lock`), or None."""
-    try:
-        import fcntl
-    except ImportError:
-        return None
-    if not path.is_file():
-        return None
-    with path.open("r") as file:
-        try:  # a shared lock: it needs only read access (NFS emulates flock by fcntl locks)
-            fcntl.flock(file, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return _holder(file.read())
-        except OSError:
-            return None
-        fcntl.flock(file, fcntl.LOCK_UN)
-    return None
-
-
 # --- the job: one cell -------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class CellJob:
     """One cell to bring to complete in a job: what submitit pickles, or what a local worker
-    reads as JSON. Calling it runs :func:`cuer_jax.experiment.bring_to_complete` and returns
+    reads as JSON. Calling it runs :func:`cuer_jax.cells.bring_to_complete` and returns
     the outcome."""
 
     run_root: str  # absolute
@@ -401,9 +325,7 @@ class CellJob:
         return outcome
 
     def run(self) -> str:
-        """The cell's outcome (see :func:`cuer_jax.experiment.bring_to_complete`)."""
-        from cuer_jax.experiment import bring_to_complete
-
+        """The cell's outcome (see :func:`cuer_jax.cells.bring_to_complete`)."""
         try:
             config = from_dict(OmegaConf.create(self.config))
             return bring_to_complete(Path(self.run_root), self.experiment, self.cell, config)
@@ -852,8 +774,6 @@ def dispatch(launcher: LauncherConfig, root: Path, experiment: str, cells: Seque
     ``launcher``: complete, clashing and busy cells are settled here; every other cell becomes
     a :class:`CellJob`. Returns each cell's outcome (grid order) and the job folder (None when
     no job was needed). Raises ConfigError when the launcher cannot start (nothing ran)."""
-    from cuer_jax.experiment import assess
-
     outcome: dict[str, str] = {}
     jobs: list[CellJob] = []
     absolute = Path(os.path.abspath(root))

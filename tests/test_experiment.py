@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cuer_jax import cells, train
 from cuer_jax import config as C
 from cuer_jax import experiment as X
-from cuer_jax import train
 
 # The smoke experiment's settings (configs/experiment/smoke.yaml; the notebook runs it) with a
 # shorter budget: the same programs, so the runner test and the notebook, on one pytest-xdist
@@ -81,16 +81,16 @@ def test_bad_experiments_give_one_clear_message(tmp_path: Path, capsys) -> None:
 def test_status_of_a_cell() -> None:
     cfg = C.load([*TINY])  # seeds=2, total_steps=1000
     longer = C.load([*TINY, "total_steps=1500"])
-    done = X.RunRecord(cfg, True, {0: 1000, 1: 1000}, True)
-    assert X.status(None, cfg) == "missing"
-    assert X.status(X.RunRecord(None, False, {}, False), cfg) == "missing"
-    assert X.status(done, cfg) == "complete"
-    assert X.status(done, longer) == "extend"
-    assert X.status(done._replace(finished=False), cfg) == "incomplete"  # no summary
-    assert X.status(done._replace(last_steps={0: 1000, 1: 500}), cfg) == "incomplete"
-    assert X.status(done._replace(last_steps={0: 1000}), cfg) == "incomplete"  # a seed missing
-    assert X.resume_overrides(cfg, longer) == ["total_steps=1500"]
-    assert X.resume_overrides(cfg, C.load([*TINY, "progress=true"])) == ["progress=true"]
+    done = cells.RunRecord(cfg, True, {0: 1000, 1: 1000}, True)
+    assert cells.status(None, cfg) == "missing"
+    assert cells.status(cells.RunRecord(None, False, {}, False), cfg) == "missing"
+    assert cells.status(done, cfg) == "complete"
+    assert cells.status(done, longer) == "extend"
+    assert cells.status(done._replace(finished=False), cfg) == "incomplete"  # no summary
+    assert cells.status(done._replace(last_steps={0: 1000, 1: 500}), cfg) == "incomplete"
+    assert cells.status(done._replace(last_steps={0: 1000}), cfg) == "incomplete"  # a seed missing
+    assert cells.resume_overrides(cfg, longer) == ["total_steps=1500"]
+    assert cells.resume_overrides(cfg, C.load([*TINY, "progress=true"])) == ["progress=true"]
 
 
 @pytest.mark.xdist_group("smoke_programs")
@@ -141,7 +141,7 @@ def test_runner_skips_complete_cells_resumes_and_extends(tmp_path: Path, monkeyp
     text = (cuer / "metrics_seed1.jsonl").read_text()
     rows = [json.loads(line) for line in text.splitlines()]
     assert [r["env_steps"] for r in rows] == [500, 1000, 1500]
-    assert X.status(X.read_run(cuer), C.load([*TINY, "total_steps=1500"])) == "complete"
+    assert cells.status(cells.read_run(cuer), C.load([*TINY, "total_steps=1500"])) == "complete"
 
     # A run directory with another config is not reused or overwritten: that cell fails.
     assert X.main([*args, "total_steps=1500", "batch_size=8", "only=*cuer"]) == 3

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 
+from cuer_jax import cells
 from cuer_jax import config as C
 from cuer_jax import experiment as X
 from cuer_jax import launchers as L
@@ -197,7 +198,7 @@ def test_local_workers_stop_on_sigint_then_resume(tmp_path: Path, job_env, capsy
         run = runs / "smoke" / cell
         assert steps(run) == list(range(500, total + 1, 500)), cell
         assert first_row(run) == before[cell]  # continued, not restarted
-        assert X.status(X.read_run(run), C.load(["env=pointmass", "seeds=2",
+        assert cells.status(cells.read_run(run), C.load(["env=pointmass", "seeds=2",
                                                  f"total_steps={total}"])) == "complete"
     second = sorted((runs / ".jobs" / "smoke").glob("*-local"))[-1]
     assert "from env step" in (second / "pointmass__cuer.log").read_text()
@@ -230,7 +231,7 @@ def test_submitit_jobs_killed_or_preempted_resume(tmp_path: Path, job_env, capsy
         while len(sent) < len(signals):
             for cell, sig in signals.items():
                 if cell not in sent and (runs / "smoke" / cell / "checkpoints" / "500").is_dir():
-                    pid = json.loads(L.lock_path(runs, "smoke", cell).read_text())["pid"]
+                    pid = json.loads(cells.lock_path(runs, "smoke", cell).read_text())["pid"]
                     os.kill(pid, sig)
                     sent[cell] = first_row(runs / "smoke" / cell)
             time.sleep(0.02)
@@ -276,17 +277,17 @@ def test_a_cell_held_by_another_process_is_busy(tmp_path: Path, capsys) -> None:
     """A second job for a cell that a live process runs stops at once, naming the holder."""
     spec = tiny_spec(tmp_path / "tiny.yaml")
     runs = tmp_path / "runs"
-    lock = L.lock_path(runs, "tiny", "cuer")
-    with L.cell_lock(lock):
-        assert "another process is running this cell (pid" in L.lock_holder(lock)
+    lock = cells.lock_path(runs, "tiny", "cuer")
+    with cells.cell_lock(lock):
+        assert "another process is running this cell (pid" in cells.lock_holder(lock)
         assert X.main([f"experiment={spec}", f"run_root={runs}", "only=cuer",
                        "launcher=local"]) == 3
         err = capsys.readouterr().err
         assert f"cuer failed: another process is running this cell (pid {os.getpid()}" in err
         config = C.load(["env=pointmass"])
-        what = X.bring_to_complete(runs, "tiny", "cuer", config)
+        what = cells.bring_to_complete(runs, "tiny", "cuer", config)
         assert what.startswith("failed: another process is running this cell")
-    assert L.lock_holder(lock) is None
+    assert cells.lock_holder(lock) is None
     assert not (runs / "tiny").exists()
 
 
@@ -320,7 +321,7 @@ def test_a_job_that_raises_is_one_failed_line(tmp_path: Path, job_env) -> None:
     (handle,) = backend.start([(job, 0)])
     wait_for(lambda: handle.done(), timeout=120)
     what = backend.result(handle)
-    assert re.fullmatch(r"failed: job \d+ raised cuer_jax\.config\.ConfigError: algo\.name must "
+    assert re.fullmatch(r"failed: job \d+ raised cuer_jax\.errors\.ConfigError: algo\.name must "
                         r"be one of .+, got 'nope' \(log: \S+_0_log\.err\)", what), what
 
 

@@ -1,0 +1,246 @@
+"""One cell of an experiment: what its run directory holds, its lock, and bringing it to
+complete (the unit every launcher runs, in the experiment's process or in a job).
+
+A cell is one ``cuer_jax.train`` run at ``{run_root}/{experiment}/{cell}``. While a process
+works on it, it holds ``{run_root}/.jobs/{experiment}/locks/{cell}.lock``, so a second job for
+the same cell stops at once, naming the first.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import NamedTuple
+
+from cuer_jax.config import ConfigError, TrainConfig
+
+
+class RunRecord(NamedTuple):
+    """What a run directory holds (see :func:`read_run`)."""
+
+    config: TrainConfig | None  # its config.yaml; None if the directory has none
+    finished: bool  # a summary*.txt exists (written once training returned)
+    last_steps: dict[int, int]  # seed -> env_steps of its last metrics row
+    has_checkpoint: bool
+
+
+# --- the cell's lock --------------------------------------------------------------------------
+
+class CellBusy(Exception):
+    """Another process holds the cell's lock; the message names it."""
+
+
+def jobs_root(root: Path, experiment: str) -> Path:
+    """``{run_root}/.jobs/{experiment}``: locks and job files (outside the cells' directory, so
+    ``python -m cuer_jax.report {run_root}/{experiment}/*`` sees only runs)."""
+    return Path(root) / ".jobs" / experiment
+
+
+def lock_path(root: Path, experiment: str, cell: str) -> Path:
+    return jobs_root(root, experiment) / "locks" / f"{_file_name(cell)}.lock"
+
+
+def _file_name(cell: str) -> str:
+    return cell.replace(os.sep, "_")
+
+
+def _holder(text: str) -> str:
+    try:
+        info = json.loads(text)
+        job = f", job {info['job']}" if info.get("job") else ""
+        return (f"another process is running this cell (pid {info['pid']} on {info['host']}"
+                f"{job}, since {info['since']}): wait for it to end, or stop it")
+    except (ValueError, KeyError, TypeError):
+        return "another process is running this cell: wait for it to end, or stop it"
+
+
+@contextlib.contextmanager
+def cell_lock(path: Path) -> Iterator[None]:
+    """Hold the cell's lock (``flock``) while the cell runs; raises :class:`CellBusy` naming the
+    holder. Where the file system has no locks, a warning, and the cell runs unguarded."""
+    try:
+        import fcntl
+    except ImportError:  # not a POSIX system: nothing to lock with
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a+") as file:
+        try:
+            fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            file.seek(0)
+            raise CellBusy(_holder(file.read())) from None
+        except OSError as err:
+            print(f"warning: cannot lock {path} ({err.strerror}): nothing stops a second job "
+                  "from running this cell at the same time", file=sys.stderr)
+            yield
+            return
+        job = os.environ.get("SLURM_JOB_ID") or os.environ.get("SUBMITIT_LOCAL_JOB_ID")
+        if os.environ.get("SLURM_ARRAY_JOB_ID"):
+            job = f"{os.environ['SLURM_ARRAY_JOB_ID']}_{os.environ.get('SLURM_ARRAY_TASK_ID')}"
+        file.seek(0)
+        file.truncate()
+        file.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "job": job,
+                               "since": time.strftime("%Y-%m-%d %H:%M:%S")}) + "\n")
+        file.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(file, fcntl.LOCK_UN)
+
+
+def lock_holder(path: Path) -> str | None:
+    """Who holds the cell's lock now (see :func:`cell_lock`), or None."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    if not path.is_file():
+        return None
+    with path.open("r") as file:
+        try:  # a shared lock: it needs only read access (NFS emulates flock by fcntl locks)
+            fcntl.flock(file, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return _holder(file.read())
+        except OSError:
+            return None
+        fcntl.flock(file, fcntl.LOCK_UN)
+    return None
+
+
+
+# --- bringing it to complete ----------------------------------------------------------------
+
+def status(record: RunRecord | None, config: TrainConfig) -> str:
+    """``missing`` | ``complete`` | ``extend`` (finished, but below ``total_steps``) |
+    ``incomplete`` (started, not finished)."""
+    if record is None or record.config is None:
+        return "missing"
+    from cuer_jax import sweep
+
+    reached = (len(record.last_steps) == sweep.num_lanes(config)  # one file per lane
+               and all(s >= config.total_steps for s in record.last_steps.values()))
+    if record.finished and reached:
+        return "complete"
+    if record.finished and record.config.total_steps < config.total_steps:
+        return "extend"
+    return "incomplete"
+
+
+def read_run(run_dir: Path) -> RunRecord | None:
+    """The state of ``run_dir`` on disk; None if it does not exist."""
+    from cuer_jax import checkpoint
+    from cuer_jax.results import load_metrics
+
+    if not run_dir.is_dir():
+        return None
+    config = checkpoint.stored_config(run_dir) if (run_dir / "config.yaml").is_file() else None
+    metrics = load_metrics(run_dir)
+    last = {seed: int(rows[-1]["env_steps"]) for seed, rows in metrics.items() if rows}
+    finished = any(run_dir.glob("summary*.txt"))
+    ckpt_dir = run_dir / "checkpoints"
+    has_ckpt = ckpt_dir.is_dir() and any(p.name.isdigit() for p in ckpt_dir.rglob("*"))
+    return RunRecord(config, finished, last, has_ckpt)
+
+
+def resume_overrides(stored: TrainConfig, config: TrainConfig) -> list[str]:
+    """The ``key=value`` list that brings a stored run to ``config`` on resume (allowed keys)."""
+    from cuer_jax.checkpoint import RESUME_ALLOWED
+
+    out = []
+    for key in RESUME_ALLOWED:
+        new = getattr(config, key)
+        if getattr(stored, key) != new:
+            value = "null" if new is None else str(new).lower() if isinstance(new, bool) else new
+            out.append(f"{key}={value}")
+    return out
+
+
+def stamp() -> str:
+    return time.strftime("%Y%m%d-%H%M%S")
+
+
+def check_same_run(record: RunRecord | None, config: TrainConfig, run_dir: Path) -> None:
+    """Refuse a run directory whose config differs from the cell's in a result-changing key."""
+    from cuer_jax import checkpoint
+
+    if record is None or record.config is None:
+        return
+    try:
+        checkpoint.check_resumable(record.config, config, run_dir)
+    except ConfigError as err:
+        why = str(err).partition(": the config differs from its config.yaml in ")[2]
+        why = why.partition("; only ")[0] or str(err)
+        raise ConfigError(f"{run_dir} holds a run with another config ({why}): remove it or "
+                          "choose another run_root") from None
+
+
+def assess(run_dir: Path, config: TrainConfig) -> tuple[RunRecord | None, str]:
+    """What ``run_dir`` holds and the cell's :func:`status`; ConfigError if it holds a run
+    with another config (:func:`check_same_run`)."""
+    record = read_run(run_dir)
+    check_same_run(record, config, run_dir)
+    return record, status(record, config)
+
+
+def bring_to_complete(root: Path, experiment: str, cell: str, config: TrainConfig,
+                      dry: bool = False, tag: str = "") -> str:
+    """Bring one cell to complete: the unit every launcher runs, in this process or in a job.
+
+    Holds the cell's lock (:func:`cell_lock`) while it reads the run directory
+    and trains. Returns the outcome for the summary: ``complete (skipped)``, what
+    :func:`run_cell` did, ``{state} (dry run)``, ``failed: {why}``, or ``stopped ...`` (a stop
+    signal; the run can be continued by rerunning the command).
+    """
+    import contextlib
+
+    from cuer_jax.checkpoint import CheckpointError
+    from cuer_jax.train import ForcedStop, Stopped, TrainingError
+
+    run_dir, tag = root / experiment / cell, tag or cell
+    with contextlib.ExitStack() as stack:
+        try:
+            if not dry:
+                stack.enter_context(cell_lock(lock_path(root, experiment, cell)))
+            record, state = assess(run_dir, config)
+        except (ConfigError, CellBusy) as err:
+            print(f"{tag} failed: {err}", file=sys.stderr)
+            return f"failed: {err}"
+        print(f"{tag}: {state}", flush=True)
+        if state == "complete":
+            return "complete (skipped)"
+        if dry:
+            return f"{state} (dry run)"
+        try:
+            return run_cell(config, run_dir, record, state)
+        except (ConfigError, CheckpointError, TrainingError) as err:
+            print(f"  {cell} failed: {err}", file=sys.stderr)
+            return f"failed: {err}"
+        except (Stopped, ForcedStop, KeyboardInterrupt) as err:
+            if str(err):
+                print(err, file=sys.stderr)
+            if isinstance(err, Stopped):  # "stopped by SIGINT after env step N; ..."
+                return str(err).split(";")[0]
+            return ("stopped at once (the last complete checkpoint is kept)"
+                    if isinstance(err, ForcedStop) else "stopped (interrupted)")
+
+
+def run_cell(config: TrainConfig, run_dir: Path, record: RunRecord | None, state: str) -> str:
+    """Bring one cell to complete; returns what was done. Raises the trainer's errors."""
+    from cuer_jax import train
+
+    if state == "missing":
+        if record is not None:  # a directory without config.yaml: moved aside, not deleted
+            run_dir.rename(run_dir.with_name(f"{run_dir.name}.empty-{stamp()}"))
+        train.train(config)
+        return "ran"
+    train.resume(run_dir, resume_overrides(record.config, config))
+    return "resumed" if state == "incomplete" else "extended"
+
+
