@@ -24,7 +24,7 @@ def default_kernel_init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.f
     ``nn.Linear`` default used by the TD3 reference implementation (biases are zero here).
 
     Exactly the numbers of ``nn.initializers.variance_scaling(1/3, "fan_in", "uniform")``,
-    drawn flat (``cuer_jax.flat_random``: a trainer's init compiles ~3x faster on CPU)."""
+    drawn flat (``cuer_jax.flat_random``: one draw for all layers, which compiles faster)."""
     if len(shape) != 2:
         raise ValueError(f"default_kernel_init is for Dense kernels [in, out], got {shape}")
     variance = jnp.array((1.0 / 3.0) / shape[0], dtype=dtype)

@@ -98,8 +98,8 @@ def read_token(data: PyTree) -> Array:
 
     :func:`add_after` adds it to the cursor, so the write depends on the batch reads. Without
     that dependency XLA:CPU cannot order "gather, then update in place" and copies each
-    storage array every iteration (five [capacity, ...] copies per step: HalfCheetah-v4 at 1M
-    capacity spent ~160 ms per step in them; an ``optimization_barrier`` did not help)."""
+    storage array every iteration (five [capacity, ...] copies per step; an
+    ``optimization_barrier`` does not order them)."""
     return sum((jnp.abs(x).sum() < -1.0).astype(jnp.int32) for x in jax.tree.leaves(data))
 
 

@@ -33,8 +33,8 @@ from cuer_jax.replay.base import TREE_KERNELS
 Array = jax.Array
 
 
-# Measured on a 2-core CPU (BENCHMARKS.md): 8 children per node beat binary trees ~3x there,
-# since XLA:CPU pays per op and a wider tree has fewer levels.
+# 8 children per node: XLA:CPU pays per op, and a wider tree has fewer levels (BENCHMARKS.md,
+# "Sum-tree sample + update").
 DEFAULT_ARITY = 8
 
 
@@ -96,9 +96,8 @@ def get(tree: SumTree, index: Array) -> Array:
 
 
 def _pallas_by_default(k: int) -> bool:
-    """"auto" on a GPU: the Pallas kernels (power-of-two arity only). In rejax's hopper TD3
-    on an H100 they made a CUER iteration 12.45 ms against 14.85 with pure JAX (PER: 14.27
-    against 15.98; BENCHMARKS.md): fewer, fused launches beat XLA's per-level kernels."""
+    """"auto" on a GPU: the Pallas kernels (power-of-two arity only): fewer, fused launches
+    beat XLA's per-level kernels (BENCHMARKS.md, "Training iteration")."""
     return jax.default_backend() == "gpu" and k & (k - 1) == 0
 
 
@@ -239,7 +238,7 @@ def _fractions(key: Array, batch_size: int, stratified: bool) -> Array:
 # How a descent computes each level's inclusive prefix sums over the k children (all exact for
 # int32): "native" does the whole descent in one XLA:CPU custom call (cuer_jax.replay.native;
 # XLA:CPU's per-op cost dominates the op-by-op descent); "matmul" multiplies by an upper-
-# triangular ones matrix (on CPU ~10x faster than a cumsum, which lowers to a reduce-window);
+# triangular ones matrix (on CPU faster than a cumsum, which lowers to a reduce-window);
 # "masked" sums a [B, k, k] masked broadcast, one fusible reduction with no library call (for
 # GPUs, where a matmul is a separate cuBLAS launch); "cumsum" is jnp.cumsum; "pallas" does the
 # whole descent in one GPU kernel (cuer_jax.replay.gpu_tree; power-of-two arity). "auto" picks
