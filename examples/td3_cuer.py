@@ -5,12 +5,23 @@ transition gets K = B * G / E draws, each draw spends one, and a batch draws slo
 proportion to what they have left, so every transition is replayed about K times in its life.
 This file writes out the loop that ``python -m cuer_jax.train`` runs for TD3 + CUER on a JAX
 env (``cuer_jax/loop.py`` with ``cuer_jax/learner.py``): the same keys, the same order, the same
-numbers. The test suite checks the final parameters are bit for bit the trainer's on CPU when
-grad_steps is a multiple of policy_delay (every update's phase is then fixed in both); with
-other G the trainer runs each phase in a loop of its own and the two agree to float rounding.
+numbers. Where that holds to the last bit: on CPU (one machine), with the same jax and
+jaxlib, and with the XLA:CPU flags the trainer's command sets (``cuer_jax.xla_flags``; ``main``
+below sets them too). There, for the same settings, the final state (parameters, targets,
+optimiser states, the sampler's quotas and counters, the replay buffer, the env state, the
+key) and the final evaluation returns equal the trainer's bit for bit. ``tests/test_example.py``
+checks it at the defaults (total_steps shortened) and at small sizes with E = 2, G = 2 and
+E = 1, G = 3; the full defaults were compared on jaxlib 0.10.2 and 0.12.1. Without those flags
+(jaxlib 0.10: XLA's MLIR fusion emitters, whose rounding depends on the program around a
+fusion) some settings, e.g. G = 3, differ in the last bits; on a GPU the trainer runs G's
+phases in loops of their own (``cuer_jax/schedule.py``), so the two compute the same thing
+but need not round alike.
 
     python examples/td3_cuer.py                   # TD3 + CUER on Pendulum, one seed
     python examples/td3_cuer.py seeds=4 total_steps=20000
+
+Each seed's mean return printed is the one on the ``seeds  final returns`` line of
+``python -m cuer_jax.train`` given the same settings (there: ``seeds=4 total_steps=20000``).
 
 Per iteration: E env steps -> the sampler learns the E new slots (``on_add``) -> G times:
 draw a batch from the quota tree, read it (this step's transitions included), one TD3 update,
@@ -26,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cuer_jax import xla_flags
 from cuer_jax.agents import TD3Config, Transition, make_td3
 from cuer_jax.envs import make_env
 from cuer_jax.replay import cuer, storage
@@ -92,15 +104,15 @@ def make_train(c: dict):
         return (agent_state, sampler_state, buffer, env_state, rng), None
 
     def update(agent_state, data, weights, key, iteration, t):
-        """TD3 update t of ``iteration`` (int32 ``[]``, the same for every seed). Only the
-        branch of the update's phase is compiled: TD3 trains its actor on steps that are a
-        multiple of policy_delay, and phases 1.. of the delay are one and the same update."""
+        """TD3 update t of ``iteration`` (int32 ``[]``, the same for every seed). TD3 trains
+        its actor on steps that are a multiple of policy_delay: with G a multiple of the
+        delay the step's phase is t % delay, known while tracing, and only its branch is
+        compiled; otherwise the phase is a traced int32 and only the actor step branches on
+        it (the critic step is compiled once, outside the branch), as in the trainer on CPU."""
         delay = c["policy_delay"]
         if g % delay == 0:  # every iteration starts at phase 0: the phase is t % delay
             return agent.update(agent_state, data, weights, key, t % delay)
-        return jax.lax.cond((iteration * g + t) % delay == 0,
-                            lambda: agent.update(agent_state, data, weights, key, 0),
-                            lambda: agent.update(agent_state, data, weights, key, 1))
+        return agent.update(agent_state, data, weights, key, (iteration * g + t) % delay)
 
     def train_iteration(carry, iteration):
         rng, k_act, k_env, k_update = jax.random.split(carry[4], 4)
@@ -141,32 +153,48 @@ def make_train(c: dict):
                                           jax.random.split(key, eval_env.episode_length))
         return returns
 
-    def train(key):
+    def init(key):
+        """One seed's starting carry: (agent, sampler, buffer, env state, key)."""
         k_agent, k_env, rng = jax.random.split(key, 3)
         env_state, _ = env.reset(k_env)
-        carry = (agent.init(k_agent), sampler.init(), storage.init(example, c["buffer_capacity"]),
-                 env_state, rng)
-        # The settings in the states (learning rates, quota, ...) stay run-time values, as
-        # in the trainer, whose init is a program of its own: without the barrier XLA would
-        # compile them into the loops as constants, which rounds some products differently.
-        carry = jax.lax.optimization_barrier(carry)
+        return (agent.init(k_agent), sampler.init(), storage.init(example, c["buffer_capacity"]),
+                env_state, rng)
+
+    def train(carry, eval_key):
         carry, _ = jax.lax.scan(warmup_iteration, carry, None, c["warmup_steps"] // e)
         iterations = jnp.arange((c["total_steps"] - c["warmup_steps"]) // e, dtype=jnp.int32)
         carry, _ = jax.lax.scan(train_iteration, carry, iterations)
-        return carry[0], evaluate(carry[0], jax.random.fold_in(key, 1))
+        return carry, evaluate(carry[0], eval_key)
 
-    return train
+    return init, train
+
+
+def train_seeds(c: dict):
+    """Every seed: (final carries, final eval returns ``[seeds, eval_episodes]``)."""
+    init, train = make_train(c)
+    keys = jax.random.split(jax.random.PRNGKey(c["seed"]), c["seeds"])
+    # The trainer's evaluation keys: a stream of their own, per seed and env step.
+    eval_root = jax.random.fold_in(jax.random.PRNGKey(c["seed"]), 0x5EED)
+    eval_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(eval_root, i),
+                                                      c["total_steps"]))(
+        jnp.arange(c["seeds"]))
+    # Two programs, as in the trainer: the settings init puts in the states (learning rates,
+    # noise scales, quota) reach the loops as per-seed arrays. In one program they would be
+    # constants, which XLA sinks into the loops and reassociates products with: the
+    # exploration noise came out (0.1 * sqrt2) * erfinv(u), an ulp off the trainer's.
+    carry = jax.jit(jax.vmap(init))(keys)
+    return jax.jit(jax.vmap(train))(carry, eval_keys)
 
 
 def main(argv: list[str]) -> None:
+    xla_flags.apply()  # the trainer's XLA:CPU flags, before the first JAX computation
     config = dict(CONFIG)
     for item in argv:  # key=value overrides of CONFIG, values as Python literals
         key, _, value = item.partition("=")
         if key not in config:
             raise SystemExit(f"unknown key {key!r}; keys: {', '.join(config)}")
         config[key] = ast.literal_eval(value)
-    keys = jax.random.split(jax.random.PRNGKey(config["seed"]), config["seeds"])
-    _, returns = jax.jit(jax.vmap(make_train(config)))(keys)
+    _, returns = train_seeds(config)
     for seed, r in enumerate(np.asarray(returns)):
         print(f"seed {seed}: mean return of {r.size} deterministic episodes {r.mean():.1f}")
 
