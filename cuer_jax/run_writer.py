@@ -97,13 +97,10 @@ class RunWriter:
             checkpoint.write_rows(path, progress.rows[i])
             self._files.append(open(path, "a"))  # noqa: SIM115
         if config.tensorboard:
-            from tensorboardX import SummaryWriter
-
             # purge_step hides events a killed run logged after the checkpoint.
             purge = progress.steps + 1 if self.resuming else None
-            self._writers.extend(
-                SummaryWriter(str(self.run_dir / "tb" / self._tb_name(i)), purge_step=purge)
-                for i in range(self.seeds))
+            self._writers.extend(EventFile(self.run_dir / "tb" / self._tb_name(i), purge)
+                                 for i in range(self.seeds))
         if self._wandb is not None:
             for i in range(self.seeds):
                 self._wandb.start(self.first + i, progress.rows[i], self.resuming)
@@ -174,8 +171,7 @@ class RunWriter:
             self._files[i].flush()
             scalars = _scalars(row)
             for w in self._writers[i:i + 1]:
-                for key, value in scalars.items():
-                    w.add_scalar(key, value, steps)
+                w.add_scalars(scalars, steps)  # a failed write (a full disk) raises here
             if self._wandb is not None:
                 self._wandb.log(self.first + i, scalars, steps)
 
@@ -198,10 +194,12 @@ class RunWriter:
         try:
             if self._bar is not None:
                 self._bar.close()
-            for f in self._files:
-                f.close()
-            for w in self._writers:
-                w.close()
+            for f in [*self._files, *self._writers]:
+                try:
+                    f.close()
+                except OSError:  # data a full disk did not take; reported unless on its way
+                    if not failed:
+                        raise
         finally:
             if self._wandb is not None:
                 self._wandb.finish(failed)
@@ -225,6 +223,69 @@ class RunWriter:
                             progress.notes)
         (run_dir / f"summary{suffix}.txt").write_text(summary + "\n")
         return summary
+
+
+class EventFile:
+    """One lane's TensorBoard events (``tb/<lane>/events.out.tfevents.*``: TensorBoard's record
+    format, tensorboardX's protos), written in this thread and flushed once per chunk, so that
+    a failed write (a full disk) raises where the trainer turns it into its one-line error, as
+    a metrics file's does. (tensorboardX's SummaryWriter writes from a thread of its own, where
+    such a failure printed a traceback and the writes after it blocked.)
+
+    ``purge_step`` (a resumed run: the checkpoint's step + 1) starts the file with
+    TensorBoard's restart marker, which hides the events of earlier files from that step on:
+    those a killed run logged after its checkpoint, which the resumed run logs again."""
+
+    def __init__(self, logdir: Path, purge_step: int | None = None) -> None:
+        import os
+        import socket
+
+        from tensorboardX.proto.event_pb2 import Event, SessionLog
+
+        logdir.mkdir(parents=True, exist_ok=True)
+        # TensorBoard reads a directory's event files in name order: the time comes first.
+        stem = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}"
+        for n in range(1000):  # a second file of this process within the same second
+            self.path = logdir / (stem if n == 0 else f"{stem}.{n}")
+            try:
+                self._file = open(self.path, "xb")  # noqa: SIM115
+                break
+            except FileExistsError:
+                continue
+        else:
+            raise FileExistsError(f"{logdir / stem}.*")
+        now = time.time()
+        self._write(Event(wall_time=now, file_version="brain.Event:2"))
+        if purge_step is not None:  # as tensorboardX's SummaryWriter(purge_step=...) writes it
+            self._write(Event(wall_time=now, step=purge_step, file_version="brain.Event:2"))
+            self._write(Event(wall_time=now, step=purge_step,
+                              session_log=SessionLog(status=SessionLog.START)))
+        self._file.flush()
+
+    def add_scalars(self, scalars: dict[str, float], step: int) -> None:
+        """One event per scalar at ``step``, then a flush (an OSError if the disk is full)."""
+        from tensorboardX.proto.event_pb2 import Event
+        from tensorboardX.summary import scalar
+
+        now = time.time()
+        for key, value in scalars.items():
+            self._write(Event(wall_time=now, step=int(step), summary=scalar(key, value)))
+        self._file.flush()
+
+    def _write(self, event: Any) -> None:
+        """One record: length (uint64), its masked CRC-32C, the event, the event's masked
+        CRC-32C (uint32s), all little-endian."""
+        import struct
+
+        from tensorboardX.record_writer import masked_crc32c
+
+        data = event.SerializeToString()
+        header = struct.pack("<Q", len(data))
+        self._file.write(header + struct.pack("<I", masked_crc32c(header)) + data
+                         + struct.pack("<I", masked_crc32c(data)))
+
+    def close(self) -> None:
+        self._file.close()
 
 
 def checkpoint_due(config: TrainConfig, steps: int) -> bool:

@@ -23,6 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from test_run_writer import row_scalars, visible_scalars  # the event files' own reader
 
 from cuer_jax import checkpoint as ck
 from cuer_jax import config as C
@@ -236,21 +237,50 @@ def test_nan_stops_naming_seed_step_and_quantity_keeping_checkpoints(
 
 
 @uses_reference
+@pytest.mark.parametrize("tensorboard", [False, True], ids=["tensorboard=false", "default"])
 def test_full_disk_stops_with_one_message_and_keeps_the_metrics(
-        tmp_path: Path, reference: Path) -> None:
+        tmp_path: Path, reference: Path, tensorboard: bool) -> None:
     """A file size limit (``ulimit -f``) makes every write past it fail with EFBIG, as a full
-    disk fails with ENOSPC: the first checkpoint cannot be written. (The reference run filled
-    the XLA cache, so this run only reads it.)"""
-    code, out = finish(cli([*ARGS, f"run_root={tmp_path}", "run_name=full"], tmp_path,
-                           shell_prefix=f"trap '' XFSZ; ulimit -f {FSIZE_LIMIT_KIB}"))
+    disk fails with ENOSPC. tensorboard=false: the first checkpoint cannot be written.
+    TensorBoard on (the default) and checkpoints only at the end: seed 0's event file is the
+    first file past 8 KiB, at env step 2000 (its events are about 1.1 KB a chunk, a metrics row
+    about 0.8 KB). (The reference run filled the XLA cache, so these runs only read it.)"""
+    run = tmp_path / "full"
+    if tensorboard:
+        args = [*(a for a in ARGS if not a.startswith(("tensorboard=", "checkpoint_every="))),
+                "checkpoint_every=3000"]
+        limit_kib = 8
+        message = (f"training stopped: cannot write to {run} (File too large): free disk "
+                   "space or make it writable; no checkpoint was written yet")
+        # seed 0's row of step 2000 went in before its events failed; seed 1's did not
+        kept = [list(range(250, 2001, 250)), list(range(250, 1751, 250))]
+    else:
+        args, limit_kib = ARGS, FSIZE_LIMIT_KIB
+        message = (f"training stopped: cannot write checkpoint step 250 to {run}/checkpoints "
+                   "(File too large): free disk space or make the directory writable; no "
+                   "complete checkpoint exists yet")
+        # The write of step 250 failed in the background; it is reported at the next one.
+        kept = [[250, 500], [250, 500]]
+    code, out = finish(cli([*args, f"run_root={tmp_path}", "run_name=full"], tmp_path,
+                           shell_prefix=f"trap '' XFSZ; ulimit -f {limit_kib}"))
     assert code == 3, out[-3000:]
-    assert "Traceback" not in out and "ERROR" not in out
-    assert (f"training stopped: cannot write checkpoint step 250 to {tmp_path}/full/checkpoints "
-            "(File too large): free disk space or make the directory writable; no complete "
-            "checkpoint exists yet") in out
-    # The write of step 250 failed in the background; it is reported at the next checkpoint.
-    assert [r["env_steps"] for r in rows(tmp_path / "full")] == [250, 500]
-    assert not [p for p in (tmp_path / "full" / "checkpoints").iterdir() if p.name.isdigit()]
+    assert [line for line in out.splitlines() if line.strip()] == [message], out[-3000:]
+    assert [[r["env_steps"] for r in rows(run, s)] for s in range(2)] == kept
+    assert not [p for p in (run / "checkpoints").iterdir() if p.name.isdigit()]
+    if tensorboard:
+        events = [next((run / "tb" / f"seed{s}").glob("events.out.tfevents.*")) for s in (0, 1)]
+        assert events[0].stat().st_size == limit_kib * 1024  # the write that hit the limit
+        assert all(p.stat().st_size < limit_kib * 1024 for p in run.glob("metrics_seed*"))
+        # What TensorBoard shows: every row's scalars up to the failed write (CRCs checked).
+        for s in (0, 1):
+            shown, want = visible_scalars(run / "tb" / f"seed{s}"), row_scalars(rows(run, s))
+            assert sorted(shown) == sorted(want)
+            for tag, points in want.items():
+                if s == 1:
+                    assert shown[tag] == points, tag
+                else:  # the events of step 2000 are cut short: those written are its own
+                    assert shown[tag] == points[:len(shown[tag])], tag
+                    assert len(shown[tag]) >= len(points) - 1, tag
 
 
 def test_orbax_leftover_futures_and_tasks_are_not_logged(

@@ -1,0 +1,147 @@
+"""The TensorBoard event files a run writes (cuer_jax/run_writer.py's EventFile), read back
+here with a reader of their own, CRCs included, and with TensorBoard's where it is installed.
+
+The event files of a real run, and a full disk while writing them, are checked end to end in
+tests/test_checkpoint.py (test_full_disk_stops_with_one_message_and_keeps_the_metrics).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cuer_jax import run_writer as W
+
+# ----------------------------------------------------------------------------- event files
+
+
+def _crc32c_table() -> list[int]:
+    table = []
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1  # CRC-32C (Castagnoli), reflected
+        table.append(c)
+    return table
+
+
+CRC32C_TABLE = _crc32c_table()
+
+
+def crc32c(data: bytes) -> int:
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc = CRC32C_TABLE[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+def masked_crc32c(data: bytes) -> int:
+    """TFRecord's masked CRC: rotate right by 15, add a constant."""
+    crc = crc32c(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def read_events(path: Path) -> list:
+    """The Event protos of one TFRecord file: each record is a little-endian uint64 length,
+    its masked CRC-32C, the serialised event and the event's masked CRC-32C; every CRC must
+    hold. A record cut short at the end (a write a full disk stopped) is left out, as
+    TensorBoard leaves it."""
+    from tensorboardX.proto.event_pb2 import Event
+
+    data, events, off = path.read_bytes(), [], 0
+    while off + 12 <= len(data):
+        header = data[off:off + 8]
+        (length,) = struct.unpack("<Q", header)
+        assert struct.unpack("<I", data[off + 8:off + 12])[0] == masked_crc32c(header), off
+        if off + 16 + length > len(data):
+            break
+        body = data[off + 12:off + 12 + length]
+        assert struct.unpack("<I", data[off + 12 + length:off + 16 + length])[0] == \
+            masked_crc32c(body), off
+        events.append(Event.FromString(body))
+        off += 16 + length
+    return events
+
+
+def visible_scalars(logdir: Path) -> dict[str, list[tuple[int, float]]]:
+    """tag -> [(step, value)] as TensorBoard shows one run directory: its event files in name
+    order, each SessionLog.START (a resumed run's purge_step) dropping the events read before
+    it from its step on."""
+    from tensorboardX.proto.event_pb2 import SessionLog
+
+    shown: dict[str, list[tuple[int, float]]] = {}
+    files = sorted(p for p in logdir.iterdir() if "tfevents" in p.name)
+    assert files, logdir
+    for path in files:
+        events = read_events(path)
+        assert events[0].file_version == "brain.Event:2", path
+        for event in events:
+            if event.session_log.status == SessionLog.START:
+                shown = {tag: [(s, v) for s, v in points if s < event.step]
+                         for tag, points in shown.items()}
+            for value in event.summary.value:
+                shown.setdefault(value.tag, []).append((event.step, value.simple_value))
+    return shown
+
+
+def row_scalars(rows: list[dict]) -> dict[str, list[tuple[int, float]]]:
+    """tag -> [(env_steps, float32 value)]: what TensorBoard should hold of metrics rows (their
+    finite float fields)."""
+    out: dict[str, list[tuple[int, float]]] = {}
+    for row in rows:
+        for key, value in row.items():
+            if isinstance(value, float) and math.isfinite(value):
+                out.setdefault(key, []).append((row["env_steps"], float(np.float32(value))))
+    return out
+
+
+def test_crc32c_reader_matches_the_standard_check_value() -> None:
+    assert crc32c(b"123456789") == 0xE3069283  # RFC 3720's CRC-32C check value
+
+
+# A killed run logged steps 250-1000 with a checkpoint at 500; its resumption logs 750, 1000.
+KILLED = {250: {"loss/critic": 1.5, "q_mean": -3.25}, 500: {"loss/critic": 0.75, "q_mean": -2.0},
+          750: {"loss/critic": 9.0, "q_mean": 9.0}, 1000: {"loss/critic": 9.0, "q_mean": 9.0}}
+RESUMED = {750: {"loss/critic": 0.5, "q_mean": -1.5}, 1000: {"loss/critic": 0.25, "q_mean": -1.0}}
+SHOWN = {"loss/critic": [(250, 1.5), (500, 0.75), (750, 0.5), (1000, 0.25)],
+         "q_mean": [(250, -3.25), (500, -2.0), (750, -1.5), (1000, -1.0)]}
+
+
+def write_killed_and_resumed(logdir: Path) -> list[Path]:
+    killed = W.EventFile(logdir)
+    for step, scalars in KILLED.items():
+        killed.add_scalars(scalars, step)
+    killed.close()
+    resumed = W.EventFile(logdir, purge_step=501)  # RunWriter: the checkpoint's step + 1
+    for step, scalars in RESUMED.items():
+        resumed.add_scalars(scalars, step)
+    resumed.close()
+    return [killed.path, resumed.path]
+
+
+def test_event_files_read_back_and_a_resume_hides_the_killed_runs_later_steps(
+        tmp_path: Path) -> None:
+    """Two files in one second, one process: distinct names, in the order written."""
+    paths = write_killed_and_resumed(tmp_path / "seed0")
+    assert paths[0] != paths[1] and sorted(paths) == paths
+    assert [p.name.startswith("events.out.tfevents.") for p in paths] == [True, True]
+    assert visible_scalars(tmp_path / "seed0") == SHOWN
+    # The killed run's file still holds its steps 750 and 1000: the restart marker hides them.
+    steps = [e.step for e in read_events(paths[0]) if e.summary.value]
+    assert steps == [250, 250, 500, 500, 750, 750, 1000, 1000]
+
+
+def test_tensorboard_reads_the_event_files(tmp_path: Path) -> None:
+    """TensorBoard's own reader (the ``tensorboard`` extra), where installed."""
+    accumulator = pytest.importorskip(
+        "tensorboard.backend.event_processing.event_accumulator")
+    write_killed_and_resumed(tmp_path / "seed0")
+    acc = accumulator.EventAccumulator(str(tmp_path / "seed0"), size_guidance={"scalars": 0})
+    acc.Reload()
+    assert sorted(acc.Tags()["scalars"]) == sorted(SHOWN)
+    for tag, points in SHOWN.items():
+        assert [(e.step, e.value) for e in acc.Scalars(tag)] == points
