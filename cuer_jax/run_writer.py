@@ -345,11 +345,13 @@ class _WandbRuns:
                 settings=wandb.Settings(console="off"))
         except wandb.errors.Error as err:
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            # A new run's directory is removed again (cuer_jax.train.train): rerun it.
+            again = (f"python -m cuer_jax.train resume={self.run_dir} wandb_mode=offline"
+                     if resuming else "rerun with wandb_mode=offline")
             raise ConfigError(
                 f"W&B could not start the run of seed {seed} ({first}): wandb_mode=online "
                 "needs `wandb login` (or WANDB_API_KEY) and the W&B server; wandb_mode=offline "
-                f"logs to {self.dir} only (python -m cuer_jax.train resume={self.run_dir} "
-                "wandb_mode=offline)") from None
+                f"logs to RUN_DIR/wandb only ({again})") from None
         self.runs[seed], self.kept[seed] = run, kept
         for row in rows:
             if row["env_steps"] > kept["logged_step"]:

@@ -194,3 +194,31 @@ def test_a_resume_that_turns_wandb_on_or_moves_it_logs_the_rows_so_far(tmp_path:
     exits = [r.exit.exit_code for r in wandb_records(path) if r.WhichOneof("record_type") == "exit"]
     assert exits == [1]  # finished as failed
     assert sorted(wandb_runs(run_dir, 0, first_id)[1]) == [500, 1000, 1500]
+
+
+def test_wandb_that_cannot_start_is_one_config_error_and_leaves_no_run_directory(
+        tmp_path: Path, offline_wandb, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture) -> None:
+    """wandb.init refusing (no login, no server: W&B's CommError) stops a new run before it
+    trains, with one line and no run directory; the fix it names is a rerun (a resumed run's:
+    its resume= command)."""
+    from cuer_jax.run_writer import _WandbRuns
+
+    def refuse(**_: object) -> None:
+        raise offline_wandb.errors.CommError("Network error (ConnectionError)\nretrying")
+
+    monkeypatch.setattr(offline_wandb, "init", refuse)
+    why = ("W&B could not start the run of seed 0 (Network error (ConnectionError)): "
+           "wandb_mode=online needs `wandb login` (or WANDB_API_KEY) and the W&B server; "
+           "wandb_mode=offline logs to RUN_DIR/wandb only")
+    assert train.main([*TINY, "wandb=true", "wandb_mode=online", f"run_root={tmp_path}",
+                       "run_name=cell"]) == 2
+    assert capsys.readouterr().err == f"config error: {why} (rerun with wandb_mode=offline)\n"
+    assert not (tmp_path / "cell").exists()
+    run_dir = tmp_path / "resumed"
+    run_dir.mkdir()
+    runs = _WandbRuns(C.load(["wandb=true", "wandb_mode=online"]), run_dir)
+    with pytest.raises(C.ConfigError) as err:
+        runs.start(0, [], resuming=True)
+    assert str(err.value) == (f"{why} (python -m cuer_jax.train resume={run_dir} "
+                              "wandb_mode=offline)")
