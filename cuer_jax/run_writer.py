@@ -86,8 +86,6 @@ class RunWriter:
     def open(self, restored: checkpoint.Progress | None = None) -> None:
         """Metrics files, TensorBoard writers, W&B runs and the progress bar, continuing
         ``restored`` (its rows are rewritten and its wall time goes on)."""
-        from tqdm import tqdm
-
         if restored is not None:
             self.progress = restored
             self._start = self._last = time.perf_counter() - restored.wall_seconds
@@ -104,10 +102,7 @@ class RunWriter:
         if self._wandb is not None:
             for i in range(self.seeds):
                 self._wandb.start(self.first + i, progress.rows[i], self.resuming)
-        self._bar = tqdm(total=config.total_steps, initial=progress.steps, unit="step",
-                         disable=not config.progress, dynamic_ncols=True, desc=self.title)
-        # The bar moves once per chunk (log_every env steps); the first chunk also compiles.
-        self._bar.set_postfix_str(f"compiling; updates every {config.log_every} steps")
+        self._bar = progress_bar(config, progress.steps, self.title)
 
     def _tb_name(self, i: int) -> str:
         """``seed3``; in a swept run ``initial_quota=64/seed3``."""
@@ -130,10 +125,10 @@ class RunWriter:
         self.progress = self.progress._replace(steps=steps, wall_seconds=now - self._start)
         if checkpoint_due(self.config, steps) or self.stop_signal():
             self._save_checkpoint(state, steps, None if host_state is None else host_state())
-        postfix = {"sps": f"{extra['env_steps_per_s']:.0f}"}
-        if self.progress.eval_returns:
-            postfix["eval"] = f"{float(np.mean(self.progress.eval_returns[-1])):.1f}"
-        self._bar.set_postfix(postfix)
+        last_eval = (float(np.mean(self.progress.eval_returns[-1]))
+                     if self.progress.eval_returns else None)
+        self._bar.set_postfix_str(bar_postfix(extra["env_steps_per_s"], self.seeds, last_eval,
+                                              "lanes" if self.config.sweep else "seeds"))
         self._bar.update(self.config.log_every)
         signal_name = self.stop_signal()
         if signal_name and steps < self.config.total_steps:  # at the end: just finish
@@ -223,6 +218,30 @@ class RunWriter:
                             progress.notes)
         (run_dir / f"summary{suffix}.txt").write_text(summary + "\n")
         return summary
+
+
+def progress_bar(config: TrainConfig, steps: int, title: str, file: Any = None) -> Any:
+    """The progress bar: env steps per seed done of ``total_steps``, elapsed and remaining
+    time, and one rate, labelled (:func:`bar_postfix`; tqdm's own rate, per seed and
+    smoothed, is left out). It moves once per chunk (log_every env steps); the first chunk
+    also compiles."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=config.total_steps, initial=steps, disable=not config.progress,
+               dynamic_ncols=True, desc=title, file=file,
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} env steps "
+                          "[{elapsed}<{remaining}{postfix}]")
+    bar.set_postfix_str(f"compiling; updates every {config.log_every} steps")
+    return bar
+
+
+def bar_postfix(env_steps_per_s: float, lanes: int, last_eval: float | None,
+                what: str = "seeds") -> str:
+    """``1,234 env-steps/s (4 seeds), eval -150.3``: the last chunk's env steps per second,
+    summed over this process's ``lanes`` (the metrics rows' ``env_steps_per_s``; ``what``:
+    "lanes" in a swept run), and the last evaluation's mean return, if any yet."""
+    rate = f"{env_steps_per_s:,.0f} env-steps/s" + (f" ({lanes} {what})" if lanes > 1 else "")
+    return rate + ("" if last_eval is None else f", eval {last_eval:.1f}")
 
 
 class EventFile:

@@ -1,5 +1,6 @@
-"""The TensorBoard event files a run writes (cuer_jax/run_writer.py's EventFile), read back
-here with a reader of their own, CRCs included, and with TensorBoard's where it is installed.
+"""What a run shows and writes beside its metrics files (cuer_jax/run_writer.py): the progress
+bar's text and the TensorBoard event files (read back here with a reader of their own, CRCs
+included, and with TensorBoard's where it is installed).
 
 The event files of a real run, and a full disk while writing them, are checked end to end in
 tests/test_checkpoint.py (test_full_disk_stops_with_one_message_and_keeps_the_metrics).
@@ -7,13 +8,16 @@ tests/test_checkpoint.py (test_full_disk_stops_with_one_message_and_keeps_the_me
 
 from __future__ import annotations
 
+import io
 import math
+import re
 import struct
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from cuer_jax import config as C
 from cuer_jax import run_writer as W
 
 # ----------------------------------------------------------------------------- event files
@@ -145,3 +149,26 @@ def test_tensorboard_reads_the_event_files(tmp_path: Path) -> None:
     assert sorted(acc.Tags()["scalars"]) == sorted(SHOWN)
     for tag, points in SHOWN.items():
         assert [(e.step, e.value) for e in acc.Scalars(tag)] == points
+
+
+# ----------------------------------------------------------------------------- progress bar
+
+def test_progress_bar_shows_one_labelled_rate() -> None:
+    assert W.bar_postfix(1234.4, 1, None) == "1,234 env-steps/s"
+    assert W.bar_postfix(98765.4, 4, -150.34) == "98,765 env-steps/s (4 seeds), eval -150.3"
+    assert W.bar_postfix(500.0, 6, None, "lanes") == "500 env-steps/s (6 lanes)"
+    config = C.load(["progress=true"])
+    out = io.StringIO()
+    bar = W.progress_bar(config, 0, "pendulum / td3 / cuer", file=out)
+    bar.set_postfix_str(W.bar_postfix(2468.0, 4, -150.34))
+    bar.update(config.log_every)
+    bar.close()
+    last = out.getvalue().split("\r")[-1].strip()
+    # env steps per seed done of total_steps, elapsed<remaining, then the one rate, labelled;
+    # tqdm's own rate (per seed, smoothed, "step/s") is not shown
+    assert re.fullmatch(r"pendulum / td3 / cuer:   8%\|.{10}\| 1000/12000 env steps "
+                        r"\[\d\d:\d\d<\d\d:\d\d, 2,468 env-steps/s \(4 seeds\), "
+                        r"eval -150\.3\]", last), last
+    # Before the first chunk: what the wait is.
+    first = out.getvalue().split("\r")[2]
+    assert "compiling; updates every 1000 steps" in first
