@@ -9,8 +9,9 @@ each) and sampler (a line each); a sampler label gets the buffer size appended w
 algorithm and task hold runs of that sampler with different sizes (the buffer ablation).
 
 The report directory holds ``report.md`` (readable without the code: what every number and
-figure is), ``final_scores.csv`` (one row per run and seed) and PNGs: learning curves (mean and
-95% Student-t interval over seeds), IQM / mean with 95% stratified-bootstrap intervals and the
+figure is), ``final_scores.csv`` (one row per run and seed) and PNGs: learning curves (mean over
+seeds; band: the 95% Student-t interval from ``MIN_SEEDS_FOR_INTERVAL`` seeds on, the seeds'
+min..max below that), IQM / mean with 95% stratified-bootstrap intervals and the
 probability of improvement of CUER over each other sampler (rliable), performance profiles,
 the thesis's sample-count figures (use count per slot vs insertion time, from
 ``replay_counters.npz``) and the replay diagnostics logged over training.
@@ -37,6 +38,7 @@ from omegaconf import OmegaConf
 
 from cuer_jax.cli import exit_with, print_stdout, unwritable
 from cuer_jax.config import ConfigError
+from cuer_jax.results import MIN_SEEDS_FOR_INTERVAL, seed_band
 
 REFERENCE = "cuer"  # the sampler whose probability of improvement over the others is reported
 KNOWN_COLOURS = {"uniform": "#4c72b0", "per": "#dd8452", "cuer": "#55a868", "cuer+cer": "#c44e52"}
@@ -196,8 +198,19 @@ def count_fairness(use_count: np.ndarray, insert_step: np.ndarray, size: np.ndar
 def count_profile(use_count: np.ndarray, insert_step: np.ndarray, bins: int = 100
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Use count vs insertion time: (bin centres [bins], mean [bins], 95% half-width [bins])
-    over seeds of the per-seed bin means; ``use_count``/``insert_step`` [S, M], slots with
-    ``insert_step < 0`` (never written) left out."""
+    over seeds of the per-seed bin means (:func:`binned_counts`)."""
+    x, per_seed = binned_counts(use_count, insert_step, bins)
+    with warnings.catch_warnings():  # bins no seed filled (a small, wrapped buffer) stay NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean, half = mean_ci(per_seed)
+    return x, mean, half
+
+
+def binned_counts(use_count: np.ndarray, insert_step: np.ndarray, bins: int = 100
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(bin centres [bins], each seed's mean use count per bin of insertion time [S, bins]);
+    ``use_count``/``insert_step`` [S, M], slots with ``insert_step < 0`` (never written) left
+    out, bins a seed did not fill NaN."""
     top = max(int(insert_step.max()) + 1, 1)
     edges = np.linspace(0, top, bins + 1)
     per_seed = np.full((use_count.shape[0], bins), np.nan)
@@ -207,10 +220,7 @@ def count_profile(use_count: np.ndarray, insert_step: np.ndarray, bins: int = 10
         sums = np.bincount(which, use_count[s][filled], minlength=bins)
         hits = np.bincount(which, minlength=bins)
         per_seed[s] = np.where(hits > 0, sums / np.maximum(hits, 1), np.nan)
-    with warnings.catch_warnings():  # bins no seed filled (a small, wrapped buffer) stay NaN
-        warnings.simplefilter("ignore", RuntimeWarning)
-        mean, half = mean_ci(per_seed)
-    return (edges[:-1] + edges[1:]) / 2, mean, half
+    return (edges[:-1] + edges[1:]) / 2, per_seed
 
 
 # ----------------------------------------------------------------------------- grouping
@@ -393,40 +403,65 @@ def grid_axes(n: int, width: float = 4.2, height: float = 3.2):
 
     cols = min(3, n)
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), dpi=110,
-                             squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows + 0.4), dpi=110,
+                             squeeze=False, layout="constrained")
     for ax in axes.flat[n:]:
         ax.set_visible(False)
     return fig, list(axes.flat[:n])
 
 
-def save(fig, path: Path, layout: bool = True) -> None:
-    """Write ``fig``; ``layout=False`` for rliable's figures, which lay themselves out."""
+def band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """Mean over seeds (axis 0 of ``values`` [S, ...]) and the band drawn around it:
+    ``results.seed_band`` (the 95% Student-t interval from ``MIN_SEEDS_FOR_INTERVAL`` seeds
+    on, the seeds' min..max below that, none for one seed) and its name."""
+    return seed_band(values, axis=0)
+
+
+def line_label(label: str, seeds: int, band_name: str) -> str:
+    """``uniform (3 seeds; band: min..max)``: the line, its seeds and what its band is."""
+    return (f"{label} ({seeds} seed{'s' * (seeds > 1)}"
+            + (f"; band: {band_name}" if band_name else "") + ")")
+
+
+def legend_below(fig, axes: Sequence) -> None:
+    """One legend for all of ``fig``'s panels (the same samplers in each), below them, where it
+    covers no curve (``fig`` laid out with layout="constrained")."""
+    entries: dict[str, Any] = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            entries.setdefault(label, handle)
+    if entries:
+        fig.legend(list(entries.values()), list(entries), loc="outside lower center",
+                   ncols=min(len(entries), 4), fontsize=8)
+
+
+def save(fig, path: Path) -> None:
+    """Write ``fig`` (laid out already: constrained layout, or rliable's own) and close it."""
     import matplotlib.pyplot as plt
 
-    if layout:
-        fig.tight_layout()
     fig.savefig(path, bbox_inches="tight", dpi=110)
     plt.close(fig)
 
 
 def plot_curves(path: Path, algo: str, tasks: Sequence[str], order: Sequence[str],
                 cells: dict[tuple[str, str], Run]) -> None:
-    """Panel per task, line per sampler: mean evaluation return and 95% t-interval."""
+    """Panel per task, line per sampler: mean evaluation return over seeds and its band
+    (:func:`band`, named in the legend)."""
     fig, axes = grid_axes(len(tasks))
     for ax, task in zip(axes, tasks, strict=True):
         for label in order:
             run = cells[(task, label)]
-            mean, half = mean_ci(run.returns)
+            mean, low, high, name = band(run.returns)
             c = colour(label, order)
             ax.plot(run.eval_steps, mean, color=c, lw=1.8,
-                    label=f"{label} ({run.returns.shape[0]} seeds)")
-            ax.fill_between(run.eval_steps, mean - half, mean + half, color=c, alpha=0.2)
+                    label=line_label(label, run.returns.shape[0], name))
+            if name:
+                ax.fill_between(run.eval_steps, low, high, color=c, alpha=0.2)
         ax.set_title(f"{algo.upper()} / {task}")
         ax.set_xlabel("env steps")
         ax.set_ylabel("evaluation return")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower right")
+    legend_below(fig, axes)
     save(fig, path)
 
 
@@ -439,7 +474,7 @@ def plot_intervals(path: Path, point: dict, ci: dict, order: Sequence[str], titl
         colors={k: colour(k, order) for k in order}, xlabel="normalised score",
         subfigure_width=4.0, row_height=0.5, xlabel_y_coordinate=-0.1 - 0.5 / len(order))
     fig.text(0.0, 1.0 + 0.3 / len(order), title, fontsize=12)
-    save(fig, path, layout=False)
+    save(fig, path)
 
 
 def plot_improvement(path: Path, point: dict, ci: dict, order: Sequence[str]) -> None:
@@ -449,7 +484,7 @@ def plot_improvement(path: Path, point: dict, ci: dict, order: Sequence[str]) ->
         point, ci, figsize=(5, 0.6 + 0.5 * len(point)),
         colors=[colour(k.split(",")[1], order) for k in point])
     ax.axvline(0.5, ls="--", color="gray", lw=1)  # no difference
-    save(ax.figure, path, layout=False)
+    save(ax.figure, path)
 
 
 def plot_profiles(path: Path, profiles: dict, cis: dict, taus: np.ndarray,
@@ -457,11 +492,12 @@ def plot_profiles(path: Path, profiles: dict, cis: dict, taus: np.ndarray,
     import matplotlib.pyplot as plt
     from rliable import plot_utils
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    fig, ax = plt.subplots(figsize=(6, 4.4), dpi=110, layout="constrained")
     plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=cis, ax=ax,
                                          colors={k: colour(k, order) for k in order},
                                          xlabel=r"normalised score $\tau$")
-    ax.legend([plt.Line2D([], [], color=colour(k, order)) for k in order], order, fontsize=8)
+    fig.legend([plt.Line2D([], [], color=colour(k, order)) for k in order], order, fontsize=8,
+               loc="outside lower center", ncols=min(len(order), 4))
     ax.set_title(title)
     save(fig, path)
 
@@ -479,15 +515,17 @@ def plot_counts(path: Path, algo: str, tasks: Sequence[str], order: Sequence[str
             counters = cells[(task, label)].counters
             if counters is None:
                 continue
-            x, mean, half = count_profile(counters["use_count"], counters["insert_step"])
+            x, per_seed = binned_counts(counters["use_count"], counters["insert_step"])
+            mean, low, high, name = band(per_seed)
             c = colour(label, order)
-            ax.plot(x, mean, color=c, lw=1.6, label=label)
-            ax.fill_between(x, mean - half, mean + half, color=c, alpha=0.2)
+            ax.plot(x, mean, color=c, lw=1.6, label=line_label(label, per_seed.shape[0], name))
+            if name:
+                ax.fill_between(x, low, high, color=c, alpha=0.2)
         ax.set_title(f"{algo.upper()} / {task}: draws per transition")
         ax.set_xlabel("insertion time (transitions added before it)")
         ax.set_ylabel("use count at the end of training")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+    legend_below(fig, axes)
     save(fig, path)
     return drawn
 
@@ -504,8 +542,9 @@ def plot_diagnostics(path: Path, algo: str, tasks: Sequence[str], order: Sequenc
             if any(np.isfinite(cells[(t, n)].diagnostics[k]).any() for t in tasks for n in order)]
     if not keys:
         return []
-    fig, axes = plt.subplots(len(keys), len(tasks), figsize=(4.2 * len(tasks), 3 * len(keys)),
-                             dpi=110, squeeze=False)
+    fig, axes = plt.subplots(len(keys), len(tasks),
+                             figsize=(4.2 * len(tasks), 3 * len(keys) + 0.4), dpi=110,
+                             squeeze=False, layout="constrained")
     for r, key in enumerate(keys):
         for c, task in enumerate(tasks):
             ax = axes[r][c]
@@ -515,21 +554,36 @@ def plot_diagnostics(path: Path, algo: str, tasks: Sequence[str], order: Sequenc
                 keep = np.isfinite(values).any(axis=0)
                 if not keep.any():
                     continue
-                mean, half = mean_ci(values[:, keep])
+                mean, low, high, name = band(values[:, keep])
                 col = colour(label, order)
-                ax.plot(run.chunk_steps[keep], mean, color=col, lw=1.6, label=label)
-                ax.fill_between(run.chunk_steps[keep], mean - half, mean + half, color=col,
-                                alpha=0.2)
+                ax.plot(run.chunk_steps[keep], mean, color=col, lw=1.6,
+                        label=line_label(label, values.shape[0], name))
+                if name:
+                    ax.fill_between(run.chunk_steps[keep], low, high, color=col, alpha=0.2)
             ax.set_title(f"{algo.upper()} / {task}", fontsize=9)
             ax.set_xlabel("env steps")
             ax.set_ylabel(DIAGNOSTICS[key][0])
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+    legend_below(fig, list(axes.flat))
     save(fig, path)
     return keys
 
 
 # ----------------------------------------------------------------------------- the report
+
+def few_seeds_note(scores: dict[str, np.ndarray]) -> str:
+    """What the bootstrap intervals are when a sampler has fewer than
+    ``MIN_SEEDS_FOR_INTERVAL`` seeds ("" otherwise)."""
+    fewest = min(v.shape[0] for v in scores.values())
+    if fewest >= MIN_SEEDS_FOR_INTERVAL:
+        return ""
+    return (f" With as few as {fewest} seeds for a sampler (below {MIN_SEEDS_FOR_INTERVAL}), this "
+            "section's bootstrap intervals are narrow by construction: a resample draws only "
+            "among those seeds, so the interval of a task's IQM or mean lies within the "
+            "seeds' min..max (with 2 seeds it is that range), and it covers the true value "
+            "far less often than 95% (the mean of normal scores: about 50% with 2 seeds, 75% "
+            "with 3, 80% with 4). Read such an interval as the spread of the seeds.")
+
 
 def fmt(point: float, low: float, high: float, digits: int = 2) -> str:
     return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
@@ -550,7 +604,10 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
     md += ["### Learning curves", "",
            f"![{algo} learning curves]({algo}_learning_curves.png)", "",
            "Evaluation return (mean over each evaluation's deterministic episodes) against env "
-           "steps; line: mean over seeds, band: 95% Student-t interval over seeds.", ""]
+           "steps; line: mean over seeds; band: the 95% Student-t interval over seeds for a "
+           f"sampler with {MIN_SEEDS_FOR_INTERVAL} or more seeds, the seeds' min..max for fewer "
+           "(a t-interval over 2-4 seeds is wider than the data: t = 12.7 for 2); the legend "
+           "gives each sampler's seeds and band.", ""]
 
     # Per-task IQM (raw returns) and the aggregate over tasks (normalised).
     per_task = {t: interval_estimates({n: scores[n][:, [k]] for n in order}, reps, seed)
@@ -560,7 +617,7 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
            f"Final score of a seed: its evaluation return averaged over the last {last} "
            f"evaluation(s) (final env step {ends}). "
            f"IQM: interquartile mean over seeds; brackets: 95% stratified-bootstrap interval "
-           f"({reps} resamples, rliable).", "",
+           f"({reps} resamples, rliable).{few_seeds_note(scores)}", "",
            "| sampler | seeds | " + " | ".join(f"{t} IQM" for t in tasks) + " |",
            "|---|---|" + "---|" * len(tasks)]
     for n in order:
@@ -625,7 +682,8 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
     if drawn:
         md += [f"![{algo} sample counts]({algo}_sample_counts.png)", "",
                "How often each transition still in the buffer at the end was drawn, against "
-               "when it was inserted (binned mean over seeds, band 95% t-interval). Uniform "
+               "when it was inserted (binned mean over seeds, band as in the learning "
+               "curves). Uniform "
                "replay draws old transitions more (figure 3.1); CUER gives every transition "
                "the same quota, so old ones level off at it (figure 3.14) and the newest have "
                "used only part of theirs.", "",

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -41,6 +42,29 @@ def sampler_label(config: TrainConfig) -> str:
     s = config.sampler
     return s.name + ("+cer" if s.cer else "") + ("" if s.update_every == "batch"
                                                   else f"@{s.update_every}")
+
+
+# Below this many seeds a figure's band is the seeds' min..max: a Student-t interval over 2-4
+# seeds is wider than the data (t = 12.7 for 2 seeds, 4.3 for 3) and leaves the range a return
+# can take.
+MIN_SEEDS_FOR_INTERVAL = 5
+
+
+def seed_band(values: np.ndarray, axis: int = 0
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """The mean over ``axis`` (the seeds) and the band a figure draws around it, with its
+    name: the 95% Student-t interval (``"95% t-interval"``) from ``MIN_SEEDS_FOR_INTERVAL``
+    seeds on, the seeds' min..max (``"min..max"``) below that, none for one seed (``""``,
+    low = high = mean). NaNs (a missing evaluation) are left out."""
+    n = values.shape[axis]
+    with warnings.catch_warnings():  # a point no seed has stays NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean, half = confidence_interval(values, axis=axis)
+        if n >= MIN_SEEDS_FOR_INTERVAL:
+            return mean, mean - half, mean + half, "95% t-interval"
+        if n > 1:
+            return mean, np.nanmin(values, axis=axis), np.nanmax(values, axis=axis), "min..max"
+    return mean, mean, mean, ""
 
 
 def confidence_interval(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -23,15 +23,10 @@ import numpy as np
 
 from cuer_jax import checkpoint, sweep
 from cuer_jax.config import ConfigError, TrainConfig, as_dict, check_wandb
-from cuer_jax.results import confidence_interval, sampler_label
+from cuer_jax.results import confidence_interval, sampler_label, seed_band
 
 if TYPE_CHECKING:
     from cuer_jax.sharding import SeedPlacement
-
-# Below this many seeds the learning curve's band is the seeds' min..max: a Student-t
-# interval over 2-4 seeds is wider than the data (t = 12.7 for 2 seeds) and leaves the
-# range a return can take.
-MIN_SEEDS_FOR_INTERVAL = 5
 
 
 class TrainingError(RuntimeError):
@@ -459,35 +454,34 @@ def write_replay_counters(path: Path, sampler_state: Any, first_seed: int) -> No
 
 def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str,
                groups: Sequence[tuple[str, slice]] = ()) -> None:
-    """``returns`` [evals, seeds]: mean over seeds, with a band: the 95% Student-t interval
-    from ``MIN_SEEDS_FOR_INTERVAL`` seeds on, the seeds' min..max below that. ``groups``
-    (a swept run's value points: label, lanes): one line per group instead."""
+    """``returns`` [evals, seeds]: mean over seeds, with a band, named in the legend
+    (``results.seed_band``: the 95% Student-t interval from ``results.MIN_SEEDS_FOR_INTERVAL``
+    seeds on, the seeds' min..max below that). ``groups`` (a swept run's value points: label,
+    lanes): one line per group instead. The legend sits below the axes, off the curves."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=120, layout="constrained")
+    what = ""
     for name, lanes in groups or [("", slice(None))]:
         part = returns[:, lanes]
         seeds = part.shape[1]
-        mean, half = confidence_interval(part, axis=1)
-        line, = ax.plot(steps, mean, lw=2,
-                        label=f"{name + ': ' if name else ''}mean over {seeds} seed(s)")
-        if seeds >= MIN_SEEDS_FOR_INTERVAL:
-            ax.fill_between(steps, mean - half, mean + half, alpha=0.2, color=line.get_color(),
-                            label=None if name else "95% t-interval")
-        elif seeds > 1:
-            ax.fill_between(steps, part.min(axis=1), part.max(axis=1), alpha=0.2,
-                            color=line.get_color(),
-                            label=None if name else f"min..max of {seeds} seeds")
+        mean, low, high, band = seed_band(part, axis=1)
+        # a swept run's points have the same seeds: the legend's title says it once
+        what = (f"mean over {seeds} seed{'s' * (seeds > 1)}{' each' if groups else ''}"
+                + (f", band: {band}" if band else ""))
+        line, = ax.plot(steps, mean, lw=2, label=name or what)
+        if band:
+            ax.fill_between(steps, low, high, alpha=0.2, color=line.get_color())
     ax.set_xlabel("env steps")
     ax.set_ylabel("evaluation return")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path)
+    fig.legend(loc="outside lower center", ncols=min(3, max(1, len(groups))), fontsize=8,
+               title=what if groups else None, title_fontsize=8)
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy import stats as sps
+from test_run_writer import record_figures
 
 from cuer_jax import config as C
 from cuer_jax import report as R
@@ -164,7 +165,9 @@ def test_score_table_refuses_runs_that_cannot_be_compared() -> None:
 
 # ----------------------------------------------------------------------------- whole report
 
-def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path) -> None:
+def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    figures = record_figures(monkeypatch)  # each saved figure's legends, checked as drawn
     rng = np.random.default_rng(1)
     counters = {"use_count": rng.integers(0, 10, (4, 1000)).astype(np.int32),
                 "insert_step": np.tile(np.arange(1000, dtype=np.int32), (4, 1)),
@@ -193,6 +196,18 @@ def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path) -> None:
     assert "No lifetime fairness" in text  # no lifetime rows in the synthetic diagnostics
     rows = (tmp_path / "final_scores.csv").read_text().splitlines()
     assert rows[0] == "algo,task,sampler,seed,final_score,run_dir" and len(rows) == 1 + 24
+    # 4 seeds: bands are the seeds' min..max, and the text says what the intervals are.
+    assert "the seeds' min..max for fewer (a t-interval over 2-4 seeds is wider" in text
+    assert ("With as few as 4 seeds for a sampler (below 5), this section's bootstrap "
+            "intervals are narrow by construction") in text
+    # No legend covers a panel; one legend per figure, below the panels (rliable's
+    # interval and improvement plots label their rows instead).
+    assert [over for texts, over in figures if texts] == [[]] * 4
+    assert [texts for texts, _ in figures if texts] == [
+        [f"{n} (4 seeds; band: min..max)" for n in ("uniform", "per", "cuer")],  # curves
+        ["uniform", "per", "cuer"],  # performance profiles
+        ["cuer (4 seeds; band: min..max)"],  # sample counts: only cuer has counters
+        [f"{n} (4 seeds; band: min..max)" for n in ("uniform", "per", "cuer")]]  # diagnostics
 
 
 def test_load_run_reads_a_run_directory(tmp_path: Path) -> None:

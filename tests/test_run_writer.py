@@ -1,6 +1,6 @@
 """What a run shows and writes beside its metrics files (cuer_jax/run_writer.py): the progress
-bar's text and the TensorBoard event files (read back here with a reader of their own, CRCs
-included, and with TensorBoard's where it is installed).
+bar's text, the TensorBoard event files (read back here with a reader of their own, CRCs
+included, and with TensorBoard's where it is installed) and the learning curve's legend.
 
 The event files of a real run, and a full disk while writing them, are checked end to end in
 tests/test_checkpoint.py (test_full_disk_stops_with_one_message_and_keeps_the_metrics).
@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
+from cuer_jax import results
 from cuer_jax import run_writer as W
 
 # ----------------------------------------------------------------------------- event files
@@ -172,3 +173,72 @@ def test_progress_bar_shows_one_labelled_rate() -> None:
     # Before the first chunk: what the wait is.
     first = out.getvalue().split("\r")[2]
     assert "compiling; updates every 1000 steps" in first
+
+
+# ----------------------------------------------------------------------------- figures
+
+def legends_over_axes(fig) -> list[str]:
+    """The legends of ``fig`` (its own and its axes') whose box overlaps a visible axes' box,
+    as drawn: such a legend covers part of the data area."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    legends = [*fig.legends, *(ax.get_legend() for ax in fig.axes if ax.get_legend())]
+    boxes = [ax.get_window_extent(renderer) for ax in fig.axes if ax.get_visible()]
+    return [", ".join(t.get_text() for t in legend.get_texts()) for legend in legends
+            if any(legend.get_window_extent(renderer).overlaps(b) for b in boxes)]
+
+
+def record_figures(monkeypatch: pytest.MonkeyPatch) -> list[tuple[list[str], list[str]]]:
+    """From now on (until the test ends), each figure saved, as (its legend texts, those of
+    its legends over an axes), checked as it is saved, before it is closed."""
+    from matplotlib.figure import Figure
+
+    seen: list = []
+    save = Figure.savefig
+
+    def checked(fig, *args, **kwargs):
+        texts = [t.get_text() for legend in fig.legends for t in legend.get_texts()]
+        texts += [t.get_text() for ax in fig.axes if ax.get_legend()
+                  for t in ax.get_legend().get_texts()]
+        seen.append((texts, legends_over_axes(fig)))
+        return save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", checked)
+    return seen
+
+
+def test_learning_curve_legend_is_off_the_axes_and_names_the_band(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    drawn_figures = record_figures(monkeypatch)
+    steps = list(range(1000, 13000, 1000))
+    returns = np.cumsum(np.random.default_rng(0).normal(size=(12, 6)), axis=0) * 50 - 1200
+    W.plot_curve(tmp_path / "a.png", steps, returns[:, :1], "t")
+    W.plot_curve(tmp_path / "b.png", steps, returns[:, :2], "t")
+    W.plot_curve(tmp_path / "c.png", steps, returns, "t")
+    W.plot_curve(tmp_path / "d.png", steps, returns, "t",
+                 [("initial_quota=64", slice(0, 3)), ("initial_quota=256", slice(3, 6))])
+    assert [texts for texts, _ in drawn_figures] == [
+        ["mean over 1 seed"], ["mean over 2 seeds, band: min..max"],
+        ["mean over 6 seeds, band: 95% t-interval"],
+        ["initial_quota=64", "initial_quota=256"]]
+    assert [over for _, over in drawn_figures] == [[], [], [], []]
+    assert all((tmp_path / f"{n}.png").stat().st_size > 1000 for n in "abcd")
+
+
+def test_seed_band_is_min_max_below_five_seeds_and_the_t_interval_from_five() -> None:
+    from scipy import stats
+
+    two = np.array([[0.0, 1.0], [4.0, np.nan], [2.0, 3.0]])  # [points, seeds]
+    mean, low, high, name = results.seed_band(two, axis=1)
+    np.testing.assert_allclose(mean, [0.5, 4.0, 2.5])
+    np.testing.assert_allclose(low, [0.0, 4.0, 2.0])
+    np.testing.assert_allclose(high, [1.0, 4.0, 3.0])
+    assert name == "min..max"
+    five = np.arange(10.0).reshape(5, 2)  # [seeds, points]
+    mean, low, high, name = results.seed_band(five)
+    half = stats.t.ppf(0.975, 4) * stats.sem(five, axis=0)
+    np.testing.assert_allclose(high - mean, half)
+    np.testing.assert_allclose(mean - low, half)
+    assert name == "95% t-interval"
+    mean, low, high, name = results.seed_band(np.ones((1, 3)))
+    assert name == "" and (low == mean).all() and (high == mean).all()
