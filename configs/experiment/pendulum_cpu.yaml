@@ -2,7 +2,8 @@
 # Pendulum, 10 seeds vmapped per cell, 12k env steps (1k random warm-up), evaluation of 10
 # deterministic episodes every 1k steps. Smaller networks and a higher learning rate than the
 # paper's protocol (64x64, 1e-3, batch 128: the settings tests/test_train.py checks learn) so
-# that each cell takes minutes, not an hour. The 100k buffer never wraps in 12k steps.
+# that each cell takes minutes, not an hour (RESULTS.md: 83-237 s a cell, 14 min the grid, on
+# 2 cores). The 100k buffer never wraps in 12k steps.
 # Run: python -m cuer_jax.experiment experiment=pendulum_cpu progress=false
 name: pendulum_cpu
 description: "TD3/SAC x {uniform, PER, CUER} on JAX Pendulum, 10 seeds, 12k steps, 64x64 nets"
