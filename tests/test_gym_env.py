@@ -413,3 +413,29 @@ def test_host_loop_learns_gymnasium_pendulum(algo: str) -> None:
     assert np.isfinite(evals).all()
     assert evals[0].mean() < -900  # starts like a random policy
     assert evals[-3:].mean() > PENDULUM_THRESHOLD, evals
+
+
+def test_packed_state_holds_every_leaf_and_few_buffers() -> None:
+    """``host_loop.PackedState``: unpack(pack(state)) is the state, leaf for leaf and dtype
+    for dtype (traced and on the host), in far fewer buffers than the state has leaves."""
+    cfg = C.load(["env=pendulum_v1", "sampler=cuer", "seeds=2", *TINY])
+    template = host_loop.state_template(cfg)
+    packer = host_loop.StatePacker(template)
+    rng = np.random.default_rng(0)
+
+    def filled(x: jax.ShapeDtypeStruct) -> jax.Array:
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            return jnp.asarray(rng.normal(size=x.shape), x.dtype)
+        if x.dtype == jnp.bool_:
+            return jnp.asarray(rng.random(x.shape) < 0.5)
+        return jnp.asarray(rng.integers(0, 1000, size=x.shape), x.dtype)
+
+    state = jax.tree.map(filled, template)
+    packed = packer.pack_on_host(state)
+    leaves = jax.tree_util.tree_leaves(state)
+    assert len(jax.tree_util.tree_leaves(packed)) < len(leaves) / 3
+    for back in (packer.unpack_on_host(packed), jax.jit(packer.unpack)(packer.pack(state))):
+        assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(state)
+        for a, b in zip(leaves, jax.tree_util.tree_leaves(back), strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
