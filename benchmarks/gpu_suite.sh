@@ -123,7 +123,7 @@ for stage in "$@"; do
           --seeds ${SEEDS:-1 6 18} --workers ${WORKERS:-null} --iters ${ITERS:-200} --repeats 3 -- \
           env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-} ;;
     host_call) run host_call ${LIMIT:-300} python3 benchmarks/host_call.py --seeds ${SEEDS:-1 18} \
-          --samplers ${SAMPLERS:-uniform cuer} -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;
+          --samplers ${SAMPLERS:-uniform cuer} --small-leaf ${SMALL_LEAF:-1024 262144} -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;
     host_call_cmdbuf) XLA_FLAGS="$CMDBUF" run host_call_cmdbuf ${LIMIT:-300} python3 \
           benchmarks/host_call.py --seeds ${SEEDS:-1 18} --samplers ${SAMPLERS:-uniform cuer} -- \
           env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;

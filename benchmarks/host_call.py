@@ -61,10 +61,10 @@ HEADER = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
 OP = re.compile(r"=\s*\S+\s+(fusion|custom-call|copy|scatter|gather|dot|dynamic-update-slice)\(")
 
 
-def measure(seeds: int, overrides: list[str]) -> dict[str, float]:
+def measure(seeds: int, overrides: list[str], small_leaf: int) -> dict[str, float]:
     cfg = C.load([*BASE, f"seeds={seeds}", "env.host_workers=0", *overrides])
     trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer, host_loop.state_template(cfg))
+    fns = host_loop.compile_host(trainer, host_loop.state_template(cfg), small_leaf)
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
     envs, eval_envs = host_loop.make_envs(cfg, trainer.spec)
     state, action = host_loop.start(cfg, fns, envs, trainer.agent)
@@ -112,6 +112,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 18])
     parser.add_argument("--samplers", nargs="+", default=["uniform", "cuer"])
+    parser.add_argument("--small-leaf", type=int, nargs="+", default=[host_loop.SMALL_LEAF],
+                        help="host_loop.PackedState's threshold (elements per lane) to time")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
     device = jax.devices()[0]
@@ -121,11 +123,12 @@ def main() -> None:
           "host | donated identity, packed (leaves) | tiny round trip | state leaves (buffers "
           "passed) | kernels (train / warm-up) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for sampler in args.samplers:
+    for sampler, small in ((s, n) for s in args.samplers for n in args.small_leaf):
         for seeds in args.seeds:
-            r = measure(seeds, [f"sampler={sampler}", *args.overrides])
+            r = measure(seeds, [f"sampler={sampler}", *args.overrides], small)
             ms = {k: f"{v * 1e3:.3f} ms" for k, v in r.items() if isinstance(v, float)}
-            print(f"| {sampler} | {seeds} | {ms['warmup']} | {ms['warmup_host']} | "
+            print(f"| {sampler} (packed <= {small}) | {seeds} | {ms['warmup']} | "
+                  f"{ms['warmup_host']} | "
                   f"{ms['train']} | {ms['train_host']} | {ms['identity']} "
                   f"({ms['identity_leaves']}) | "
                   f"{ms['roundtrip']} | {r['leaves']} ({r['buffers']}) | {r['kernels']} / "

@@ -210,14 +210,14 @@ class StatePacker:
     ``pack_on_host`` / ``unpack_on_host`` jit only the small leaves' part and pass the large
     ones through, so no large buffer is copied or donated."""
 
-    def __init__(self, template: Any) -> None:
+    def __init__(self, template: Any, small_leaf: int = SMALL_LEAF) -> None:
         leaves, self.treedef = jax.tree_util.tree_flatten(template)
         self.shapes = [x.shape[1:] for x in leaves]
         self.sizes = [int(np.prod(shape, dtype=np.int64)) for shape in self.shapes]
         groups: dict[str, list[int]] = {}
         self.large = []
         for i, (x, size) in enumerate(zip(leaves, self.sizes, strict=True)):
-            if size <= SMALL_LEAF:
+            if size <= small_leaf:
                 groups.setdefault(str(x.dtype), []).append(i)
             else:
                 self.large.append(i)
@@ -266,10 +266,11 @@ class StatePacker:
         return self._unpack(packed, self._split)
 
 
-def compile_host(trainer: HostTrainer, template: Any) -> CompiledHost:
+def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LEAF
+                 ) -> CompiledHost:
     """The jitted functions; ``template`` is the vmapped state's shape (:func:`state_template`
-    or ``jax.eval_shape`` of ``init``)."""
-    packer = StatePacker(template)
+    or ``jax.eval_shape`` of ``init``); ``small_leaf``: see :class:`PackedState`."""
+    packer = StatePacker(template, small_leaf)
 
     def donated(fn: Callable) -> Callable:
         return jax.jit(jax.vmap(fn), donate_argnums=0)
