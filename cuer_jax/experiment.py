@@ -14,7 +14,7 @@ A cell is one ``cuer_jax.train`` run with every seed vmapped in one process, wri
 one after another in this process (samplers are not vmapped together: uniform, PER and CUER
 states have different layouts), or as parallel jobs with ``launcher=local`` (processes on this
 machine, one per GPU with ``launcher.gpus=[...]``), ``launcher=submitit_local`` or
-``launcher=slurm`` (``cuer_jax/launchers.py``, ``configs/launcher/``, docs/cluster.md).
+``launcher=slurm`` (``cuer_jax/launchers/``, ``configs/launcher/``, docs/cluster.md).
 Every other ``key=value`` is applied to every cell after its own overrides.
 
 Rerunning the same command continues the grid: a cell whose run directory holds a summary and

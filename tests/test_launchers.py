@@ -26,6 +26,9 @@ from cuer_jax import cells
 from cuer_jax import config as C
 from cuer_jax import experiment as X
 from cuer_jax import launchers as L
+from cuer_jax.launchers import config as LC
+from cuer_jax.launchers import dispatching as LD
+from cuer_jax.launchers import job as LJ
 
 ROOT = Path(__file__).resolve().parent.parent
 CELLS = ("pointmass__uniform", "pointmass__cuer")
@@ -133,7 +136,7 @@ def test_slurm_launcher_submits_one_array_with_the_configured_resources(
                               "mem_gb=32", "timeout_min=90", "array_parallelism=1",
                               "setup=[module load cuda/12.4]",
                               "additional_parameters={mail-type: END}"])
-    backend = L._backend(config, tmp_path / "jobs")
+    backend = LD._backend(config, tmp_path / "jobs")
     jobs = [L.CellJob("/runs", "tiny", cell, "seeds: 1\n") for cell in CELLS]
     handles = backend.start([(job, i) for i, job in enumerate(jobs)])
     assert [h.job_id for h in handles] == ["4242_0", "4242_1"]
@@ -294,29 +297,29 @@ def test_a_cell_held_by_another_process_is_busy(tmp_path: Path, capsys) -> None:
 def test_local_workers_share_out_gpus_and_cpus(monkeypatch) -> None:
     monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
     four = L.load("local", ["workers=2", "gpus=[0,1,2,3]", "gpus_per_worker=2"])
-    assert L._device_shares(four) == ["0,1", "2,3"]
-    assert L._device_shares(L.load("local")) == [None, None]  # left as it is
+    assert LC._device_shares(four) == ["0,1", "2,3"]
+    assert LC._device_shares(L.load("local")) == [None, None]  # left as it is
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,6")  # e.g. inside a SLURM allocation
-    assert L._device_shares(L.load("local", ["gpus=[0,1]"])) == ["4", "6"]
+    assert LC._device_shares(L.load("local", ["gpus=[0,1]"])) == ["4", "6"]
     with pytest.raises(C.ConfigError, match=r"names GPU 3, but this command sees 2"):
-        L._device_shares(four)
-    assert L._memory_fractions(four) == [None, None]  # no GPU shared
+        LC._device_shares(four)
+    assert LC._memory_fractions(four) == [None, None]  # no GPU shared
     # A repeated id shares a GPU: each of its workers may allocate 1/k of its memory.
     shared = L.load("local", ["workers=3", "gpus=[0,0,1]"])
-    assert L._device_shares(shared) == ["4", "4", "6"]
-    assert L._memory_fractions(shared) == ["0.450", "0.450", None]
+    assert LC._device_shares(shared) == ["4", "4", "6"]
+    assert LC._memory_fractions(shared) == ["0.450", "0.450", None]
     with pytest.raises(C.ConfigError, match=r"gives one worker the same GPU twice"):
         L.load("local", ["workers=1", "gpus=[0,0]", "gpus_per_worker=2"])
     cores = sorted(os.sched_getaffinity(0))
-    shares = L._cpu_shares(2, None)
+    shares = LC._cpu_shares(2, None)
     assert all(len(s) == max(1, len(cores) // 2) for s in shares)
     assert set().union(*shares) <= set(cores)
-    assert L._cpu_shares(2, 0) == [(), ()]  # no pinning
+    assert LC._cpu_shares(2, 0) == [(), ()]  # no pinning
 
 
 def test_a_job_that_raises_is_one_failed_line(tmp_path: Path, job_env) -> None:
     """submitit returns the job's exception; the summary shows its last line and the log."""
-    backend = L._backend(L.load("submitit_local"), tmp_path / "jobs")
+    backend = LD._backend(L.load("submitit_local"), tmp_path / "jobs")
     job = L.CellJob(str(tmp_path), "tiny", "cuer", "algo: {name: nope}\n")  # no valid config
     (handle,) = backend.start([(job, 0)])
     wait_for(lambda: handle.done(), timeout=120)
@@ -336,7 +339,7 @@ def test_job_signals_checkpoint_then_hand_over_to_submitit(monkeypatch) -> None:
     before = signal.signal(signal.SIGUSR2, lambda signum, _: handed.append(signum))
     term = signal.getsignal(signal.SIGTERM)
     try:
-        with L._JobSignals() as signals, StopRequest() as stop:
+        with LJ._JobSignals() as signals, StopRequest() as stop:
             os.kill(os.getpid(), signal.SIGUSR2)
             time.sleep(0.01)
             assert stop.signal_name == "SIGUSR2" and signals.preempted and not handed
@@ -344,11 +347,11 @@ def test_job_signals_checkpoint_then_hand_over_to_submitit(monkeypatch) -> None:
         signals.requeue()  # what CellJob does once the stopped cell returned
         assert handed == [signal.SIGUSR2]
         handed.clear()
-        with L._JobSignals():
+        with LJ._JobSignals():
             os.kill(os.getpid(), signal.SIGUSR2)  # not training: straight to submitit
             time.sleep(0.01)
             assert handed == [signal.SIGUSR2] and signal.getsignal(signal.SIGTERM) is term
-        with pytest.raises(KeyboardInterrupt), L._JobSignals():
+        with pytest.raises(KeyboardInterrupt), LJ._JobSignals():
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.01)
     finally:
@@ -377,7 +380,7 @@ def test_what_this_machine_lacks_is_refused_before_anything_starts(
     2, no run or job directory."""
     import importlib.util
 
-    monkeypatch.setattr(L, "machine_gpus", lambda: 2)
+    monkeypatch.setattr(LC, "machine_gpus", lambda: 2)
     monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
     if "no_submitit" in args:
         args.remove("no_submitit")

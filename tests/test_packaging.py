@@ -30,3 +30,5 @@ def test_the_wheel_ships_the_configs(tmp_path: Path) -> None:
                for p in (ROOT / "configs").rglob("*.yaml")}
     assert shipped and shipped <= names, sorted(shipped - names)[:5]
     assert "cuer_jax/replay/native/sumtree_cpu.cc" in names
+    modules = {str(p.relative_to(ROOT)) for p in (ROOT / "cuer_jax").rglob("*.py")}
+    assert modules <= names, sorted(modules - names)[:5]  # every subpackage is listed
