@@ -1,4 +1,4 @@
-"""The experiment grid on job launchers (cuer_jax/launchers.py): local worker processes and
+"""The experiment grid on job launchers (cuer_jax/launchers/): local worker processes and
 submitit jobs run the same "bring one cell to complete" as the sequential runner; stop signals
 are forwarded; a killed job's cell and a preempted (requeued) one resume from checkpoints.
 
