@@ -144,8 +144,7 @@ for stage in "$@"; do
           # settings, 1 and more processes sharing the card (benchmarks/peers.py: taskset, 0.9/N
           # of the GPU memory each, one compilation cache); the training phase is timed over
           # PEER_STEPS - PEER_WARMUP - 100 env steps, after the random warm-up (timed on its
-          # own) and 100 compile steps. An H200 (2026-12-24) took 419 s for 1, 4, 8 processes
-          # without the cache (compiling on 2 cores: 40 s): PEER_PROCS="4" is one more call
+          # own) and 100 compile steps (times: BENCHMARKS.md, "Peers on the same card").
           python3 -c "import torch, sbx, stable_baselines3 as s; print('torch', torch.__version__, 'sbx', sbx.__version__, 'sb3', s.__version__)" 2>&1 | tail -1
           run peers ${LIMIT:-500} python3 benchmarks/peers.py --peers ${PEERS:-td3 sbx} \
           --procs ${PEER_PROCS:-1 8 16} --steps ${PEER_STEPS:-27000} \

@@ -17,11 +17,11 @@ The capacity table shows the cost of the replay layer's per-call buffer copies o
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 
 import jax
+from barrier import wait_for_peers
 
 from cuer_jax import config as C
 from cuer_jax import host_loop, sweep, xla_flags
@@ -32,18 +32,6 @@ BASE = ["env=halfcheetah_v4", "algo=td3", "sampler=cuer", "batch_size=256",
         "buffer_capacity=100000", "total_steps=20000", "warmup_steps=10000",
         "log_every=5000", "eval_every=5000", "eval_episodes=1", "progress=false"]
 
-
-def wait_for_peers(barrier: str | None) -> None:
-    """``DIR:N``: wait until N processes (this one included) reached this point, so that
-    processes sharing the machine time the same window."""
-    if not barrier:
-        return
-    folder, _, count = barrier.rpartition(":")
-    os.makedirs(folder, exist_ok=True)
-    open(os.path.join(folder, str(os.getpid())), "w").close()
-    t0 = time.time()
-    while len(os.listdir(folder)) < int(count) and time.time() - t0 < 600:
-        time.sleep(0.05)
 
 
 def measure(seeds: int, overrides: list[str], iters: int, repeats: int,

@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 
 import gymnasium as gym
 import jax
 import numpy as np
+from barrier import wait_for_peers
 from sbx import TD3
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
@@ -40,16 +40,6 @@ def parse_args(argv=None):
                    help="DIR:N: start learning once N processes reached it (benchmarks/peers.py)")
     return p.parse_args(argv)
 
-
-def wait_for_peers(barrier: str | None) -> None:
-    """``DIR:N``: wait until N processes (this one included) have reached this point."""
-    if barrier:
-        folder, _, count = barrier.rpartition(":")
-        os.makedirs(folder, exist_ok=True)
-        open(os.path.join(folder, str(os.getpid())), "w").close()
-        deadline = time.time() + 600
-        while len(os.listdir(folder)) < int(count) and time.time() < deadline:
-            time.sleep(0.05)
 
 
 class Clock(BaseCallback):

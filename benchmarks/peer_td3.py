@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from functools import partial
 
@@ -28,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from barrier import wait_for_peers
 from flax.training.train_state import TrainState
 
 
@@ -53,16 +53,6 @@ def parse_args(argv=None):
     p.add_argument("--exploration-noise", type=float, default=0.1)
     return p.parse_args(argv)
 
-
-def wait_for_peers(barrier: str | None) -> None:
-    """``DIR:N``: wait until N processes (this one included) have reached this point."""
-    if barrier:
-        folder, _, count = barrier.rpartition(":")
-        os.makedirs(folder, exist_ok=True)
-        open(os.path.join(folder, str(os.getpid())), "w").close()
-        deadline = time.time() + 600
-        while len(os.listdir(folder)) < int(count) and time.time() < deadline:
-            time.sleep(0.05)
 
 
 class Critic(nn.Module):

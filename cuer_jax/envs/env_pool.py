@@ -31,7 +31,7 @@ import numpy as np
 from cuer_jax.envs import gym_env
 
 STEP, EVAL_STEP = 1, 2  # fast-path operations
-SPIN_SECONDS = 0.005  # a worker idle for longer sleeps in poll (wake-up ~0.5 ms) instead
+SPIN_SECONDS = 0.005  # a worker idle for longer sleeps in poll (slower to wake) instead of spinning
 POLL_SECONDS = 0.0005
 
 
