@@ -123,7 +123,8 @@ class RunWriter:
         last_eval = (float(np.mean(self.progress.eval_returns[-1]))
                      if self.progress.eval_returns else None)
         self._bar.set_postfix_str(bar_postfix(extra["env_steps_per_s"], self.seeds, last_eval,
-                                              "lanes" if self.config.sweep else "seeds"))
+                                              "lanes" if self.config.sweep else "seeds"),
+                                  refresh=False)  # drawn once, with the new count, by update
         self._bar.update(self.config.log_every)
         signal_name = self.stop_signal()
         if signal_name and steps < self.config.total_steps:  # at the end: just finish
