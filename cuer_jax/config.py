@@ -46,7 +46,8 @@ class EnvConfig:
     # cuer_jax.envs.base.build_vec_env); every_step and lazy give the same numbers
     resets: str = "pool"
     # Gymnasium host loop: worker processes stepping the sub-envs in parallel (0 = in this
-    # process; None = one per sub-env up to the CPUs less 2, 0 below 2; cuer_jax.envs.env_pool)
+    # process; None = one per sub-env up to the CPUs less 2, or 0 where that is fewer than 2;
+    # cuer_jax.envs.env_pool)
     host_workers: int | None = None
 
 
