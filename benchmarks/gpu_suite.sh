@@ -23,6 +23,10 @@
 #                                             processes sharing the card) host_call
 #                                             host_call_cmdbuf (benchmarks/host_call.py: the
 #                                             host loop's jitted call taken apart)
+#                                             host_latency (benchmarks/host_latency.py:
+#                                             the call's wait for its action, pinned memory,
+#                                             lane groups in flight together) gym_tasks (the
+#                                             host loop at 18 lanes on each paper task, TASKS)
 #                                             peers (issue 43 goal 4: SBX's TD3 and a JAX TD3 in
 #                                             CleanRL's style, PEER_PROCS processes at once)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
@@ -127,6 +131,16 @@ for stage in "$@"; do
     host_call_cmdbuf) XLA_FLAGS="$CMDBUF" run host_call_cmdbuf ${LIMIT:-300} python3 \
           benchmarks/host_call.py --seeds ${SEEDS:-1 18} --samplers ${SAMPLERS:-uniform cuer} -- \
           env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;
+    host_latency) run host_latency ${LIMIT:-300} python3 benchmarks/host_latency.py --seeds ${SEEDS:-1 18} \
+          --groups ${GROUPS:-2 3} -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;  # the call's wait, taken apart
+    gym_tasks)  # issue 43's per-task figure: 18 lanes, the pool, each paper task (TASKS), TD3
+          # and Hopper-v4 with SAC
+          for task in ${TASKS:-halfcheetah_v4 ant_v4 walker2d_v4 humanoid_v4 lunarlander_continuous_v3 hopper_v4@sac}; do
+            env=${task%@*}; algo=td3; [ "$env" != "$task" ] && algo=${task#*@}
+            run gym_tasks_${env}_$algo ${LIMIT:-240} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-18} \
+              --workers null --iters ${ITERS:-100} --repeats 2 -- env=$env algo=$algo \
+              buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-}
+          done ;;
     gym_loop_x3)  # uniform, PER, CUER x 6 seeds as three processes sharing the card, 5-6
           # CPUs each (taskset), timed over the same window (--barrier)
           samplers=(uniform per cuer); cores=(0-4 5-9 10-15); bar=/tmp/gym_loop_x3_$$
