@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cuer_jax import config as C
-from cuer_jax import host_loop, sweep, xla_flags
+from cuer_jax import host_loop, plan, sweep, xla_flags
 
 xla_flags.apply()  # the training command's XLA:CPU flags
 
@@ -64,10 +64,10 @@ OP = re.compile(r"=\s*\S+\s+(fusion|custom-call|copy|scatter|gather|dot|dynamic-
 def measure(seeds: int, overrides: list[str], small_leaf: int) -> dict[str, float]:
     cfg = C.load([*BASE, f"seeds={seeds}", "env.host_workers=0", *overrides])
     trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer, host_loop.state_template(cfg), small_leaf)
+    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)), small_leaf)
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
-    envs, eval_envs = host_loop.make_envs(cfg, trainer.spec)
-    state, action = host_loop.start(cfg, fns, envs, trainer.agent)
+    envs, eval_envs = host_loop.make_envs(plan.make(cfg), trainer.spec)
+    state, action = host_loop.start(plan.make(cfg), fns, envs, trainer.agent)
     state, action, _, _ = host_loop.iterate(fns, False, state, action, envs,
                                             cfg.batch_size // e + 2, s, e)
     packed = jnp.asarray(envs.step_packed(action).reshape(s, e, -1))

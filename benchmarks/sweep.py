@@ -23,7 +23,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cuer_jax import config as C  # noqa: E402
-from cuer_jax import loop, sweep, xla_flags  # noqa: E402
+from cuer_jax import driver, sweep, xla_flags  # noqa: E402
 
 xla_flags.apply()  # the training command's XLA:CPU flags
 
@@ -42,7 +42,7 @@ def timed_run(config: C.TrainConfig) -> tuple[float, float, np.ndarray]:
     """(wall s, compile s, final returns [lanes]) of one run of ``config``."""
     before = _compile_seconds[0]
     t0 = time.perf_counter()
-    state, history = loop.run(config)
+    state, history = driver.run(config)
     jax.block_until_ready(state)
     wall = time.perf_counter() - t0
     final = np.nanmean(np.asarray([r for _, r in history if r is not None][-1]), axis=-1)

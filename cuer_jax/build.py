@@ -1,9 +1,8 @@
-"""What both trainers build from a config: the agent and the sampler (by name, from
+"""What both backends build from a config: the agent and the sampler (by name, from
 ``cuer_jax.registry``), the per-seed state and the per-seed keys.
 
-The jitted loop (``loop.py``) and the Gymnasium host loop (``host_loop.py``) are two
-implementations of one trainer (``run(config, on_chunk, resume_from, where)``);
-``runner.py`` picks one for a config.
+The jitted loop (``loop.py``) and the Gymnasium host loop (``host_loop.py``) each supply a
+collector to the one driver (``driver.py``), which the plan (``plan.py``) picks.
 """
 
 from __future__ import annotations
@@ -71,14 +70,6 @@ def seed_keys(seed: int, seeds: int, first: int = 0, count: int | None = None) -
     """
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
     return keys[first:first + (seeds - first if count is None else count)]
-
-
-def lane_keys(config: TrainConfig) -> Array:
-    """The key of every lane ``[lanes, 2]``: seed ``i``'s key for each seed of each swept
-    value point (``cuer_jax.sweep``); ``seed_keys`` of all seeds without a sweep."""
-    from cuer_jax import sweep
-
-    return seed_keys(config.seed, config.seeds)[sweep.lane_seeds(config)]
 
 
 def map_seeds(init: Callable[[Array], Any]) -> Callable[[Array], Any]:

@@ -285,11 +285,11 @@ def read_run_config(run_dir: Path, overrides: list[str]) -> tuple[TrainConfig, T
 def load_latest(run_dir: Path | str) -> tuple[TrainConfig, Any, Progress]:
     """``(config, state, progress)`` of a run's newest checkpoint, read only (for analysis
     and tests); ``state`` is the vmapped TrainState with NumPy leaves."""
-    from cuer_jax import runner
+    from cuer_jax import driver, plan
 
     run_dir = Path(run_dir)
     config = stored_config(run_dir)
-    template = runner.trainer_for(config).state_template(config)
+    template = driver.state_template(plan.make(config))
     ckpts = Checkpoints(run_dir, config.keep_checkpoints, read_only=True)
     try:
         step = ckpts.latest()

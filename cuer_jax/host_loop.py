@@ -38,11 +38,13 @@ import numpy as np
 from cuer_jax import flat_random, sweep
 from cuer_jax import learner as shared
 from cuer_jax.agents import Agent, Transition
-from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, lane_keys, map_seeds
+from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, map_seeds
+from cuer_jax.collector import Collector
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import env_pool, gym_env
 from cuer_jax.learner import Learner
 from cuer_jax.metrics import episode_stats
+from cuer_jax.plan import RunPlan
 
 Array = jax.Array
 EPISODE_KEYS = ("episode_return_sum", "episodes", "reward_mean")
@@ -300,16 +302,16 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 
 
-def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: Any,
-             config: TrainConfig, env_steps: int) -> np.ndarray:
+def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: Any, plan: RunPlan,
+             env_steps: int) -> np.ndarray:
     """K deterministic episodes per lane on the evaluation envs -> float32 ``[L, K]``."""
-    s, k = sweep.num_lanes(config), config.eval_episodes
+    s, k = plan.lanes, plan.config.eval_episodes
 
     def policy(obs: np.ndarray) -> np.ndarray:
         out = fns.act_eval(agent_state, obs.reshape(s, k, -1))
         return np.asarray(out).reshape(s * k, -1)
 
-    seeds = lane_env_seeds(config, k, EVAL_STREAM, env_steps)
+    seeds = lane_env_seeds(plan, k, EVAL_STREAM, env_steps)
     return eval_envs.run(policy, seeds).reshape(s, k).astype(np.float32)
 
 
@@ -337,37 +339,38 @@ def iterate(fns: CompiledHost, learn: bool, state: TrainState, action: np.ndarra
     return fns.unpack(packed_state), action, env_seconds, device_seconds
 
 
-def lane_env_seeds(config: TrainConfig, per_lane: int, stream: int, step: int = 0
-                   ) -> list[int]:
+def lane_env_seeds(plan: RunPlan, per_lane: int, stream: int, step: int = 0) -> list[int]:
     """Reset seeds of ``lanes x per_lane`` envs (lane-major): each lane's are its seed's
-    (``cuer_jax.sweep``: lane i runs seed i % seeds), as in a run without the sweep."""
+    (lane i runs seed i % seeds), as in a run without the sweep."""
+    config = plan.config
     by_seed = gym_env.env_seeds(config.seed, config.seeds, per_lane, stream, step)
-    return [by_seed[i * per_lane + j] for i in sweep.lane_seeds(config) for j in range(per_lane)]
+    return [by_seed[i * per_lane + j] for i in plan.lane_seeds for j in range(per_lane)]
 
 
-def make_envs(config: TrainConfig, spec: gym_env.EnvSpec) -> tuple[Any, Any]:
+def make_envs(plan: RunPlan, spec: gym_env.EnvSpec) -> tuple[Any, Any]:
     """The lanes x E training envs (lane-major, reset seeds from ``config.seed``) and the
     lanes x K evaluation envs, in this process or over ``env.host_workers`` processes."""
-    lanes, e = sweep.num_lanes(config), config.env.num_envs
-    return env_pool.make_envs(spec, lanes * e, lane_env_seeds(config, e, TRAIN_STREAM),
-                              lanes * config.eval_episodes, config.env.episode_length,
+    config = plan.config
+    e = config.env.num_envs
+    return env_pool.make_envs(spec, plan.lanes * e, lane_env_seeds(plan, e, TRAIN_STREAM),
+                              plan.lanes * config.eval_episodes, config.env.episode_length,
                               config.env.host_workers)
 
 
-def start(config: TrainConfig, fns: CompiledHost, envs: Any, agent: Agent
+def start(plan: RunPlan, fns: CompiledHost, envs: Any, agent: Agent
           ) -> tuple[TrainState, np.ndarray]:
     """Initial state of all lanes (swept values written in, ``sweep.apply``) and the first
     env action ``[L*E, A]`` (envs reset)."""
-    s, e, spec = sweep.num_lanes(config), config.env.num_envs, envs.spec
-    state = sweep.apply(fns.init(lane_keys(config)), config, agent)
+    s, e, spec = plan.lanes, plan.config.env.num_envs, envs.spec
+    state = sweep.apply(fns.init(plan.keys()), plan.lane_points, agent)
     state, action = fns.begin(state, envs.reset().reshape(s, e, spec.obs_dim))
     return state, np.asarray(action).reshape(s * e, spec.action_dim)
 
 
-def state_template(config: TrainConfig) -> TrainState:
-    """Shapes and dtypes of the vmapped train state ``config`` builds (nothing compiled)."""
-    trainer = make_host_train(sweep.program_config(config))
-    return jax.eval_shape(map_seeds(trainer.init), lane_keys(config))
+def state_template(plan: RunPlan) -> TrainState:
+    """Shapes and dtypes of the vmapped train state ``plan`` builds (nothing compiled)."""
+    trainer = make_host_train(plan.program)
+    return jax.eval_shape(map_seeds(trainer.init), plan.keys())
 
 
 def host_state(envs: Any, action: np.ndarray) -> dict[str, Any]:
@@ -378,13 +381,13 @@ def host_state(envs: Any, action: np.ndarray) -> dict[str, Any]:
             "action": base64.b64encode(action.tobytes()).decode("ascii")}
 
 
-def resume(config: TrainConfig, fns: CompiledHost, envs: Any, state: TrainState,
+def resume(plan: RunPlan, fns: CompiledHost, envs: Any, state: TrainState,
            host: dict[str, Any]) -> tuple[TrainState, np.ndarray]:
     """The restored state and the next env action, the train envs put back as ``host`` saved
     them. Where the simulator's state could not be saved (``host["envs"]["exact"]`` false)
     the episodes in progress restart from fresh resets: their returns so far are dropped and
     the first actions are chosen anew."""
-    s, e, spec = sweep.num_lanes(config), config.env.num_envs, envs.spec
+    s, e, spec = plan.lanes, plan.config.env.num_envs, envs.spec
     envs.reset()
     fresh = envs.restore(host["envs"])
     state = jax.device_put(state)
@@ -396,57 +399,58 @@ def resume(config: TrainConfig, fns: CompiledHost, envs: Any, state: TrainState,
     return state, np.asarray(action).reshape(s * e, spec.action_dim)
 
 
-def run(config: TrainConfig, on_chunk: Callable[..., None] | None = None,
-        resume_from: Callable[[TrainState], Restored | None] | None = None, where: Any = None):
-    """Train all seeds on a Gymnasium env to ``total_steps``; same contract as ``loop.run``,
-    except that ``on_chunk`` gets a fourth argument, a function returning :func:`host_state`
-    (for the checkpoint), and ``resume_from`` must hand back that state as
-    :class:`~cuer_jax.build.Restored`'s ``host``.
+class HostCarry(NamedTuple):
+    """The host loop's carry between chunks: the train state and the pending env action."""
 
-    Each chunk's metrics also carry the host's wall time split, per seed axis:
-    ``host/env_seconds`` (env steps + packing) and ``host/device_seconds`` (the jitted calls,
-    including the wait for the action) and ``host/eval_seconds``.
-    """
-    s, e = sweep.num_lanes(config), config.env.num_envs
-    if where is not None and where.num_seeds != s:
-        raise ConfigError("Gymnasium envs run in one process: leave "
-                          "distributed.num_processes at 1")
-    trainer = make_host_train(sweep.program_config(config))  # swept keys: see cuer_jax.sweep
-    template = jax.eval_shape(map_seeds(trainer.init), lane_keys(config))
+    state: TrainState
+    action: np.ndarray  # float32 [L*E, A], in the env's bounds
+
+
+def collector(plan: RunPlan):
+    """The host loop's part of a run (``driver.Collector``): Gymnasium envs stepped on the
+    host (over ``env.host_workers`` processes), everything else one jitted call per step.
+
+    Each chunk's metrics also carry the host's wall time split, per lane:
+    ``host/env_seconds`` (env steps + packing), ``host/device_seconds`` (the jitted calls,
+    including the wait for the action) and ``host/eval_seconds``."""
+    config = plan.config
+    s, e = plan.lanes, config.env.num_envs
+    trainer = make_host_train(plan.program)  # swept keys: see cuer_jax.sweep
+    template = jax.eval_shape(map_seeds(trainer.init), plan.keys())
     fns = compile_host(trainer, template)
-    restored = None if resume_from is None else resume_from(template)
-    envs, eval_envs = make_envs(config, trainer.spec)
-    history = []
-    try:
+    opened: dict[str, Any] = {}  # the envs, once start made them
+
+    def open_run(restored: Restored | None) -> HostCarry:
+        if restored is not None and restored.host is None:
+            raise ConfigError("the checkpoint holds no Gymnasium env state (a cuer_jax that "
+                              "could not resume host-loop runs wrote it): start a new run")
+        opened["envs"], opened["eval"] = make_envs(plan, trainer.spec)
         if restored is None:
-            (state, action), steps = start(config, fns, envs, trainer.agent), 0
-        else:
-            if restored.host is None:
-                raise ConfigError("the checkpoint holds no Gymnasium env state (a cuer_jax "
-                                  "that could not resume host-loop runs wrote it): start a "
-                                  "new run")
-            state, action = resume(config, fns, envs, restored.state, restored.host)
-            steps = restored.steps
-        while steps < config.total_steps:
-            warm = steps < config.warmup_steps
-            state, action, env_seconds, device_seconds = iterate(
-                fns, not warm, state, action, envs, trainer.iters_per_chunk, s, e)
-            state, metrics = (fns.summarise_warmup if warm else fns.summarise_train)(state)
-            steps += config.log_every
-            metrics = jax.device_get(metrics)
-            returns, eval_seconds = None, 0.0
-            if steps % config.eval_every == 0 or steps >= config.total_steps:
-                t0 = time.perf_counter()
-                returns = evaluate(fns, state.agent, eval_envs, config, steps)
-                eval_seconds = time.perf_counter() - t0
-            for key, value in (("host/env_seconds", env_seconds),
-                               ("host/device_seconds", device_seconds),
-                               ("host/eval_seconds", eval_seconds)):
-                metrics[key] = np.full((s,), value, np.float32)
-            history.append((metrics, returns))
-            if on_chunk is not None:
-                on_chunk(state, metrics, returns, functools.partial(host_state, envs, action))
-    finally:
-        envs.close()
-        eval_envs.close()
-    return state, history
+            return HostCarry(*start(plan, fns, opened["envs"], trainer.agent))
+        return HostCarry(*resume(plan, fns, opened["envs"], restored.state, restored.host))
+
+    def chunk(carry: HostCarry, learn: bool) -> tuple[HostCarry, dict]:
+        state, action, env_seconds, device_seconds = iterate(
+            fns, learn, carry.state, carry.action, opened["envs"], trainer.iters_per_chunk, s, e)
+        state, metrics = (fns.summarise_train if learn else fns.summarise_warmup)(state)
+        metrics = jax.device_get(metrics)
+        for key, value in (("host/env_seconds", env_seconds),
+                           ("host/device_seconds", device_seconds), ("host/eval_seconds", 0.0)):
+            metrics[key] = np.full((s,), value, np.float32)
+        return HostCarry(state, action), metrics
+
+    def run_eval(carry: HostCarry, env_steps: int) -> tuple[np.ndarray, dict]:
+        t0 = time.perf_counter()
+        returns = evaluate(fns, carry.state.agent, opened["eval"], plan, env_steps)
+        seconds = time.perf_counter() - t0
+        return returns, {"host/eval_seconds": np.full((s,), seconds, np.float32)}
+
+    def close() -> None:
+        for key in ("envs", "eval"):
+            if key in opened:
+                opened.pop(key).close()
+
+    return Collector(template, open_run, chunk, run_eval, lambda carry: carry.state,
+                     lambda carry: functools.partial(host_state, opened["envs"], carry.action),
+                     close)
+

@@ -23,21 +23,21 @@ import jax.numpy as jnp
 
 from cuer_jax import flat_random, replay, sweep
 from cuer_jax import learner as shared
-from cuer_jax import sharding as seed_sharding
 from cuer_jax.agents import Agent, Transition
 from cuer_jax.build import (
     Restored,
     TrainState,
     build_agent,
     build_sampler,
-    lane_keys,
     map_seeds,
     seed_keys,  # noqa: F401  (re-exported: loop.seed_keys is the trainers' public name)
 )
+from cuer_jax.collector import Collector
 from cuer_jax.config import ConfigError, TrainConfig
-from cuer_jax.envs import VecEnv, make_env, uses_host_loop
+from cuer_jax.envs import VecEnv, make_env
 from cuer_jax.learner import Learner
 from cuer_jax.metrics import episode_stats
+from cuer_jax.plan import RunPlan
 
 Array = jax.Array
 
@@ -245,61 +245,34 @@ def eval_keys(root: Array, seed_index: Array, env_steps: int) -> Array:
         jnp.asarray(seed_index))
 
 
-def placement(config: TrainConfig, process_id: int = 0, num_processes: int = 1
-              ) -> seed_sharding.SeedPlacement:
-    """This process's share of the seeds and their sharding over its local devices."""
-    try:
-        return seed_sharding.placement(sweep.num_lanes(config), config.devices, process_id,
-                                       num_processes)
-    except ValueError as err:
-        raise ConfigError(f"{err} (config keys seeds, devices)") from None
+def state_template(plan: RunPlan) -> TrainState:
+    """Shapes and dtypes of the vmapped train state of this process's lanes (nothing
+    compiled)."""
+    return jax.eval_shape(jax.vmap(make_train(plan.program).init), plan.keys())
 
 
-def state_template(config: TrainConfig) -> TrainState:
-    """Shapes and dtypes of the vmapped train state of all lanes (nothing compiled)."""
-    return jax.eval_shape(jax.vmap(make_train(sweep.program_config(config)).init),
-                          lane_keys(config))
-
-
-def run(config: TrainConfig, on_chunk: Callable[[TrainState, dict, Any], None] | None = None,
-        resume_from: Callable[[TrainState], Restored | None] | None = None,
-        where: seed_sharding.SeedPlacement | None = None):
-    """Train all seeds to ``total_steps`` without any file or terminal output.
-
-    ``on_chunk(state, metrics, eval_returns_or_None)`` is called after every chunk (host side).
-    ``resume_from(abstract_state) -> Restored(state, env_steps) | None`` replaces the fresh
-    initial state (a checkpoint restore; ``abstract_state`` holds the shapes and dtypes it
-    must match; None: nothing to restore, start fresh). ``where`` (default: all seeds, over
-    the local devices) selects this process's seeds. Returns the final state and the list of
-    per-chunk host metrics of this call.
-    """
-    if uses_host_loop(config.env.name, config.env.backend):
-        raise ConfigError(f"env.name={config.env.name} is a Gymnasium env: it trains in the "
-                          "host loop (cuer_jax.runner.run picks the trainer for a config)")
-    where = where or placement(config)
-    trainer = make_train(sweep.program_config(config))  # swept keys: see cuer_jax.sweep
-    fns = compile_trainer(trainer, where.sharding)
-    lanes = slice(where.first_seed, where.first_seed + where.num_seeds)
-    keys = lane_keys(config)[lanes]
-    seed_index = sweep.lane_seeds(config)[lanes]
-    restored = None if resume_from is None else resume_from(
-        jax.eval_shape(jax.vmap(trainer.init), keys))
-    if restored is None:
-        state, steps = sweep.apply(fns.init(keys), config, trainer.agent), 0
-    else:
-        state, steps = jax.device_put(restored[0], where.sharding), restored[1]
+def collector(plan: RunPlan):
+    """The jitted loop's part of a run (``driver.Collector``): each chunk one compiled call
+    over this process's lanes, evaluation a compiled call too; the carry is the train state."""
+    config = plan.config
+    trainer = make_train(plan.program)  # swept keys: see cuer_jax.sweep
+    fns = compile_trainer(trainer, plan.where.sharding)
+    keys = plan.keys()
+    seed_index = plan.lane_seeds[plan.local]
     eval_root = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
-    history = []
-    while steps < config.total_steps:
-        chunk = fns.warmup_chunk if steps < config.warmup_steps else fns.train_chunk
-        state, metrics = chunk(state)
-        steps += config.log_every
-        metrics = jax.device_get(metrics)
-        returns = None
-        if steps % config.eval_every == 0 or steps >= config.total_steps:
-            keys = eval_keys(eval_root, seed_index, steps)
-            returns = jax.device_get(fns.evaluate(state.agent, keys))
-        history.append((metrics, returns))
-        if on_chunk is not None:
-            on_chunk(state, metrics, returns)
-    return state, history
+
+    def start(restored: Restored | None) -> TrainState:
+        if restored is None:
+            return sweep.apply(fns.init(keys), plan.lane_points[plan.local], trainer.agent)
+        return jax.device_put(restored.state, plan.where.sharding)
+
+    def chunk(state: TrainState, learn: bool) -> tuple[TrainState, dict]:
+        state, metrics = (fns.train_chunk if learn else fns.warmup_chunk)(state)
+        return state, jax.device_get(metrics)
+
+    def evaluate(state: TrainState, env_steps: int):
+        keys = eval_keys(eval_root, seed_index, env_steps)
+        return jax.device_get(fns.evaluate(state.agent, keys)), {}
+
+    return Collector(jax.eval_shape(jax.vmap(trainer.init), keys), start, chunk, evaluate,
+                     lambda state: state, lambda state: None, lambda: None)

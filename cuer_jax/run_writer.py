@@ -26,7 +26,7 @@ from cuer_jax.config import ConfigError, TrainConfig, as_dict, check_wandb
 from cuer_jax.results import confidence_interval, sampler_label, seed_band
 
 if TYPE_CHECKING:
-    from cuer_jax.sharding import SeedPlacement
+    from cuer_jax.plan import RunPlan
 
 
 class TrainingError(RuntimeError):
@@ -43,7 +43,7 @@ class Stopped(Exception):
 
 
 class RunWriter:
-    """This process's outputs in ``run_dir`` for the seeds of ``where``.
+    """This process's outputs in ``run_dir`` for its lanes (``plan.where``).
 
     ``open`` starts the metrics files, TensorBoard writers, W&B runs and progress bar
     (continuing a restored :class:`~cuer_jax.checkpoint.Progress`), ``on_chunk`` is
@@ -52,17 +52,16 @@ class RunWriter:
     or is None.
     """
 
-    def __init__(self, config: TrainConfig, run_dir: Path, where: SeedPlacement,
-                 ckpts: checkpoint.Checkpoints, stop_signal: Callable[[], str | None], *,
-                 resuming: bool) -> None:
-        self.config, self.run_dir, self.ckpts = config, run_dir, ckpts
+    def __init__(self, plan: RunPlan, run_dir: Path, ckpts: checkpoint.Checkpoints,
+                 stop_signal: Callable[[], str | None], *, resuming: bool) -> None:
+        config = plan.config
+        self.plan, self.config, self.run_dir, self.ckpts = plan, config, run_dir, ckpts
         self.stop_signal, self.resuming = stop_signal, resuming
         # Files are named by the global lane index: the seed index, or in a swept run
         # (cuer_jax.sweep) lane i = value point i // seeds, seed i % seeds.
-        self.seeds, self.first = where.num_seeds, where.first_seed
-        lanes = slice(self.first, self.first + self.seeds)
-        self.lane_seed = [int(s) for s in sweep.lane_seeds(config)[lanes]]
-        self.lane_point = sweep.lane_points(config)[lanes] if config.sweep else None
+        self.seeds, self.first = plan.where.num_seeds, plan.where.first_seed
+        self.lane_seed = [int(s) for s in plan.lane_seeds[plan.local]]
+        self.lane_point = plan.lane_points[plan.local] if plan.swept else None
         self.progress = checkpoint.Progress.empty(self.seeds)
         self.title = f"{config.env.name} / {config.algo.name} / {sampler_label(config)}"
         self._files: list = []
@@ -206,11 +205,11 @@ class RunWriter:
         suffix = f"_process{dist.process_id}" if dist.num_processes > 1 else ""
         write_replay_counters(run_dir / f"replay_counters{suffix}.npz", final_state.sampler,
                               self.first)
-        groups = [(sweep.label(p), lanes) for p, lanes in sweep.point_lanes(config)] if (
-            config.sweep and returns.shape[1] == sweep.num_lanes(config)) else ()
+        groups = [(sweep.label(p), lanes) for p, lanes in self.plan.point_lanes] if (
+            self.plan.swept and returns.shape[1] == self.plan.lanes) else ()
         plot_curve(run_dir / f"learning_curve{suffix}.png", progress.eval_steps, returns,
                    self.title, groups)
-        summary = summarise(config, progress.eval_steps, returns, wall, run_dir, self.seeds,
+        summary = summarise(self.plan, progress.eval_steps, returns, wall, run_dir, self.seeds,
                             progress.notes)
         (run_dir / f"summary{suffix}.txt").write_text(summary + "\n")
         return summary
@@ -486,13 +485,14 @@ def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str,
     plt.close(fig)
 
 
-def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: float,
+def summarise(plan: RunPlan, steps: list[int], returns: np.ndarray, wall: float,
               run_dir: Path, seeds: int, notes: Sequence[str] = ()) -> str:
+    config = plan.config
     mean, half = confidence_interval(returns[-1:], axis=1)
     first_mean = float(np.mean(returns[0]))
     best = int(np.argmax(returns.mean(axis=1)))
     per_seed = ", ".join(f"{r:.1f}" for r in returns[-1])
-    points = len(sweep.points(config))
+    points = len(plan.point_lanes)
     # A swept run's lanes: value points x seeds (its sweep lines give each point's result).
     runs = (f"{seeds} seed(s)" if points == 1 else
             f"{points} value points x {config.seeds} seed(s) = {seeds} lanes")
@@ -511,18 +511,19 @@ def summarise(config: TrainConfig, steps: list[int], returns: np.ndarray, wall: 
         "(compilation included)",
         f"files    config.yaml, summary.txt, metrics_seed*.jsonl, replay_counters.npz, "
         f"learning_curve.png{', tb/' if config.tensorboard else ''}, checkpoints/ in {run_dir}",
-        *_sweep_lines(config, returns),
+        *_sweep_lines(plan, returns),
         *(f"note     {note}" for note in notes),
     ]
     return "\n".join(lines)
 
 
-def _sweep_lines(config: TrainConfig, returns: np.ndarray) -> list[str]:
+def _sweep_lines(plan: RunPlan, returns: np.ndarray) -> list[str]:
     """A swept run's final evaluation per value point (its lanes: ``config.seeds`` each)."""
-    if not config.sweep or returns.shape[1] != sweep.num_lanes(config):
+    config = plan.config
+    if not plan.swept or returns.shape[1] != plan.lanes:
         return []  # one process of several holds only its lanes
     lines = []
-    for point, lanes in sweep.point_lanes(config):
+    for point, lanes in plan.point_lanes:
         mean, half = confidence_interval(returns[-1:, lanes], axis=1)
         lines.append(f"sweep    {sweep.label(point)}: final {float(mean[0]):.1f}"
                      + (f" +- {float(half[0]):.1f}" if config.seeds > 1 else "")

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -176,17 +176,17 @@ def set_hyper(state: Any, values: dict[str, Any]) -> Any:
         k: jnp.asarray(np.asarray(v), getattr(hyper, k).dtype) for k, v in values.items()}))
 
 
-def apply(state: Any, config: TrainConfig, agent: Any) -> Any:
+def apply(state: Any, lane_points: Sequence[dict[str, Any]], agent: Any) -> Any:
     """The vmapped train state ``[lanes, ...]`` of a fresh run with each lane's swept
-    values written in (``agent``: the run's Agent, whose ``with_hyper`` sets its own)."""
+    values (``lane_points``, one per lane: ``RunPlan.lane_points``) written in (``agent``:
+    the run's Agent, whose ``with_hyper`` sets its own)."""
     import jax.numpy as jnp
 
-    keys = swept(config)
+    keys = list(lane_points[0]) if lane_points else []
     if not keys:
         return state
-    lanes = lane_points(config)
     # The config's values as given (float64 / int): each component casts them as its init does.
-    values = {key: np.array([p[key] for p in lanes]) for key in keys}
+    values = {key: np.array([p[key] for p in lane_points]) for key in keys}
     by_section: dict[str, dict[str, Any]] = {"algo": {}, "sampler": {}}
     for key, v in values.items():
         section, _, name = key.rpartition(".")

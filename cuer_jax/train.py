@@ -134,14 +134,13 @@ def resume_target(argv: list[str]) -> str | None:
 
 
 def check_placement(config: TrainConfig) -> None:
-    """What needs the devices to check, checked before a run directory exists: the seeds fit
-    the devices, and the Pallas tree kernels have a GPU to run on."""
+    """What needs the devices to check, checked before a run directory exists: the lanes fit
+    the devices and processes, and the Pallas tree kernels have a GPU to run on."""
     import jax
 
-    from cuer_jax import loop
+    from cuer_jax import plan
 
-    d = config.distributed
-    loop.placement(config, d.process_id, d.num_processes)  # ConfigError naming seeds, devices
+    plan.for_process(config)  # ConfigError naming seeds, devices
     if getattr(config.sampler, "tree_kernel", None) == "pallas" and jax.default_backend() != "gpu":
         raise ConfigError(f"sampler.tree_kernel=pallas needs a GPU, and JAX runs on "
                           f"{jax.default_backend()} here (Pallas would only interpret the "
@@ -183,21 +182,20 @@ def resume(run_dir: Path, overrides: list[str]) -> Path:
 def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
     """Train ``config`` into ``run_dir`` (continuing its latest checkpoint when ``resuming``),
     turning interrupts and failed writes into the CLI's errors."""
-    from cuer_jax import checkpoint, loop, runner
+    from cuer_jax import checkpoint, driver, plan
 
     checkpoint.quiet_orbax_logging()
     dist = config.distributed
-    # This process's block of the global seeds.
-    where = loop.placement(config, dist.process_id, dist.num_processes)
+    run_plan = plan.for_process(config)  # this process's block of the global lanes
     ckpts = checkpoint.Checkpoints(run_dir, config.keep_checkpoints,
                                    process=dist.process_id if dist.num_processes > 1 else None)
-    with StopRequest() as stop, RunWriter(config, run_dir, where, ckpts,
+    with StopRequest() as stop, RunWriter(run_plan, run_dir, ckpts,
                                           lambda: stop.signal_name, resuming=resuming) as writer:
         try:
             if not resuming:
                 writer.open()
             restore = _restorer(config, run_dir, ckpts, writer) if resuming else None
-            final_state, _ = runner.run(config, writer.on_chunk, restore, where)
+            final_state, _ = driver.run(run_plan, writer.on_chunk, restore)
         except KeyboardInterrupt:
             kept = ckpts.last_good()
             ckpts.close(raise_errors=False)

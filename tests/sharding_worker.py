@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from cuer_jax import config as C
-from cuer_jax import loop, sharding, xla_flags
+from cuer_jax import driver, plan, sharding, xla_flags
 
 xla_flags.apply()  # the commands' flags, beside the test's device count
 
@@ -36,8 +36,7 @@ def main(path: str) -> None:
     results = {}
     for devices in (1, 2, 4):
         cfg = C.load([*OVER, f"devices={devices}"])
-        where = loop.placement(cfg)
-        state, history = loop.run(cfg, where=where)
+        state, history = driver.run(plan.make(cfg))
         leaf = jax.tree.leaves(state.agent)[0]
         assert len(leaf.sharding.device_set) == devices
         results.update({f"d{devices}/{k}": v for k, v in flat(state, history).items()})
@@ -47,7 +46,7 @@ def main(path: str) -> None:
         "pairs": [sharding.SeedPlacement(first, 2, None) for first in (0, 2)],
     }
     for name, wheres in blocks.items():
-        parts = [flat(*loop.run(cfg, where=where)) for where in wheres]
+        parts = [flat(*driver.run(plan.make(cfg)._replace(where=where))) for where in wheres]
         for k in parts[0]:
             results[f"{name}/{k}"] = np.concatenate([part[k] for part in parts], axis=0)
     np.savez(path, **results)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import host_loop
+from cuer_jax import driver, host_loop
 from cuer_jax.envs import env_pool, gym_env
 
 EPISODE = 25  # short episodes: several resets inside the test's steps
@@ -103,7 +103,7 @@ def test_host_loop_run_is_the_same_with_the_pool() -> None:
             "log_every=50", "eval_every=100", "total_steps=150", "algo.hidden_sizes=[8,8]",
             "batch_size=16", "buffer_capacity=500", "eval_episodes=2", "progress=false",
             "tensorboard=false", "env.episode_length=40"]
-    runs = [host_loop.run(C.load([*base, f"env.host_workers={w}"])) for w in (0, 3)]
+    runs = [driver.run(C.load([*base, f"env.host_workers={w}"])) for w in (0, 3)]
     (state_a, hist_a), (state_b, hist_b) = runs
     for (m_a, r_a), (m_b, r_b) in zip(hist_a, hist_b, strict=True):
         assert (r_a is None) == (r_b is None)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import loop, replay
+from cuer_jax import driver, replay
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "td3_cuer.py"
 
@@ -57,7 +57,7 @@ def assert_trains_like_the_trainer(example, overrides: dict, log_every: int) -> 
     chunk length, changes no number."""
     config = dict(example.CONFIG, **overrides)
     carry, returns = example.train_seeds(config)
-    trained, history = loop.run(C.load([
+    trained, history = driver.run(C.load([
         "algo=td3", "sampler=cuer",
         *(f"{TRAINER_KEYS[k]}={json.dumps(v, separators=(',', ':'))}" for k, v in config.items()),
         f"log_every={log_every}", f"eval_every={config['total_steps']}",

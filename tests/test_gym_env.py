@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import host_loop, loop, runner
+from cuer_jax import driver, host_loop, loop, plan
 from cuer_jax import learner as shared
 from cuer_jax.envs import gym_env
 
@@ -77,7 +77,7 @@ def count_runs():
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(gym_env.GYM_ENVS, COUNT_ID, "gymnasium")
         cfg = C.load(COUNT_CONFIG)
-        yield cfg, host_loop.run(cfg), host_loop.run(cfg)
+        yield cfg, driver.run(cfg), driver.run(cfg)
 
 
 def test_split_final_obs_takes_the_real_final_observation() -> None:
@@ -155,7 +155,7 @@ def test_real_final_observations_on_hopper() -> None:
     stored obs/next_obs/reward/terminal match, including the real final observation of
     episodes that terminated (random actions make Hopper fall within ~20-60 steps)."""
     cfg = C.load(["env=hopper_v4", "env.num_envs=2", "seeds=1", *TINY])
-    state, _ = host_loop.run(cfg)
+    state, _ = driver.run(cfg)
     data = jax.device_get(state.storage.data)
     n = int(state.storage.size[0])
     seeds = gym_env.env_seeds(cfg.seed, 1, 2, host_loop.TRAIN_STREAM)
@@ -279,7 +279,7 @@ def test_box2d_resume_restarts_the_episodes_and_keeps_everything_else(
     assert progress.steps == 300 and [r["env_steps"] for r in progress.rows[0]] == [
         100, 200, 300]
     ckpts = ck.Checkpoints(run, config.keep_checkpoints, read_only=True)
-    at_resume, _ = ckpts.restore(200, host_loop.state_template(config), config)
+    at_resume, _ = ckpts.restore(200, host_loop.state_template(plan.make(config)), config)
     ckpts.close()
     for old, new in zip(at_resume.storage.data, final.storage.data, strict=True):
         np.testing.assert_array_equal(old[:, :200], new[:, :200])  # the 200 env steps before
@@ -300,7 +300,7 @@ def test_mujoco_state_loader_refuses_other_objects() -> None:
 ])
 def test_unknown_env_id_lists_the_valid_ones(overrides, message) -> None:
     with pytest.raises(C.ConfigError) as err:
-        runner.run(C.load([*overrides, *TINY]))
+        driver.run(C.load([*overrides, *TINY]))
     assert message in str(err.value)
     assert "LunarLanderContinuous-v3" in str(err.value)
 
@@ -408,7 +408,7 @@ PENDULUM_THRESHOLD = -600.0
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 def test_host_loop_learns_gymnasium_pendulum(algo: str) -> None:
-    _, history = runner.run(C.load(["env=pendulum_v1", *ALGO[algo], "sampler=cuer", *FAST]))
+    _, history = driver.run(C.load(["env=pendulum_v1", *ALGO[algo], "sampler=cuer", *FAST]))
     evals = np.stack([np.nanmean(r, axis=1) for _, r in history if r is not None])
     assert np.isfinite(evals).all()
     assert evals[0].mean() < -900  # starts like a random policy
@@ -419,7 +419,7 @@ def test_packed_state_holds_every_leaf_and_few_buffers() -> None:
     """``host_loop.PackedState``: unpack(pack(state)) is the state, leaf for leaf and dtype
     for dtype (traced and on the host), in far fewer buffers than the state has leaves."""
     cfg = C.load(["env=pendulum_v1", "sampler=cuer", "seeds=2", *TINY])
-    template = host_loop.state_template(cfg)
+    template = host_loop.state_template(plan.make(cfg))
     packer = host_loop.StatePacker(template)
     rng = np.random.default_rng(0)
 

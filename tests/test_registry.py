@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import registry, replay, runner
+from cuer_jax import driver, registry, replay
 from cuer_jax.replay import stats as slot_stats
 
 
@@ -64,7 +64,7 @@ def test_a_sampler_registered_from_a_test_file_trains_by_name() -> None:
         C.load([*base, "sampler.initial_quota=3"])
     config = C.load([*base, "sampler.window=20"])
     assert isinstance(config.sampler, RecentConfig) and config.sampler.window == 20
-    _, history = runner.run(config)
+    _, history = driver.run(config)
     trained = [m for m, _ in history if int(np.asarray(m["grad_steps"])[0]) > 0]
     assert len(trained) == 3
     for metrics in trained:

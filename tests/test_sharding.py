@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import loop, results, sharding
+from cuer_jax import plan, results, sharding
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -72,7 +72,7 @@ def test_config_error_names_the_keys() -> None:
     cfg = C.load(["seeds=3", "devices=2"])
     with pytest.raises(C.ConfigError, match=r"devices=2 but only 1 cpu device\(s\) are visible.*"
                                             r"config keys seeds, devices"):
-        loop.placement(cfg)
+        plan.make(cfg)
 
 
 @trains_the_shared_config

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import loop, metrics, report, run_writer, sweep
+from cuer_jax import driver, metrics, report, run_writer, sweep
 from cuer_jax import train as T
 from cuer_jax.replay import stats as replay_stats
 
@@ -68,7 +68,7 @@ QUOTA_BUFFER = [*TINY, "sampler=cuer", "sweep.sampler.initial_quota=[32,128]",
 @pytest.fixture(scope="module")
 def quota_buffer_run():
     """The swept run, once for the tests below (one xdist worker runs them)."""
-    return loop.run(C.load(QUOTA_BUFFER))
+    return driver.run(C.load(QUOTA_BUFFER))
 
 
 @shares_sweeps
@@ -87,7 +87,7 @@ def test_quota_and_buffer_sweep_lanes_equal_separate_runs(quota_buffer_run) -> N
     assert not np.array_equal(actor[0], actor[1])  # seeds differ within a point
     for p, point in enumerate(sweep.points(swept)):
         if p in (0, 3):  # (32, 600) and (128, 1000)
-            assert_lanes_equal(swept, p, out, loop.run(sweep.point_config(swept, point)))
+            assert_lanes_equal(swept, p, out, driver.run(sweep.point_config(swept, point)))
 
 
 @shares_sweeps
@@ -100,14 +100,14 @@ def test_per_alpha_and_sac_sweep_lanes_equal_separate_runs() -> None:
     that only initialises the state, one used in every update)."""
     swept = C.load([*TINY, "algo=sac", "sampler=per", "sweep.sampler.alpha=[0.3,0.9]",
                     "sweep.algo.init_alpha=[0.1,1.0]", "sweep.algo.critic_lr=[3e-4,1e-3]"])
-    out = loop.run(swept)
+    out = driver.run(swept)
     state = out[0]
     np.testing.assert_array_equal(state.sampler.hyper.alpha[::2],
                                   np.float32([0.3] * 4 + [0.9] * 4))
     assert not np.array_equal(state.agent.log_alpha[0], state.agent.log_alpha[2])
     for p, point in enumerate(sweep.points(swept)):
         if p in (0, 7):  # every key at its first value, every key at its last
-            assert_lanes_equal(swept, p, out, loop.run(sweep.point_config(swept, point)))
+            assert_lanes_equal(swept, p, out, driver.run(sweep.point_config(swept, point)))
 
 
 @shares_sweeps
@@ -203,7 +203,6 @@ def test_sweep_keys_that_cannot_run_are_refused(override: str, message: str) -> 
 def test_host_loop_sweep_lanes_equal_separate_runs() -> None:
     """The thesis's buffer ablation as one Gymnasium host-loop run: uniform replay at two
     buffer sizes (the smaller ring wraps) x 2 seeds; each point's lanes equal its own run."""
-    from cuer_jax import host_loop
 
     base = ["env=pendulum_v1", "sampler=uniform", "seeds=2", "warmup_steps=100",
             "log_every=50", "eval_every=100", "total_steps=400", "algo.hidden_sizes=[8,8]",
@@ -211,10 +210,10 @@ def test_host_loop_sweep_lanes_equal_separate_runs() -> None:
             "env.episode_length=40", "buffer_capacity=1000"]
     swept = C.load([*base, "sweep.buffer_capacity=[300,1000]"])
     assert sweep.num_lanes(swept) == 4
-    state, history = host_loop.run(swept)
+    state, history = driver.run(swept)
     np.testing.assert_array_equal(state.storage.limit, [300, 300, 1000, 1000])
     strip = [{k: v for k, v in m.items() if not k.startswith("host/")} for m, _ in history]
-    separate = host_loop.run(sweep.point_config(swept, sweep.points(swept)[0]))
+    separate = driver.run(sweep.point_config(swept, sweep.points(swept)[0]))
     strip1 = [({k: v for k, v in m.items() if not k.startswith("host/")}, r)
               for m, r in separate[1]]
     assert_lanes_equal(swept, 0, (state, list(zip(strip, [r for _, r in history],

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from cuer_jax import config as C
-from cuer_jax import loop
+from cuer_jax import driver, loop
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -36,7 +36,7 @@ PENDULUM_THRESHOLD = -600.0
 
 
 def final_returns(config: C.TrainConfig) -> np.ndarray:
-    _, history = loop.run(config)
+    _, history = driver.run(config)
     evals = [np.nanmean(r, axis=1) for _, r in history if r is not None]  # [evals][seeds]
     return np.stack(evals[-3:])  # the last three evaluations
 
@@ -100,7 +100,7 @@ shares_small = pytest.mark.xdist_group("train_small")
 
 @shares_small
 def test_seeds_differ_and_a_seed_reproduces() -> None:
-    state3, hist3 = loop.run(C.load(SMALL))
+    state3, hist3 = driver.run(C.load(SMALL))
     returns = np.stack([r for _, r in hist3 if r is not None])  # [evals, seeds, episodes]
     assert not np.allclose(returns[:, 0], returns[:, 1])
     assert not np.allclose(returns[:, 1], returns[:, 2])
@@ -108,7 +108,7 @@ def test_seeds_differ_and_a_seed_reproduces() -> None:
     assert not np.allclose(actor[0], actor[1])
     # Same config, same seeds: bit-identical metrics and parameters on CPU (a second run of
     # the same config, which compiles nothing new).
-    state_b, hist_b = loop.run(C.load(SMALL))
+    state_b, hist_b = driver.run(C.load(SMALL))
     for (ma, ra), (mb, rb) in zip(hist3, hist_b, strict=True):
         for key in ma:
             np.testing.assert_array_equal(ma[key], mb[key], err_msg=key)
@@ -301,7 +301,7 @@ def test_reset_modes_train_as_every_step_when_episodes_end_together() -> None:
             "algo.hidden_sizes=[16,16]", "buffer_capacity=1000", "batch_size=32",
             "eval_episodes=1", "env.num_envs=4", "env.episode_length=7", "sampler=cuer",
             "seeds=2"]
-    runs = {m: loop.run(C.load([*over, f"env.resets={m}"]))
+    runs = {m: driver.run(C.load([*over, f"env.resets={m}"]))
             for m in ("every_step", "lazy", "pool")}
 
     def same(a, b) -> bool:

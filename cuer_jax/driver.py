@@ -1,0 +1,81 @@
+"""The training driver: one chunk loop for both env backends.
+
+``run(config_or_plan, on_chunk, resume_from)`` plans the run (``cuer_jax.plan``), asks the
+backend for its :class:`Collector` (``loop.collector`` for JAX envs, ``host_loop.collector``
+for Gymnasium envs) and drives it: warm-up chunks until ``warmup_steps``, then training
+chunks, an evaluation every ``eval_every`` env steps and at the end, and ``on_chunk`` after
+every chunk, where the entry point writes rows, checkpoints and answers stop signals. The
+collector is all a backend supplies: how its lanes step their envs and learn for one chunk,
+how they are evaluated, and what a checkpoint keeps beside the train state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from cuer_jax import plan as run_plan
+from cuer_jax.build import Restored
+from cuer_jax.collector import Collector
+from cuer_jax.config import TrainConfig
+
+OnChunk = Callable[[Any, dict, "np.ndarray | None", "Callable[[], dict] | None"], None]
+
+
+def collector(plan: run_plan.RunPlan) -> Collector:
+    """The collector of ``plan``'s backend."""
+    if plan.backend == run_plan.HOST:
+        from cuer_jax import host_loop
+
+        return host_loop.collector(plan)
+    from cuer_jax import loop
+
+    return loop.collector(plan)
+
+
+def run(run: TrainConfig | run_plan.RunPlan, on_chunk: OnChunk | None = None,
+        resume_from: Callable[[Any], Restored | None] | None = None):
+    """Train all of this process's lanes to ``total_steps``, with no file or terminal output.
+
+    ``run``: a validated config (planned for process 0 of 1) or a plan. ``on_chunk(state,
+    metrics, returns_or_None, host_state)`` is called after every chunk; ``host_state`` is
+    None for JAX envs, else a function giving the host envs' state a checkpoint keeps.
+    ``resume_from(abstract_state) -> Restored | None`` replaces the fresh start (a checkpoint
+    restore; None: start fresh). Returns the final state and the per-chunk ``(metrics,
+    returns)`` of this call.
+    """
+    plan = run if isinstance(run, run_plan.RunPlan) else run_plan.make(run)
+    config = plan.config
+    col = collector(plan)
+    try:
+        restored = None if resume_from is None else resume_from(col.template)
+        carry = col.start(restored)
+        steps = 0 if restored is None else restored.steps
+        history = []
+        while steps < config.total_steps:
+            carry, metrics = col.chunk(carry, steps >= config.warmup_steps)
+            steps += config.log_every
+            returns = None
+            if steps % config.eval_every == 0 or steps >= config.total_steps:
+                returns, extra = col.evaluate(carry, steps)
+                metrics.update(extra)
+            history.append((metrics, returns))
+            if on_chunk is not None:
+                on_chunk(col.state(carry), metrics, returns, col.host_state(carry))
+        return col.state(carry), history
+    finally:
+        col.close()
+
+
+def state_template(plan: run_plan.RunPlan) -> Any:
+    """Shapes and dtypes of the vmapped train state of ``plan``'s lanes in this process
+    (nothing compiled, no env started)."""
+    if plan.backend == run_plan.HOST:
+        from cuer_jax import host_loop
+
+        return host_loop.state_template(plan)
+    from cuer_jax import loop
+
+    return loop.state_template(plan)

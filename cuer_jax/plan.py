@@ -1,0 +1,85 @@
+"""A run planned once, from its validated config: the lanes, this process's share of them and
+their devices, the program config that compiles, and the backend that steps the envs.
+
+The driver (``cuer_jax.driver``), both backends and the run's writer take the plan; none of
+them derives lanes, placement or backend from the config again. A lane is one seed of one
+swept value point (``cuer_jax.sweep``): lane ``i`` runs seed ``i % seeds`` of point
+``i // seeds``; without a sweep the lanes are the seeds.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+from cuer_jax import sweep
+from cuer_jax.build import seed_keys
+from cuer_jax.config import ConfigError, TrainConfig
+from cuer_jax.envs import uses_host_loop
+from cuer_jax.sharding import SeedPlacement
+from cuer_jax.sharding import placement as seed_placement
+
+JIT, HOST = "jit", "host"  # JAX envs inside the jitted loop; Gymnasium envs on the host
+
+
+class RunPlan(NamedTuple):
+    """What a run trains, where, and with which backend (built by :func:`make`)."""
+
+    config: TrainConfig  # validated, the sweep included
+    program: TrainConfig  # what compiles: swept keys at their largest (sweep.program_config)
+    backend: str  # JIT or HOST
+    lane_seeds: np.ndarray  # int [lanes]: every lane's seed index, all processes
+    lane_points: tuple[dict[str, Any], ...]  # every lane's swept values ({} without a sweep)
+    point_lanes: tuple[tuple[dict[str, Any], slice], ...]  # each value point and its lanes
+    where: SeedPlacement  # this process's block of lanes and its devices
+
+    @property
+    def lanes(self) -> int:
+        """Lanes of the whole run (every process)."""
+        return len(self.lane_seeds)
+
+    @property
+    def local(self) -> slice:
+        """This process's lanes, as global indices."""
+        return slice(self.where.first_seed, self.where.first_seed + self.where.num_seeds)
+
+    @property
+    def swept(self) -> bool:
+        return bool(self.config.sweep)
+
+    def keys(self) -> jax.Array:
+        """This process's lane keys ``[local lanes, 2]``: lane i gets the key of its seed, as
+        the run without the sweep gives that seed."""
+        return seed_keys(self.config.seed, self.config.seeds)[self.lane_seeds][self.local]
+
+
+def make(config: TrainConfig, process_id: int = 0, num_processes: int = 1) -> RunPlan:
+    """The plan of ``config`` (validated) for process ``process_id`` of ``num_processes``; a
+    ConfigError names what cannot be placed."""
+    backend = HOST if uses_host_loop(config.env.name, config.env.backend) else JIT
+    lanes = sweep.num_lanes(config)
+    if backend == HOST:
+        # Gymnasium envs step in this process; its lanes run as one program on one device.
+        if num_processes > 1:
+            raise ConfigError("Gymnasium envs run in one process: leave "
+                              "distributed.num_processes at 1")
+        if config.devices not in (None, 1):
+            raise ConfigError(f"devices={config.devices}: a Gymnasium env's lanes run on one "
+                              "device; leave devices unset (or start one run per device)")
+        where = SeedPlacement(0, lanes, None)
+    else:
+        try:
+            where = seed_placement(lanes, config.devices, process_id, num_processes)
+        except ValueError as err:
+            raise ConfigError(f"{err} (config keys seeds, devices)") from None
+    return RunPlan(config, sweep.program_config(config), backend,
+                   sweep.lane_seeds(config), tuple(sweep.lane_points(config)),
+                   tuple(sweep.point_lanes(config)), where)
+
+
+def for_process(config: TrainConfig) -> RunPlan:
+    """The plan of this process of ``config.distributed``."""
+    d = config.distributed
+    return make(config, d.process_id, d.num_processes)
