@@ -131,8 +131,8 @@ for stage in "$@"; do
     host_call_cmdbuf) XLA_FLAGS="$CMDBUF" run host_call_cmdbuf ${LIMIT:-300} python3 \
           benchmarks/host_call.py --seeds ${SEEDS:-1 18} --samplers ${SAMPLERS:-uniform cuer} -- \
           env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;
-    host_latency) run host_latency ${LIMIT:-300} python3 benchmarks/host_latency.py --seeds ${SEEDS:-1 18} \
-          --groups ${LANE_GROUPS:-2 3} -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;  # the call's wait, taken apart
+    host_latency) run host_latency ${LIMIT:-400} python3 benchmarks/host_latency.py --seeds ${SEEDS:-1 18} \
+          --groups ${LANE_GROUPS:-2} -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;  # the call's wait, taken apart
     gym_tasks)  # issue 43's per-task figure: 18 lanes, the pool, each paper task (TASKS), TD3
           # and Hopper-v4 with SAC
           for task in ${TASKS:-halfcheetah_v4 ant_v4 walker2d_v4 humanoid_v4 lunarlander_continuous_v3 hopper_v4@sac}; do

@@ -41,7 +41,8 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
     are compiled once for all settings."""
     cfg = C.load([*BASE, f"seeds={seeds}", *overrides])
     trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)))
+    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)),
+                                 pinned=cfg.env.host_pinned)
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
     rows = []
     for w in workers:

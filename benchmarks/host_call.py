@@ -64,7 +64,8 @@ OP = re.compile(r"=\s*\S+\s+(fusion|custom-call|copy|scatter|gather|dot|dynamic-
 def measure(seeds: int, overrides: list[str], small_leaf: int) -> dict[str, float]:
     cfg = C.load([*BASE, f"seeds={seeds}", "env.host_workers=0", *overrides])
     trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)), small_leaf)
+    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)), small_leaf,
+                                 pinned=cfg.env.host_pinned)
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
     envs, eval_envs = host_loop.make_envs(plan.make(cfg), trainer.spec)
     state, action = host_loop.start(plan.make(cfg), fns, envs, trainer.agent)

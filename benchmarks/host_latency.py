@@ -9,6 +9,8 @@ Per lane count, ms per iteration of the training call (``host_loop.compile_host`
 - ``to host``: the call and ``np.asarray`` of its action (what the host loop does);
 - ``pinned out``: the same program with the action placed in pinned host memory by the
   program itself (``out_shardings`` of memory kind ``pinned_host``), then ``np.asarray``;
+- ``pinned in and out``: ``compile_host(pinned=True)`` (``env.host_pinned``, the default on a
+  GPU): the env output goes in through pinned host memory too;
 - ``groups G``: the lanes split into G programs of S/G lanes, all G dispatched before any
   action is fetched (how much of the wait overlaps when several calls are in flight).
 
@@ -32,12 +34,14 @@ from cuer_jax import host_loop, plan, sweep, xla_flags
 xla_flags.apply()
 
 
-def setup(seeds: int, overrides: list[str]) -> tuple[host_loop.CompiledHost, object, np.ndarray]:
-    """The compiled host functions for ``seeds`` lanes, a packed state past the warm-up's
-    first batch, and one packed env output ``[S, E, 2*obs_dim+3]`` on the host."""
+def setup(seeds: int, overrides: list[str], pinned: bool = False
+          ) -> tuple[host_loop.CompiledHost, object, np.ndarray]:
+    """The compiled host functions for ``seeds`` lanes (``pinned``: see
+    ``host_loop.compile_host``), a packed state past the warm-up's first batch, and one
+    packed env output ``[S, E, 2*obs_dim+3]`` on the host."""
     cfg = C.load([*BASE, f"seeds={seeds}", "env.host_workers=0", *overrides])
     trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)))
+    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)), pinned=pinned)
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
     envs, eval_envs = host_loop.make_envs(plan.make(cfg), trainer.spec)
     state, action = host_loop.start(plan.make(cfg), fns, envs, trainer.agent)
@@ -76,8 +80,10 @@ def measure(seeds: int, overrides: list[str], groups: list[int]) -> dict[str, ob
     try:
         pinned_fn = pinned_variant(fns, box["state"], packed)
         row["pinned out"] = per_call(call(pinned_fn, True))
-    except Exception as err:  # noqa: BLE001 - a platform without pinned outputs
-        row["pinned out"] = f"n/a ({type(err).__name__})"
+        pinned_fns, box["state"], _ = setup(seeds, overrides, pinned=True)
+        row["pinned in and out"] = per_call(call(pinned_fns.train_step, True))
+    except Exception as err:  # noqa: BLE001 - a platform without pinned host memory
+        row["pinned out"] = row["pinned in and out"] = f"n/a ({type(err).__name__})"
     for g in groups:
         if seeds % g or seeds < g:
             row[f"groups {g}"] = "-"
@@ -119,9 +125,10 @@ def main() -> None:
     print(f"# host-loop round trip, {device.platform} ({device.device_kind}), jax "
           f"{jax.__version__}, {time.strftime('%Y-%m-%d')}; {' '.join(BASE + args.overrides)}\n")
     groups_head = " | ".join(f"groups {g}" for g in args.groups)
-    print(f"| lanes | blocked | to host | pinned out | {groups_head} | tiny round trip | "
-          "tiny, input already on the device | tiny, pinned in and out |")
-    print("|---|" + "---|" * (6 + len(args.groups)))
+    print(f"| lanes | blocked | to host | pinned out | pinned in and out (env.host_pinned) | "
+          f"{groups_head} | tiny round trip | tiny, input already on the device | tiny, "
+          "pinned in and out |")
+    print("|---|" + "---|" * (7 + len(args.groups)))
     for seeds in args.seeds:
         row = measure(seeds, args.overrides, args.groups)
         cells = [f"{v * 1e3:.3f} ms" if isinstance(v, float) else v for v in row.values()]

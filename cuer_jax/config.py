@@ -49,6 +49,9 @@ class EnvConfig:
     # process; None = one per sub-env up to the CPUs less 2, or 0 where that is fewer than 2;
     # cuer_jax.envs.env_pool)
     host_workers: int | None = None
+    # Gymnasium host loop: each step's env output and action pass through pinned host memory,
+    # moved by the jitted step itself (None = on a GPU); the same numbers either way
+    host_pinned: bool | None = None
 
 
 @dataclass

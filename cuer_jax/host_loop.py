@@ -268,20 +268,33 @@ class StatePacker:
         return self._unpack(packed, self._split)
 
 
-def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LEAF
-                 ) -> CompiledHost:
+def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LEAF,
+                 pinned: bool | None = None) -> CompiledHost:
     """The jitted functions; ``template`` is the vmapped state's shape (:func:`state_template`
-    or ``jax.eval_shape`` of ``init``); ``small_leaf``: see :class:`PackedState`."""
+    or ``jax.eval_shape`` of ``init``); ``small_leaf``: see :class:`PackedState`.
+
+    ``pinned`` (None: on a GPU) places each step's env output and action in pinned host
+    memory, and the step moves them to and from the device itself: a GPU then copies them
+    without staging through pageable memory, which shortens every call's round trip."""
     packer = StatePacker(template, small_leaf)
+    device = jax.devices()[0]
+    pinned = device.platform == "gpu" if pinned is None else pinned
+    on_device = jax.sharding.SingleDeviceSharding(device)
+    on_host = on_device.with_memory_kind("pinned_host") if pinned else on_device
+    host_io = {"in_shardings": (on_device, on_host), "out_shardings": (on_device, on_host)
+               } if pinned else {}
 
     def donated(fn: Callable) -> Callable:
         return jax.jit(jax.vmap(fn), donate_argnums=0)
 
+    def to_device(host: Array) -> Array:
+        return jax.device_put(host, on_device) if pinned else host
+
     def packed_step(step: Callable) -> Callable:
         def run(packed: PackedState, host: Array) -> tuple[PackedState, Array]:
-            state, action = step(packer.unpack(packed), host)
+            state, action = step(packer.unpack(packed), to_device(host))
             return packer.pack(state), action
-        return jax.jit(run, donate_argnums=0)
+        return jax.jit(run, donate_argnums=0, **host_io)
 
     return CompiledHost(
         init=jax.jit(map_seeds(trainer.init)),
@@ -293,7 +306,9 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
             s, p, s.grad_steps[0])),
         summarise_warmup=donated(trainer.summarise_warmup),
         summarise_train=donated(trainer.summarise_train),
-        act_eval=jax.jit(jax.vmap(trainer.act_eval)),
+        act_eval=jax.jit(lambda agent, obs: jax.vmap(trainer.act_eval)(agent, to_device(obs)),
+                         **({"in_shardings": (on_device, on_host), "out_shardings": on_host}
+                            if pinned else {})),
         pack=packer.pack_on_host,
         unpack=packer.unpack_on_host,
     )
@@ -417,7 +432,7 @@ def collector(plan: RunPlan):
     s, e = plan.lanes, config.env.num_envs
     trainer = make_host_train(plan.program)  # swept keys: see cuer_jax.sweep
     template = jax.eval_shape(map_seeds(trainer.init), plan.keys())
-    fns = compile_host(trainer, template)
+    fns = compile_host(trainer, template, pinned=config.env.host_pinned)
     opened: dict[str, Any] = {}  # the envs, once start made them
 
     def open_run(restored: Restored | None) -> HostCarry:
