@@ -98,12 +98,15 @@ def test_worker_count_is_chosen_from_the_cpus(monkeypatch) -> None:
     assert env_pool.pool_workers(None, 18) == 0  # 3 CPUs: in process
 
 
-def test_host_loop_run_is_the_same_with_the_pool() -> None:
+def test_host_loop_run_is_the_same_with_the_pool_and_pinned_transfers() -> None:
+    """Worker processes (env.host_workers) and pinned host memory for the step's inputs and
+    outputs (env.host_pinned, the default on a GPU) change where things run, not the numbers."""
     base = ["env=pendulum_v1", "seeds=2", "env.num_envs=2", "warmup_steps=100",
             "log_every=50", "eval_every=100", "total_steps=150", "algo.hidden_sizes=[8,8]",
             "batch_size=16", "buffer_capacity=500", "eval_episodes=2", "progress=false",
             "tensorboard=false", "env.episode_length=40"]
-    runs = [driver.run(C.load([*base, f"env.host_workers={w}"])) for w in (0, 3)]
+    runs = [driver.run(C.load([*base, f"env.host_workers={w}", f"env.host_pinned={p}"]))
+            for w, p in ((0, "false"), (3, "true"))]
     (state_a, hist_a), (state_b, hist_b) = runs
     for (m_a, r_a), (m_b, r_b) in zip(hist_a, hist_b, strict=True):
         assert (r_a is None) == (r_b is None)
