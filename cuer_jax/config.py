@@ -50,8 +50,8 @@ class EnvConfig:
     # cuer_jax.envs.env_pool)
     host_workers: int | None = None
     # Gymnasium host loop: each step's env output and action pass through pinned host memory,
-    # moved by the jitted step itself (None = on a GPU); the same numbers either way
-    host_pinned: bool | None = None
+    # moved by the jitted step itself (for a GPU's copies); the same numbers either way
+    host_pinned: bool = False
 
 
 @dataclass

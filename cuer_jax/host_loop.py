@@ -269,33 +269,46 @@ class StatePacker:
 
 
 def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LEAF,
-                 pinned: bool | None = None) -> CompiledHost:
+                 pinned: bool = False) -> CompiledHost:
     """The jitted functions; ``template`` is the vmapped state's shape (:func:`state_template`
     or ``jax.eval_shape`` of ``init``); ``small_leaf``: see :class:`PackedState`.
 
-    ``pinned`` (None: on a GPU) places each step's env output and action in pinned host
+    ``pinned`` (``env.host_pinned``) places each step's env output and action in pinned host
     memory, and the step moves them to and from the device itself: a GPU then copies them
-    without staging through pageable memory, which shortens every call's round trip."""
+    without staging through pageable memory. The numbers are the same either way."""
     packer = StatePacker(template, small_leaf)
-    device = jax.devices()[0]
-    pinned = device.platform == "gpu" if pinned is None else pinned
-    on_device = jax.sharding.SingleDeviceSharding(device)
-    on_host = on_device.with_memory_kind("pinned_host") if pinned else on_device
-    host_io = {"in_shardings": (on_device, on_host), "out_shardings": (on_device, on_host)
-               } if pinned else {}
+    on_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    on_host = on_device.with_memory_kind("pinned_host")
 
     def donated(fn: Callable) -> Callable:
         return jax.jit(jax.vmap(fn), donate_argnums=0)
 
-    def to_device(host: Array) -> Array:
-        return jax.device_put(host, on_device) if pinned else host
+    def host_io(fn: Callable, first_in: Any) -> Callable:
+        """``fn(first, host) -> (out, host_out)`` jitted; with ``pinned``, ``host`` (NumPy) is
+        put in pinned host memory first, and both host arrays are moved by the program."""
+        if not pinned:
+            return jax.jit(fn, donate_argnums=0)
+
+        def moved(first: Any, host: Array) -> Any:
+            return fn(first, jax.device_put(host, on_device))
+
+        out = (on_device, on_host) if first_in == "state" else on_host
+        jitted = jax.jit(moved, donate_argnums=() if first_in == "agent" else 0,
+                         in_shardings=(on_device, on_host), out_shardings=out)
+
+        def call(first: Any, host: np.ndarray) -> Any:
+            return jitted(first, jax.device_put(host, on_host))
+
+        call.lower = lambda first, host: jitted.lower(first, jax.device_put(host, on_host))
+        return call
 
     def packed_step(step: Callable) -> Callable:
         def run(packed: PackedState, host: Array) -> tuple[PackedState, Array]:
-            state, action = step(packer.unpack(packed), to_device(host))
+            state, action = step(packer.unpack(packed), host)
             return packer.pack(state), action
-        return jax.jit(run, donate_argnums=0, **host_io)
+        return host_io(run, "state")
 
+    act_eval = jax.vmap(trainer.act_eval)
     return CompiledHost(
         init=jax.jit(map_seeds(trainer.init)),
         begin=donated(trainer.begin),
@@ -306,9 +319,7 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
             s, p, s.grad_steps[0])),
         summarise_warmup=donated(trainer.summarise_warmup),
         summarise_train=donated(trainer.summarise_train),
-        act_eval=jax.jit(lambda agent, obs: jax.vmap(trainer.act_eval)(agent, to_device(obs)),
-                         **({"in_shardings": (on_device, on_host), "out_shardings": on_host}
-                            if pinned else {})),
+        act_eval=jax.jit(act_eval) if not pinned else host_io(act_eval, "agent"),
         pack=packer.pack_on_host,
         unpack=packer.unpack_on_host,
     )
