@@ -4,7 +4,7 @@
 # PyTorch, but not brax, mujoco, rejax, gymnax or hydra (flax/optax/chex come too, at the
 # versions the CPU tests use). About 49 MB: only what the benchmarks import (orbax-checkpoint
 # and tensorboardX for the training CLI, SBX and Stable-Baselines3 for the peers of issue 43,
-# but not tensorstore, matplotlib, PyTorch or jax, which that machine has; gpu_suite.sh stubs
+# Box2D for LunarLander, but not tensorstore, matplotlib, PyTorch or jax, which that machine has; gpu_suite.sh stubs
 # gymnax's seaborn import, and matplotlib's where it is missing). Run once per checkout, from
 # the repo root, on a machine with internet access:
 #   bash benchmarks/device_wheels.sh
@@ -31,12 +31,15 @@ python3 -m pip download -q --only-binary=:all: --python-version 3.12 --implement
 # pandas and matplotlib only inside its plotting and monitor-file helpers.
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   "${plat[@]}" -d "$tmp" sbx-rl==0.28.0 stable-baselines3==2.9.2
+# Box2D for LunarLanderContinuous-v3 (gymnasium[box2d]; the gym_tasks stage).
+python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+  "${plat[@]}" -d "$tmp" box2d==2.3.10
 mkdir -p .whl
 for name in brax mujoco-3 mujoco_mjx flax optax chex flashbax rejax gymnax distrax tfp_nightly \
             dm_tree gast decorator six hydra_core omegaconf antlr4 etils jaxopt trimesh msgpack \
             glfw rich pygments markdown_it_py mdurl toolz treescope ml_collections absl_py \
             gymnasium cloudpickle farama_notifications pyyaml typing_extensions orbax_checkpoint \
-            tensorboardx sbx_rl stable_baselines3; do
+            tensorboardx sbx_rl stable_baselines3 Box2D; do
   cp "$tmp"/"$name"*.whl .whl/
 done
 rm -rf "$tmp"
