@@ -331,7 +331,7 @@ TRAIN_STREAM, EVAL_STREAM = 0, 1
 def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: Any, plan: RunPlan,
              env_steps: int) -> np.ndarray:
     """K deterministic episodes per lane on the evaluation envs -> float32 ``[L, K]``."""
-    s, k = plan.lanes, plan.config.eval_episodes
+    s, k = plan.local_lanes, plan.config.eval_episodes
 
     def policy(obs: np.ndarray) -> np.ndarray:
         out = fns.act_eval(agent_state, obs.reshape(s, k, -1))
@@ -366,11 +366,12 @@ def iterate(fns: CompiledHost, learn: bool, state: TrainState, action: np.ndarra
 
 
 def lane_env_seeds(plan: RunPlan, per_lane: int, stream: int, step: int = 0) -> list[int]:
-    """Reset seeds of ``lanes x per_lane`` envs (lane-major): each lane's are its seed's
-    (lane i runs seed i % seeds), as in a run without the sweep."""
+    """Reset seeds of this process's ``lanes x per_lane`` envs (lane-major): each lane's are
+    its seed's (lane i runs seed i % seeds), as in a run without the sweep."""
     config = plan.config
     by_seed = gym_env.env_seeds(config.seed, config.seeds, per_lane, stream, step)
-    return [by_seed[i * per_lane + j] for i in plan.lane_seeds for j in range(per_lane)]
+    return [by_seed[i * per_lane + j] for i in plan.lane_seeds[plan.local]
+            for j in range(per_lane)]
 
 
 def make_envs(plan: RunPlan, spec: gym_env.EnvSpec) -> tuple[Any, Any]:
@@ -378,8 +379,8 @@ def make_envs(plan: RunPlan, spec: gym_env.EnvSpec) -> tuple[Any, Any]:
     lanes x K evaluation envs, in this process or over ``env.host_workers`` processes."""
     config = plan.config
     e = config.env.num_envs
-    return env_pool.make_envs(spec, plan.lanes * e, lane_env_seeds(plan, e, TRAIN_STREAM),
-                              plan.lanes * config.eval_episodes, config.env.episode_length,
+    return env_pool.make_envs(spec, plan.local_lanes * e, lane_env_seeds(plan, e, TRAIN_STREAM),
+                              plan.local_lanes * config.eval_episodes, config.env.episode_length,
                               config.env.host_workers)
 
 
@@ -387,8 +388,8 @@ def start(plan: RunPlan, fns: CompiledHost, envs: Any, agent: Agent
           ) -> tuple[TrainState, np.ndarray]:
     """Initial state of all lanes (swept values written in, ``sweep.apply``) and the first
     env action ``[L*E, A]`` (envs reset)."""
-    s, e, spec = plan.lanes, plan.config.env.num_envs, envs.spec
-    state = sweep.apply(fns.init(plan.keys()), plan.lane_points, agent)
+    s, e, spec = plan.local_lanes, plan.config.env.num_envs, envs.spec
+    state = sweep.apply(fns.init(plan.keys()), plan.lane_points[plan.local], agent)
     state, action = fns.begin(state, envs.reset().reshape(s, e, spec.obs_dim))
     return state, np.asarray(action).reshape(s * e, spec.action_dim)
 
@@ -413,7 +414,7 @@ def resume(plan: RunPlan, fns: CompiledHost, envs: Any, state: TrainState,
     them. Where the simulator's state could not be saved (``host["envs"]["exact"]`` false)
     the episodes in progress restart from fresh resets: their returns so far are dropped and
     the first actions are chosen anew."""
-    s, e, spec = plan.lanes, plan.config.env.num_envs, envs.spec
+    s, e, spec = plan.local_lanes, plan.config.env.num_envs, envs.spec
     envs.reset()
     fresh = envs.restore(host["envs"])
     state = jax.device_put(state)
@@ -440,7 +441,7 @@ def collector(plan: RunPlan):
     ``host/env_seconds`` (env steps + packing), ``host/device_seconds`` (the jitted calls,
     including the wait for the action) and ``host/eval_seconds``."""
     config = plan.config
-    s, e = plan.lanes, config.env.num_envs
+    s, e = plan.local_lanes, config.env.num_envs
     trainer = make_host_train(plan.program)  # swept keys: see cuer_jax.sweep
     template = jax.eval_shape(map_seeds(trainer.init), plan.keys())
     fns = compile_host(trainer, template, pinned=config.env.host_pinned)

@@ -18,7 +18,7 @@ from cuer_jax import sweep
 from cuer_jax.build import seed_keys
 from cuer_jax.config import ConfigError, TrainConfig
 from cuer_jax.envs import uses_host_loop
-from cuer_jax.sharding import SeedPlacement
+from cuer_jax.sharding import SeedPlacement, process_seeds
 from cuer_jax.sharding import placement as seed_placement
 
 JIT, HOST = "jit", "host"  # JAX envs inside the jitted loop; Gymnasium envs on the host
@@ -41,6 +41,11 @@ class RunPlan(NamedTuple):
         return len(self.lane_seeds)
 
     @property
+    def local_lanes(self) -> int:
+        """This process's lanes."""
+        return self.where.num_seeds
+
+    @property
     def local(self) -> slice:
         """This process's lanes, as global indices."""
         return slice(self.where.first_seed, self.where.first_seed + self.where.num_seeds)
@@ -61,14 +66,17 @@ def make(config: TrainConfig, process_id: int = 0, num_processes: int = 1) -> Ru
     backend = HOST if uses_host_loop(config.env.name, config.env.backend) else JIT
     lanes = sweep.num_lanes(config)
     if backend == HOST:
-        # Gymnasium envs step in this process; its lanes run as one program on one device.
-        if num_processes > 1:
-            raise ConfigError("Gymnasium envs run in one process: leave "
-                              "distributed.num_processes at 1")
+        # Gymnasium envs step on this process's host; its lanes run as one program on one
+        # device (several processes: a block of the lanes each).
         if config.devices not in (None, 1):
             raise ConfigError(f"devices={config.devices}: a Gymnasium env's lanes run on one "
-                              "device; leave devices unset (or start one run per device)")
-        where = SeedPlacement(0, lanes, None)
+                              "device per process; leave devices unset, or split the lanes "
+                              "over processes (distributed.num_processes)")
+        try:
+            first, count = process_seeds(lanes, process_id, num_processes)
+        except ValueError as err:
+            raise ConfigError(f"{err} (config keys seeds, distributed.num_processes)") from None
+        where = SeedPlacement(first, count, None)
     else:
         try:
             where = seed_placement(lanes, config.devices, process_id, num_processes)

@@ -393,6 +393,24 @@ def test_same_seed_reproduces_and_seeds_differ(count_runs) -> None:
     assert not np.allclose(kernel[0], kernel[1])
 
 
+@pytest.mark.xdist_group("gym_count_runs")  # one worker runs the module fixture
+def test_lanes_split_over_processes_are_the_single_process_lanes(count_runs) -> None:
+    """distributed.num_processes=2: each process runs its block of the lanes (its envs, keys
+    and reset seeds are those lanes'), bit for bit the single-process run's lanes."""
+    cfg, (state, history), _ = count_runs
+    for p in (0, 1):
+        part_state, part_history = driver.run(plan.make(cfg, p, 2))
+        lane = slice(p, p + 1)
+        for (m, r), (mp, rp) in zip(history, part_history, strict=True):
+            for key in m:
+                if not key.startswith("host/"):
+                    np.testing.assert_array_equal(np.asarray(m[key])[lane], mp[key], err_msg=key)
+            if r is not None:
+                np.testing.assert_array_equal(r[lane], rp)
+        for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(part_state), strict=True):
+            np.testing.assert_array_equal(np.asarray(a)[lane], b)
+
+
 # Same fast settings as tests/test_train.py's JAX-Pendulum learning tests, and the same
 # threshold: a random policy scores about -1200..-1500, one that never swings up stays below
 # about -900, a learned one -150..-250.
