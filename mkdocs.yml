@@ -91,6 +91,7 @@ nav:
       - GPU: gpu.md
       - The thesis protocol on a GPU: thesis-gpu.md
       - Testing: testing.md
+      - Design: design.md
   - Example: examples/td3_cuer.md
   - Results:
       - results.md

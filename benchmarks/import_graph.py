@@ -2,6 +2,7 @@
 
     python benchmarks/import_graph.py            # cycles among module-level imports
     python benchmarks/import_graph.py --all      # imports inside functions count too
+    python benchmarks/import_graph.py --floors   # and each module's floor (see floors())
 
 Prints each module's imports of other ``cuer_jax`` modules and every strongly connected
 component with more than one module (an import circle); exit status 1 if there is one.
@@ -75,6 +76,22 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
+def floors(graph: dict[str, set[str]]) -> dict[str, int]:
+    """A module's floor: 1 for one that imports no other module, else one above the highest
+    module it imports (a circle's members share a floor)."""
+    out: dict[str, int] = {}
+
+    def floor(v: str, seen: frozenset) -> int:
+        if v not in out:
+            below = [floor(w, seen | {v}) for w in graph[v] if w not in seen]
+            out[v] = 1 + max(below, default=0)
+        return out[v]
+
+    for v in sorted(graph):
+        floor(v, frozenset())
+    return out
+
+
 def main() -> int:
     everywhere = "--all" in sys.argv
     files = sorted(ROOT.rglob("*.py"))
@@ -90,6 +107,12 @@ def main() -> int:
             if p.name != "__init__.py" else graph[name]
     for name in sorted(graph):
         print(f"{name}: {', '.join(sorted(graph[name])) or '-'}")
+    if "--floors" in sys.argv:
+        level = floors(graph)
+        print(f"\n{len(graph)} modules on {max(level.values())} floors (the top ones: "
+              "what imports most)")
+        for f in range(max(level.values()), 0, -1):
+            print(f"  floor {f}: {', '.join(sorted(m for m, x in level.items() if x == f))}")
     found = cycles(graph)
     scope = "all imports" if everywhere else "module-level imports"
     print(f"\nimport circles ({scope}): {len(found)}")
