@@ -1,5 +1,7 @@
-"""One cell of an experiment: what its run directory holds, its lock, and bringing it to
-complete (the unit every launcher runs, in the experiment's process or in a job).
+"""One cell of an experiment: its lock, and bringing it to complete (the unit every launcher
+runs, in the experiment's process or in a job). What its run directory holds and what that
+makes of it (:class:`RunRecord`, :func:`read_run`, :func:`status`) are
+:mod:`cuer_jax.run_dir`'s.
 
 A cell is one ``cuer_jax.train`` run at ``{run_root}/{experiment}/{cell}``. While a process
 works on it, it holds ``{run_root}/.jobs/{experiment}/locks/{cell}.lock``, so a second job for
@@ -16,38 +18,21 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import NamedTuple
 
 from cuer_jax.config import ConfigError, TrainConfig
-
-
-class RunRecord(NamedTuple):
-    """What a run directory holds (see :func:`read_run`)."""
-
-    config: TrainConfig | None  # its config.yaml; None if the directory has none
-    finished: bool  # a summary*.txt exists (written once training returned)
-    last_steps: dict[int, int]  # seed -> env_steps of its last metrics row
-    has_checkpoint: bool
-
+from cuer_jax.run_dir import (
+    RunRecord,
+    cell_dir,
+    lock_path,
+    move_aside,
+    read_run,
+    status,
+)
 
 # --- the cell's lock --------------------------------------------------------------------------
 
 class CellBusy(Exception):
     """Another process holds the cell's lock; the message names it."""
-
-
-def jobs_root(root: Path, experiment: str) -> Path:
-    """``{run_root}/.jobs/{experiment}``: locks and job files (outside the cells' directory, so
-    ``python -m cuer_jax.report {run_root}/{experiment}/*`` sees only runs)."""
-    return Path(root) / ".jobs" / experiment
-
-
-def lock_path(root: Path, experiment: str, cell: str) -> Path:
-    return jobs_root(root, experiment) / "locks" / f"{_file_name(cell)}.lock"
-
-
-def _file_name(cell: str) -> str:
-    return cell.replace(os.sep, "_")
 
 
 def _holder(text: str) -> str:
@@ -117,38 +102,6 @@ def lock_holder(path: Path) -> str | None:
 
 # --- bringing it to complete ----------------------------------------------------------------
 
-def status(record: RunRecord | None, config: TrainConfig) -> str:
-    """``missing`` | ``complete`` | ``extend`` (finished, but below ``total_steps``) |
-    ``incomplete`` (started, not finished)."""
-    if record is None or record.config is None:
-        return "missing"
-    from cuer_jax import sweep
-
-    reached = (len(record.last_steps) == sweep.num_lanes(config)  # one file per lane
-               and all(s >= config.total_steps for s in record.last_steps.values()))
-    if record.finished and reached:
-        return "complete"
-    if record.finished and record.config.total_steps < config.total_steps:
-        return "extend"
-    return "incomplete"
-
-
-def read_run(run_dir: Path) -> RunRecord | None:
-    """The state of ``run_dir`` on disk; None if it does not exist."""
-    from cuer_jax import checkpoint
-    from cuer_jax.results import load_metrics
-
-    if not run_dir.is_dir():
-        return None
-    config = checkpoint.stored_config(run_dir) if (run_dir / "config.yaml").is_file() else None
-    metrics = load_metrics(run_dir)
-    last = {seed: int(rows[-1]["env_steps"]) for seed, rows in metrics.items() if rows}
-    finished = any(run_dir.glob("summary*.txt"))
-    ckpt_dir = run_dir / "checkpoints"
-    has_ckpt = ckpt_dir.is_dir() and any(p.name.isdigit() for p in ckpt_dir.rglob("*"))
-    return RunRecord(config, finished, last, has_ckpt)
-
-
 def resume_overrides(stored: TrainConfig, config: TrainConfig) -> list[str]:
     """The ``key=value`` list that brings a stored run to ``config`` on resume (allowed keys)."""
     from cuer_jax.checkpoint import RESUME_ALLOWED
@@ -160,10 +113,6 @@ def resume_overrides(stored: TrainConfig, config: TrainConfig) -> list[str]:
             value = "null" if new is None else str(new).lower() if isinstance(new, bool) else new
             out.append(f"{key}={value}")
     return out
-
-
-def stamp() -> str:
-    return time.strftime("%Y%m%d-%H%M%S")
 
 
 def check_same_run(record: RunRecord | None, config: TrainConfig, run_dir: Path) -> None:
@@ -203,7 +152,7 @@ def bring_to_complete(root: Path, experiment: str, cell: str, config: TrainConfi
     from cuer_jax.checkpoint import CheckpointError
     from cuer_jax.train import ForcedStop, Stopped, TrainingError
 
-    run_dir, tag = root / experiment / cell, tag or cell
+    run_dir, tag = cell_dir(root, experiment, cell), tag or cell
     with contextlib.ExitStack() as stack:
         try:
             if not dry:
@@ -237,7 +186,7 @@ def run_cell(config: TrainConfig, run_dir: Path, record: RunRecord | None, state
 
     if state == "missing":
         if record is not None:  # a directory without config.yaml: moved aside, not deleted
-            run_dir.rename(run_dir.with_name(f"{run_dir.name}.empty-{stamp()}"))
+            move_aside(run_dir, "empty")
         train.train(config)
         return "ran"
     train.resume(run_dir, resume_overrides(record.config, config))

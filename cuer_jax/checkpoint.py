@@ -45,8 +45,14 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from cuer_jax.config import ConfigError, TrainConfig, as_dict, load_over, upgrade
+from cuer_jax.run_dir import (
+    check_writable,
+    checkpoints_dir,
+    config_path,
+    config_text,
+    stored_config,
+)
 
-CHECKPOINTS = "checkpoints"
 FORMAT = "cuer_jax.train_state"
 FORMAT_VERSION = 1
 
@@ -224,44 +230,6 @@ def check_resumable(stored: TrainConfig, new: TrainConfig, run_dir: Path) -> Non
                           "resume (start a new run to change the others)")
 
 
-def stored_config(run_dir: Path) -> TrainConfig:
-    """The config a run directory was started with (its ``config.yaml``)."""
-    path = run_dir / "config.yaml"
-    if not run_dir.is_dir():
-        raise ConfigError(f"resume={run_dir}: no such run directory")
-    if not path.is_file():
-        raise ConfigError(f"resume={run_dir}: no config.yaml there; point resume= at a run "
-                          "directory written by python -m cuer_jax.train (runs/<name>/)")
-    text = config_text(path)
-    try:
-        return load_over(text, [])
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
-
-
-def config_text(path: Path) -> str:
-    """The text of a run's ``config.yaml``; a ConfigError when it is unreadable, not YAML,
-    empty or not a mapping of keys (an empty one would otherwise read as the defaults)."""
-    import yaml
-
-    fix = "put back the config.yaml the run wrote, or start a new run"
-    try:
-        text = path.read_text()
-        data = yaml.safe_load(text)
-    except OSError as err:
-        raise ConfigError(f"{path} cannot be read ({err.strerror}): make it readable") from None
-    except (yaml.YAMLError, UnicodeDecodeError) as err:
-        where = getattr(err, "problem_mark", None)
-        at = f" at line {where.line + 1}" if where is not None else ""
-        raise ConfigError(f"{path} is not valid YAML{at}: {fix}") from None
-    if data is None:
-        raise ConfigError(f"{path} is empty: {fix}")
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path} holds a {type(data).__name__}, not a mapping of config "
-                          f"keys: {fix}")
-    return text
-
-
 def read_run_config(run_dir: Path, overrides: list[str]) -> tuple[TrainConfig, TrainConfig]:
     """``(stored, new)``: the run's ``config.yaml`` and it with ``overrides`` applied.
 
@@ -270,13 +238,11 @@ def read_run_config(run_dir: Path, overrides: list[str]) -> tuple[TrainConfig, T
     """
     stored = stored_config(run_dir)
     try:
-        probe = run_dir / f".write_test_{os.getpid()}"  # per process: resumes may share it
-        probe.write_text("ok")
-        probe.unlink()
+        check_writable(run_dir)  # per process: resumes may share it
     except OSError as err:
         raise ConfigError(f"cannot write the run directory {run_dir} ({err.strerror}): make "
                           "it writable to resume") from None
-    new = load_over(config_text(run_dir / "config.yaml"),
+    new = load_over(config_text(config_path(run_dir)),
                     [o for o in overrides if not o.startswith("resume=")])
     check_resumable(stored, new, run_dir)
     return stored, new
@@ -364,9 +330,7 @@ class Checkpoints:
 
         self.run_dir = run_dir
         # One directory per process of a multi-process run (each holds its own seeds).
-        self.directory = run_dir / CHECKPOINTS
-        if process is not None:
-            self.directory = self.directory / f"process{process}"
+        self.directory = checkpoints_dir(run_dir, process)
         self._ocp = ocp
         # cleanup_tmp_directories: a write interrupted by a kill left <step>.orbax-checkpoint-
         # tmp*; orbax never lists it as a step, and removes it here.
@@ -538,7 +502,7 @@ class Checkpoints:
                 upgraded_record(meta["config"]) != relevant_config(config)):
             diff = differing_keys(upgraded_record(meta["config"]), relevant_config(config))
             raise CheckpointError(f"{where} was written by a different run: its config differs "
-                                  f"from {self.run_dir / 'config.yaml'} in "
+                                  f"from {config_path(self.run_dir)} in "
                                   f"{', '.join(diff) or 'the fingerprint'}; it does not belong "
                                   "to this run directory: move it away")
         expected = layout(named_leaves(template))

@@ -45,6 +45,7 @@ from cuer_jax import xla_flags
 from cuer_jax.cells import bring_to_complete
 from cuer_jax.cli import exit_with, print_stdout, unwritable
 from cuer_jax.config import CONFIG_DIR, ConfigError, TrainConfig
+from cuer_jax.run_dir import experiment_dir
 
 EXPERIMENT_DIR = CONFIG_DIR / "experiment"
 # Keys of the experiment command itself (and launcher.KEY); every other key=value goes to
@@ -125,7 +126,8 @@ def cell_config(root: Path, spec: ExperimentSpec, cell: Cell) -> TrainConfig:
     from cuer_jax.config import load
 
     try:
-        return load([*cell.overrides, f"run_root={root / spec.name}", f"run_name={cell.name}"])
+        return load([*cell.overrides, f"run_root={experiment_dir(root, spec.name)}",
+                     f"run_name={cell.name}"])
     except ConfigError as err:
         raise ConfigError(f"cell {cell.name}: {err}") from None
 
@@ -176,19 +178,20 @@ def main(argv: list[str] | None = None) -> int:
         path = experiment_file(own["experiment"])
         spec = parse_spec(path.read_text(), str(path))
         root = Path(own.get("run_root", "runs"))
+        runs = experiment_dir(root, spec.name)
         cells = select(grid(spec, extra), own.get("only"))
         configs = [cell_config(root, spec, c) for c in cells]  # every cell checked up front
         launcher = launchers.from_args(own)
         if not dry:  # a dry run writes nothing and starts nothing
             launchers.check_machine(launcher)
-            problem = unwritable(root / spec.name)
+            problem = unwritable(runs)
             if problem:
-                raise ConfigError(f"cannot write the experiment's directory {root / spec.name} "
+                raise ConfigError(f"cannot write the experiment's directory {runs} "
                                   f"({problem}): set run_root to a writable directory")
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)
         return 2
-    print(f"experiment {spec.name}: {len(cells)} cell(s) in {root / spec.name}"
+    print(f"experiment {spec.name}: {len(cells)} cell(s) in {runs}"
           + (f" -- {spec.description}" if spec.description else ""))
     outcome: dict[str, str] = {}
     jobs = None
@@ -222,8 +225,7 @@ def main(argv: list[str] | None = None) -> int:
               "cells are skipped)", file=sys.stderr)
         return 3
     if not dry:
-        print(f"report: python -m cuer_jax.report {root / spec.name}/* --out "
-              f"{root / spec.name}_report")
+        print(f"report: python -m cuer_jax.report {runs}/* --out {runs}_report")
     return 0
 
 

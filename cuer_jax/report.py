@@ -39,6 +39,15 @@ from omegaconf import OmegaConf
 from cuer_jax.cli import exit_with, print_stdout, unwritable
 from cuer_jax.config import ConfigError
 from cuer_jax.results import MIN_SEEDS_FOR_INTERVAL, seed_band
+from cuer_jax.run_dir import (
+    counters_files,
+    is_finished,
+    is_run,
+    load_metrics,
+    runs_in,
+    sampler_label,
+    stored_config,
+)
 
 REFERENCE = "cuer"  # the sampler whose probability of improvement over the others is reported
 KNOWN_COLOURS = {"uniform": "#4c72b0", "per": "#dd8452", "cuer": "#55a868", "cuer+cer": "#c44e52"}
@@ -306,11 +315,10 @@ def run_dirs(paths: Sequence[str]) -> list[Path]:
     for p in map(Path, paths):
         if not p.is_dir():
             raise ReportError(f"{p}: no such directory")
-        if (p / "config.yaml").is_file():
+        if is_run(p):
             out.append(p)
             continue
-        inner = sorted(d for d in p.iterdir() if (d / "config.yaml").is_file()
-                       and ".incomplete-" not in d.name and ".empty-" not in d.name)
+        inner = runs_in(p)
         if not inner:
             raise ReportError(f"{p} is not a run directory (no config.yaml) and holds none: "
                               "pass directories written by python -m cuer_jax.train")
@@ -320,9 +328,6 @@ def run_dirs(paths: Sequence[str]) -> list[Path]:
 
 def load_run(run_dir: Path) -> Run:
     """Read one run directory's config, metrics rows and replay counters."""
-    from cuer_jax.checkpoint import stored_config
-    from cuer_jax.results import load_metrics, sampler_label
-
     config = stored_config(run_dir)
     try:
         metrics = load_metrics(run_dir)
@@ -352,7 +357,7 @@ def load_run(run_dir: Path) -> Run:
                     and math.isfinite(row.get("train_episode_return", math.nan))):
                 warm.append(row["train_episode_return"])
     return Run(str(run_dir), config.algo.name, config.env.name, sampler_label(config),
-               config.buffer_capacity, config.total_steps, any(run_dir.glob("summary*.txt")),
+               config.buffer_capacity, config.total_steps, is_finished(run_dir),
                np.asarray(steps), returns, np.asarray(chunks), diags,
                float(np.mean(warm)) if warm else math.nan, load_counters(run_dir),
                {k: OmegaConf.select(OmegaConf.structured(config), k) for k in SETTINGS})
@@ -363,7 +368,6 @@ def load_runs(run_dir: Path) -> list[Run]:
     point: its seeds are the point's lanes, its label names the point's values (the buffer
     size through ``capacity``, as for separate runs of several sizes)."""
     from cuer_jax import sweep
-    from cuer_jax.checkpoint import stored_config
 
     run = load_run(run_dir)
     config = stored_config(run_dir)
@@ -385,7 +389,7 @@ def load_runs(run_dir: Path) -> list[Run]:
 
 def load_counters(run_dir: Path) -> dict[str, np.ndarray] | None:
     """``replay_counters*.npz`` of every process, stacked in seed order; None if absent."""
-    parts = [dict(np.load(p)) for p in sorted(run_dir.glob("replay_counters*.npz"))]
+    parts = [dict(np.load(p)) for p in counters_files(run_dir)]
     if not parts:
         return None
     merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

@@ -1,47 +1,24 @@
-"""Reading a run directory's outputs back: every ``metrics_seed{i}.jsonl``, whichever process
-of a multi-process run wrote it; and the statistics and labels that the run's own summary and
-the reports share."""
+"""The statistics and labels that a run's own summary and the reports share, and reading a
+run's metrics back (``load_metrics``, every ``metrics_seed{i}.jsonl`` whichever process of a
+multi-process run wrote it; it and ``sampler_label`` live in :mod:`cuer_jax.run_dir`)."""
 
 from __future__ import annotations
 
-import json
 import math
-import re
 import warnings
-from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from cuer_jax.config import TrainConfig
+from cuer_jax.run_dir import load_metrics as load_metrics
+from cuer_jax.run_dir import sampler_label as sampler_label
 
 # Host-side timings: they differ between any two runs, so comparisons skip them.
 TIMING_KEYS = ("wall_seconds", "env_steps_per_s", "grad_steps_per_s", "host/env_seconds",
                "host/device_seconds", "host/eval_seconds")
 
 
-def load_metrics(run_dir: Path | str) -> dict[int, list[dict]]:
-    """``{seed: [row per chunk]}`` for every seed whose metrics file is in ``run_dir``."""
-    out = {}
-    for path in Path(run_dir).glob("metrics_seed*.jsonl"):
-        match = re.fullmatch(r"metrics_seed(\d+)\.jsonl", path.name)
-        if match:
-            out[int(match.group(1))] = [json.loads(line) for line in path.read_text().splitlines()
-                                        if line.strip()]
-    return dict(sorted(out.items()))
-
-
 def without_timings(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in row.items() if k not in TIMING_KEYS} for row in rows]
-
-
-def sampler_label(config: TrainConfig) -> str:
-    """``cuer``, ``cuer+cer``, ``per@iteration`` (``sampler.update_every=iteration``): runs
-    of different rules never share a label in run names and reports."""
-    s = config.sampler
-    return s.name + ("+cer" if s.cer else "") + ("" if s.update_every == "batch"
-                                                  else f"@{s.update_every}")
 
 
 # Below this many seeds a figure's band is the seeds' min..max: a Student-t interval over 2-4

@@ -23,7 +23,19 @@ import numpy as np
 
 from cuer_jax import checkpoint, sweep
 from cuer_jax.config import ConfigError, TrainConfig, as_dict, check_wandb
-from cuer_jax.results import confidence_interval, sampler_label, seed_band
+from cuer_jax.results import confidence_interval, seed_band
+from cuer_jax.run_dir import (
+    checkpoints_dir,
+    counters_path,
+    curve_path,
+    metrics_path,
+    process_of,
+    sampler_label,
+    summary_path,
+    tensorboard_dir,
+    wandb_dir,
+    wandb_record_path,
+)
 
 if TYPE_CHECKING:
     from cuer_jax.plan import RunPlan
@@ -38,7 +50,7 @@ class Stopped(Exception):
 
     def __init__(self, signal_name: str, steps: int, run_dir: Path):
         super().__init__(f"stopped by {signal_name} after env step {steps}; checkpoint "
-                         f"written to {run_dir / 'checkpoints' / str(steps)}. Resume with: "
+                         f"written to {checkpoints_dir(run_dir) / str(steps)}. Resume with: "
                          f"python -m cuer_jax.train resume={run_dir}")
 
 
@@ -85,23 +97,22 @@ class RunWriter:
             self._start = self._last = time.perf_counter() - restored.wall_seconds
         progress, config = self.progress, self.config
         for i in range(self.seeds):
-            path = self.run_dir / f"metrics_seed{self.first + i}.jsonl"
+            path = metrics_path(self.run_dir, self.first + i)
             checkpoint.write_rows(path, progress.rows[i])
             self._files.append(open(path, "a"))  # noqa: SIM115
         if config.tensorboard:
             # purge_step hides events a killed run logged after the checkpoint.
             purge = progress.steps + 1 if self.resuming else None
-            self._writers.extend(EventFile(self.run_dir / "tb" / self._tb_name(i), purge)
-                                 for i in range(self.seeds))
+            self._writers.extend(EventFile(self._tb_dir(i), purge) for i in range(self.seeds))
         if self._wandb is not None:
             for i in range(self.seeds):
                 self._wandb.start(self.first + i, progress.rows[i], self.resuming)
         self._bar = progress_bar(config, progress.steps, self.title)
 
-    def _tb_name(self, i: int) -> str:
-        """``seed3``; in a swept run ``initial_quota=64/seed3``."""
-        seed = f"seed{self.lane_seed[i]}"
-        return seed if self.lane_point is None else f"{sweep.label(self.lane_point[i])}/{seed}"
+    def _tb_dir(self, i: int) -> Path:
+        """``tb/seed3``; in a swept run ``tb/initial_quota=64/seed3``."""
+        return tensorboard_dir(self.run_dir, self.lane_seed[i],
+                               None if self.lane_point is None else self.lane_point[i])
 
     def on_chunk(self, state: Any, metrics: dict, returns: Any,
                  host_state: Callable[[], dict] | None = None) -> None:
@@ -201,17 +212,15 @@ class RunWriter:
         config, progress, run_dir = self.config, self.progress, self.run_dir
         returns = np.asarray(progress.eval_returns)  # [evals, seeds]
         # Each process of a multi-process run summarises its own seeds (the report merges them).
-        dist = config.distributed
-        suffix = f"_process{dist.process_id}" if dist.num_processes > 1 else ""
-        write_replay_counters(run_dir / f"replay_counters{suffix}.npz", final_state.sampler,
-                              self.first)
+        process = process_of(config)
+        write_replay_counters(counters_path(run_dir, process), final_state.sampler, self.first)
         groups = [(sweep.label(p), lanes) for p, lanes in self.plan.point_lanes] if (
             self.plan.swept and returns.shape[1] == self.plan.lanes) else ()
-        plot_curve(run_dir / f"learning_curve{suffix}.png", progress.eval_steps, returns,
-                   self.title, groups)
+        plot_curve(curve_path(run_dir, process), progress.eval_steps, returns, self.title,
+                   groups)
         summary = summarise(self.plan, progress.eval_steps, returns, wall, run_dir, self.seeds,
                             progress.notes)
-        (run_dir / f"summary{suffix}.txt").write_text(summary + "\n")
+        summary_path(run_dir, process).write_text(summary + "\n")
         return summary
 
 
@@ -332,7 +341,7 @@ class _WandbRuns:
     killed run logged after its checkpoint are the ones the resumed run recomputes."""
 
     def __init__(self, config: TrainConfig, run_dir: Path) -> None:
-        self.config, self.run_dir, self.dir = config, run_dir, run_dir / "wandb"
+        self.config, self.run_dir, self.dir = config, run_dir, wandb_dir(run_dir)
         self.runs: dict[int, Any] = {}  # seed -> wandb Run
         self.kept: dict[int, dict] = {}  # seed -> {id, project, entity, logged_step}
 
@@ -395,7 +404,7 @@ class _WandbRuns:
             raise errors[0]
 
     def _path(self, seed: int) -> Path:
-        return self.dir / f"seed{seed}.json"
+        return wandb_record_path(self.run_dir, seed)
 
     def _read(self, seed: int) -> dict | None:
         try:

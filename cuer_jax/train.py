@@ -24,7 +24,6 @@ import os
 import shutil
 import signal
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 from cuer_jax import xla_flags
 from cuer_jax.cli import exit_with, print_stdout
 from cuer_jax.config import ConfigError, TrainConfig, load, to_yaml
-from cuer_jax.results import sampler_label
+from cuer_jax.run_dir import config_path, create, has_training, process_of
 from cuer_jax.run_writer import RunWriter, Stopped, TrainingError
 
 if TYPE_CHECKING:
@@ -41,22 +40,8 @@ if TYPE_CHECKING:
 
 
 def make_run_dir(config: TrainConfig) -> Path:
-    name = config.run_name or (f"{config.env.name}__{config.algo.name}__"
-                               f"{sampler_label(config)}__{time.strftime('%Y%m%d-%H%M%S')}")
-    run_dir = Path(config.run_root) / name
-    shared = config.distributed.num_processes > 1  # every process writes into the same dir
-    try:
-        run_dir.mkdir(parents=True, exist_ok=shared)
-        probe = run_dir / f".write_test_{os.getpid()}"  # per process: runs may share the dir
-        probe.write_text("ok")
-        probe.unlink()
-    except FileExistsError:
-        raise ConfigError(f"run directory {run_dir} already exists: choose another run_name "
-                          "or remove it") from None
-    except OSError as err:
-        raise ConfigError(f"cannot write the run directory {run_dir} ({err.strerror}): set "
-                          "run_root to a writable directory") from None
-    return run_dir
+    """A new run directory for ``config`` (:func:`cuer_jax.run_dir.create`)."""
+    return create(config)
 
 
 class ForcedStop(Exception):
@@ -96,21 +81,14 @@ def train(config: TrainConfig) -> Path:
     run_dir = make_run_dir(config)
     try:
         if config.distributed.process_id == 0:
-            (run_dir / "config.yaml").write_text(to_yaml(config))
+            config_path(run_dir).write_text(to_yaml(config))
         return _train(config, run_dir, resuming=False)
     except ConfigError:
         # Refused before training began (W&B would not start, say): the directory this call
         # made holds nothing of value, so none is left behind. A shared one is left alone.
-        if config.distributed.num_processes == 1 and not _trained(run_dir):
+        if config.distributed.num_processes == 1 and not has_training(run_dir):
             shutil.rmtree(run_dir, ignore_errors=True)
         raise
-
-
-def _trained(run_dir: Path) -> bool:
-    """Whether ``run_dir`` holds a metrics row or a checkpoint."""
-    rows = any(p.stat().st_size for p in run_dir.glob("metrics_seed*.jsonl"))
-    ckpts = run_dir / "checkpoints"
-    return rows or (ckpts.is_dir() and any(p.name.isdigit() for p in ckpts.rglob("*")))
 
 
 def resume_target(argv: list[str]) -> str | None:
@@ -185,10 +163,8 @@ def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
     from cuer_jax import checkpoint, driver, plan
 
     checkpoint.quiet_orbax_logging()
-    dist = config.distributed
     run_plan = plan.for_process(config)  # this process's block of the global lanes
-    ckpts = checkpoint.Checkpoints(run_dir, config.keep_checkpoints,
-                                   process=dist.process_id if dist.num_processes > 1 else None)
+    ckpts = checkpoint.Checkpoints(run_dir, config.keep_checkpoints, process=process_of(config))
     with StopRequest() as stop, RunWriter(run_plan, run_dir, ckpts,
                                           lambda: stop.signal_name, resuming=resuming) as writer:
         try:
@@ -234,7 +210,7 @@ def _restorer(config: TrainConfig, run_dir: Path, ckpts: Checkpoints, writer: Ru
             raise ConfigError(f"total_steps ({config.total_steps}) is below the "
                               f"{progress.steps} env steps this run has done: raise total_steps")
         if config.distributed.process_id == 0:
-            write_text_atomic(run_dir / "config.yaml", to_yaml(config))
+            write_text_atomic(config_path(run_dir), to_yaml(config))
         print(f"resuming {run_dir} from env step {progress.steps} (checkpoint "
               f"{ckpts.path(step)})", file=sys.stderr)
         host = ckpts.restore_host(step)

@@ -18,9 +18,7 @@ from typing import Any
 from cuer_jax.cells import (
     CellBusy,
     assess,
-    jobs_root,
     lock_holder,
-    lock_path,
 )
 from cuer_jax.config import (
     ConfigError,
@@ -37,6 +35,7 @@ from cuer_jax.launchers.config import (
 from cuer_jax.launchers.job import CellJob, _NoResult
 from cuer_jax.launchers.local import _LocalProcesses
 from cuer_jax.launchers.submitit_jobs import _Submitit
+from cuer_jax.run_dir import cell_dir, experiment_dir, jobs_root, lock_path
 
 
 class _StopSignals:
@@ -161,7 +160,7 @@ def dispatch(launcher: LauncherConfig, root: Path, experiment: str, cells: Seque
             busy = lock_holder(lock_path(root, experiment, cell.name))
             if busy:
                 raise CellBusy(busy)
-            _, state = assess(root / experiment / cell.name, config)
+            _, state = assess(cell_dir(root, experiment, cell.name), config)
         except (ConfigError, CellBusy) as err:
             outcome[cell.name] = f"failed: {err}"
             print(f"{tag} failed: {err}", file=sys.stderr)
@@ -171,7 +170,7 @@ def dispatch(launcher: LauncherConfig, root: Path, experiment: str, cells: Seque
             outcome[cell.name] = "complete (skipped)"
             continue
         outcome[cell.name] = ""  # keeps the grid's order; filled in by the job
-        config = replace(config, run_root=str(absolute / experiment))
+        config = replace(config, run_root=str(experiment_dir(absolute, experiment)))
         jobs.append(CellJob(str(absolute), experiment, cell.name, to_yaml(config)))
     if not jobs:
         return outcome, None

@@ -12,11 +12,9 @@ import sys
 from dataclasses import asdict, replace
 from pathlib import Path
 
-from cuer_jax.cells import (
-    _file_name,
-)
 from cuer_jax.launchers.config import LocalLauncher, _cpu_shares, _device_shares, _memory_fractions
 from cuer_jax.launchers.job import CellJob, _NoResult
+from cuer_jax.run_dir import cell_file_name
 
 
 class _LocalHandle:
@@ -49,7 +47,7 @@ class _LocalProcesses:
 
     def _start(self, job: CellJob, slot: int) -> _LocalHandle:
         job = replace(job, cpus=self.cpus[slot])
-        base = self.folder / _file_name(job.cell)
+        base = self.folder / cell_file_name(job.cell)
         spec, result, log = (base.with_name(base.name + suffix)
                              for suffix in (".job.json", ".result.json", ".log"))
         spec.write_text(json.dumps(asdict(job)) + "\n")
