@@ -115,6 +115,6 @@ def check_env(name: str, backend: str | None) -> None:
         return
     if uses_host_loop(name, backend):
         raise ValueError(f"{name!r} is a Gymnasium env: it runs in the host loop "
-                         "(cuer_jax.host_loop.run), not as a jittable VecEnv")
+                         "(cuer_jax.host_loop), not as a jittable VecEnv")
     raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)} (jitted), "
                      f"{', '.join(GYM_ENV_IDS)} (Gymnasium, host loop)")
