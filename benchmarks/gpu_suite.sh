@@ -27,6 +27,8 @@
 #                                             the call's wait for its action, pinned memory,
 #                                             lane groups in flight together) gym_tasks (the
 #                                             host loop at 18 lanes on each paper task, TASKS)
+#                                             study (issue 44: TASK's uniform/PER/CUER
+#                                             comparison, STUDY_STEPS steps, resumable)
 #                                             peers (issue 43 goal 4: SBX's TD3 and a JAX TD3 in
 #                                             CleanRL's style, PEER_PROCS processes at once)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
@@ -141,6 +143,16 @@ for stage in "$@"; do
               --workers null --iters ${ITERS:-100} --repeats 2 -- env=$env algo=$algo \
               buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-}
           done ;;
+    study)  # issue 44: one task's comparison (TASK; STUDY=paper_td3 or paper_sac): uniform, PER
+          # and CUER x 6 seeds as three cells sharing the card, STUDY_STEPS env steps; stopped
+          # by SIGINT at LIMIT (the cells checkpoint; the same stage on the same machine
+          # resumes them); metrics, summaries and configs to $OUT/study_<task>.tar.gz
+          task=${TASK:-halfcheetah_v4}; t0=$SECONDS; echo "=== study $task"
+          timeout -s INT ${LIMIT:-540} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
+            "only=${task}__uniform,${task}__per,${task}__cuer" total_steps=${STUDY_STEPS:-200000} \
+            run_root=/tmp/study launcher=local launcher.workers=3 'launcher.gpus=[0,0,0]' ${EXTRA:-} \
+            > "$OUT/study_$task.log" 2>&1; echo "=== study rc=$? $((SECONDS - t0)) s"; tail -4 "$OUT/study_$task.log"
+          tar czf "$OUT/study_$task.tar.gz" -C /tmp/study --exclude=checkpoints --exclude=tb . ;;
     gym_loop_x3)  # uniform, PER, CUER x 6 seeds as three processes sharing the card, 5-6
           # CPUs each (taskset), timed over the same window (--barrier)
           samplers=(uniform per cuer); cores=(0-4 5-9 10-15); bar=/tmp/gym_loop_x3_$$
