@@ -1,6 +1,6 @@
 """The run directory's outputs (names and fields in docs/run-directory.md): a
 :class:`RunWriter` writes the metrics files, the TensorBoard events, the progress bar and the
-checkpoints as ``loop.run`` hands it each chunk, and the replay counters, the learning curve
+checkpoints as ``driver.run`` hands it each chunk, and the replay counters, the learning curve
 and the summary at the end. The progress bar aside, it prints nothing: messages and the
 summary are the entry point's (``cuer_jax/train.py``).
 
@@ -59,7 +59,7 @@ class RunWriter:
 
     ``open`` starts the metrics files, TensorBoard writers, W&B runs and progress bar
     (continuing a restored :class:`~cuer_jax.checkpoint.Progress`), ``on_chunk`` is
-    ``loop.run``'s callback, ``close`` ends them (also on leaving a ``with`` block), and
+    ``driver.run``'s callback, ``close`` ends them (also on leaving a ``with`` block), and
     ``finish`` writes the end-of-run files. ``stop_signal()`` names a pending SIGINT/SIGTERM,
     or is None.
     """
