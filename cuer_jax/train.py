@@ -37,6 +37,7 @@ from cuer_jax.run_writer import RunWriter, Stopped, TrainingError
 if TYPE_CHECKING:
     from cuer_jax.build import Restored
     from cuer_jax.checkpoint import Checkpoints
+    from cuer_jax.plan import RunPlan
 
 
 def make_run_dir(config: TrainConfig) -> Path:
@@ -77,12 +78,12 @@ def train(config: TrainConfig) -> Path:
     """Run ``config`` in a new run directory with logging, progress, outputs and checkpoints.
     Returns the run directory."""
     start_distributed(config)
-    check_placement(config)
+    run_plan = plan_run(config)
     run_dir = make_run_dir(config)
     try:
         if config.distributed.process_id == 0:
             config_path(run_dir).write_text(to_yaml(config))
-        return _train(config, run_dir, resuming=False)
+        return _train(run_plan, run_dir, resuming=False)
     except ConfigError:
         # Refused before training began (W&B would not start, say): the directory this call
         # made holds nothing of value, so none is left behind. A shared one is left alone.
@@ -111,18 +112,20 @@ def resume_target(argv: list[str]) -> str | None:
     return given[0]
 
 
-def check_placement(config: TrainConfig) -> None:
-    """What needs the devices to check, checked before a run directory exists: the lanes fit
-    the devices and processes, and the Pallas tree kernels have a GPU to run on."""
+def plan_run(config: TrainConfig) -> RunPlan:
+    """This process's plan of ``config`` (``cuer_jax.plan``), made before a run directory
+    exists, with what needs the devices to check: the lanes fit the devices and processes
+    (a ConfigError naming seeds, devices), and the Pallas tree kernels have a GPU to run on."""
     import jax
 
     from cuer_jax import plan
 
-    plan.for_process(config)  # ConfigError naming seeds, devices
+    run_plan = plan.for_process(config)
     if getattr(config.sampler, "tree_kernel", None) == "pallas" and jax.default_backend() != "gpu":
         raise ConfigError(f"sampler.tree_kernel=pallas needs a GPU, and JAX runs on "
                           f"{jax.default_backend()} here (Pallas would only interpret the "
                           "kernels, slowly): use sampler.tree_kernel=auto")
+    return run_plan
 
 
 def start_distributed(config: TrainConfig) -> None:
@@ -153,17 +156,16 @@ def resume(run_dir: Path, overrides: list[str]) -> Path:
 
     _, config = checkpoint.read_run_config(run_dir, overrides)
     start_distributed(config)
-    check_placement(config)
-    return _train(config, run_dir, resuming=True)
+    return _train(plan_run(config), run_dir, resuming=True)
 
 
-def _train(config: TrainConfig, run_dir: Path, resuming: bool) -> Path:
-    """Train ``config`` into ``run_dir`` (continuing its latest checkpoint when ``resuming``),
-    turning interrupts and failed writes into the CLI's errors."""
-    from cuer_jax import checkpoint, driver, plan
+def _train(run_plan: RunPlan, run_dir: Path, resuming: bool) -> Path:
+    """Train ``run_plan`` into ``run_dir`` (continuing its latest checkpoint when
+    ``resuming``), turning interrupts and failed writes into the CLI's errors."""
+    from cuer_jax import checkpoint, driver
 
     checkpoint.quiet_orbax_logging()
-    run_plan = plan.for_process(config)  # this process's block of the global lanes
+    config = run_plan.config
     ckpts = checkpoint.Checkpoints(run_dir, config.keep_checkpoints, process=process_of(config))
     with StopRequest() as stop, RunWriter(run_plan, run_dir, ckpts,
                                           lambda: stop.signal_name, resuming=resuming) as writer:
