@@ -12,7 +12,8 @@ The report directory holds ``report.md`` (readable without the code: what every 
 figure is), ``final_scores.csv`` (one row per run and seed) and PNGs: learning curves (mean over
 seeds; band: the 95% Student-t interval from ``MIN_SEEDS_FOR_INTERVAL`` seeds on, the seeds'
 min..max below that), IQM / mean with 95% stratified-bootstrap intervals and the
-probability of improvement of CUER over each other sampler (rliable), performance profiles,
+probability of improvement of CUER over each other sampler (rliable), sample efficiency
+(area under the curve, env steps to a threshold) per task, performance profiles,
 the thesis's sample-count figures (use count per slot vs insertion time, from
 ``replay_counters.npz``) and the replay diagnostics logged over training.
 
@@ -99,6 +100,30 @@ def mean_ci(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def final_scores(returns: np.ndarray, last: int = 1) -> np.ndarray:
     """Per-seed final score [S]: mean of the last ``last`` evaluations of ``returns`` [S, T]."""
     return np.nanmean(returns[:, -last:], axis=1)
+
+
+def area_under_curve(returns: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Per-seed area under the learning curve [S], as a mean return: the trapezoidal area of
+    ``returns`` [S, T] over ``steps`` [T] divided by the steps it spans (the plain mean at one
+    evaluation). An evaluation a seed lacks (NaN) is left out of its curve."""
+    steps = np.asarray(steps, np.float64)
+    out = np.full(returns.shape[0], np.nan)
+    for i, row in enumerate(np.asarray(returns, np.float64)):
+        ok = ~np.isnan(row)
+        x, y = steps[ok], row[ok]
+        if x.size == 1:
+            out[i] = y[0]
+        elif x.size > 1:
+            out[i] = float(np.sum((y[1:] + y[:-1]) * np.diff(x)) / 2 / (x[-1] - x[0]))
+    return out
+
+
+def steps_to_threshold(returns: np.ndarray, steps: np.ndarray, threshold: float) -> np.ndarray:
+    """Per seed [S]: the first evaluation step at which its return reaches ``threshold``
+    (NaN: never)."""
+    hit = np.asarray(returns) >= threshold  # NaN compares False
+    first = np.argmax(hit, axis=1)
+    return np.where(hit.any(axis=1), np.asarray(steps, np.float64)[first], np.nan)
 
 
 def normalise(scores: dict[str, np.ndarray], low: np.ndarray, high: np.ndarray
@@ -632,6 +657,8 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
         md.append("| " + " | ".join(row) + " |")
     md.append("")
 
+    md += efficiency_lines(tasks, order, cells, scores, reps, seed)
+
     finals = np.concatenate([scores[n] for n in order])
     warmup_returns = [[cells[(t, n)].random_return for n in order] for t in tasks]
     low = np.array([random_level(r, finals[:, k]) for k, r in enumerate(warmup_returns)])
@@ -717,6 +744,41 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
                "in these runs (the buffer never filled); the sample-count table above gives "
                "the fairness of the final counts instead.", ""]
     return md
+
+
+def efficiency_lines(tasks: Sequence[str], order: Sequence[str], cells: dict,
+                     scores: dict[str, np.ndarray], reps: int, seed: int) -> list[str]:
+    """The sample-efficiency table: area under the curve (IQM over seeds with its bootstrap
+    interval) and env steps to a threshold per task and sampler."""
+    aucs = {n: np.stack([area_under_curve(cells[(t, n)].returns, cells[(t, n)].eval_steps)
+                         for t in tasks], axis=1) for n in order}
+    per_task = {t: interval_estimates({n: aucs[n][:, [k]] for n in order}, reps, seed)
+                for k, t in enumerate(tasks)}
+    # A level every sampler reaches on average by the end: the lowest sampler mean final score.
+    thresholds = {t: float(min(scores[n][:, k].mean() for n in order))
+                  for k, t in enumerate(tasks)}
+    md = ["### Sample efficiency", "",
+          "Area under the curve: a seed's evaluation returns averaged over the training span "
+          "(trapezoids between evaluations), IQM over seeds with its 95% stratified-bootstrap "
+          "interval. Steps to threshold: the first evaluation at which a seed's return reaches "
+          "the task's threshold, the lowest sampler mean final score ("
+          + ", ".join(f"{t}: {thresholds[t]:.1f}" for t in tasks)
+          + "); median over the seeds that reach it, and how many do.", "",
+          "| sampler | " + " | ".join(f"{t} AUC IQM | {t} steps to threshold" for t in tasks)
+          + " |", "|---|" + "---|---|" * len(tasks)]
+    for n in order:
+        row = [n]
+        for t in tasks:
+            p, ci = per_task[t]
+            row.append(fmt(p[n][0], ci[n][0, 0], ci[n][1, 0], 1))
+            hit = steps_to_threshold(cells[(t, n)].returns, cells[(t, n)].eval_steps,
+                                     thresholds[t])
+            reached = hit[~np.isnan(hit)]
+            row.append((f"{human(int(round(float(np.median(reached)))))} " if reached.size
+                        else "never ")
+                       + f"({reached.size}/{hit.size})")
+        md.append("| " + " | ".join(row) + " |")
+    return [*md, ""]
 
 
 def settings_line(runs: Sequence[Run]) -> str:

@@ -101,6 +101,19 @@ def test_normalise_and_final_scores() -> None:
     np.testing.assert_allclose(R.final_scores(returns, 2), [2.5, 6.0])
 
 
+def test_area_under_curve_and_steps_to_threshold() -> None:
+    steps = np.array([1000, 2000, 4000])
+    returns = np.array([[0.0, 2.0, 2.0], [1.0, np.nan, 3.0], [5.0, 5.0, 5.0]])
+    # trapezoids: (0+2)/2*1000 + (2+2)/2*2000 = 5000 over 3000 steps; the NaN is left out:
+    # (1+3)/2*3000 over 3000 steps
+    np.testing.assert_allclose(R.area_under_curve(returns, steps), [5000 / 3000, 2.0, 5.0])
+    np.testing.assert_allclose(R.area_under_curve(returns[:, :1], steps[:1]), [0.0, 1.0, 5.0])
+    np.testing.assert_array_equal(R.steps_to_threshold(returns, steps, 2.0),
+                                  [2000, 4000, 1000])
+    np.testing.assert_array_equal(R.steps_to_threshold(returns, steps, 6.0),
+                                  [np.nan, np.nan, np.nan])
+
+
 def test_performance_profile_known_answer() -> None:
     scores = {"a": np.array([[0.1], [0.4], [0.6], [0.9]])}
     profiles, _ = R.performance_profiles(scores, np.array([0.0, 0.5, 1.0]), 50, 0)
@@ -194,6 +207,14 @@ def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path,
     assert ("Normalisation per task: ant: random 0.0, best 11.5, hopper: lowest final score "
             "100.0 (no warm-up episode ended), best 111.5") in text
     assert "No lifetime fairness" in text  # no lifetime rows in the synthetic diagnostics
+    # Sample efficiency: the curves ramp 0.2, 0.6, 1.0 x the final score over 1k, 2k, 3k
+    # steps, so a seed's AUC is 0.6 x its final (cuer on ant: IQM of 6.0..7.8 = 6.9); the
+    # threshold is the lowest sampler mean final (per's: 0.75 on ant, which per's seeds of
+    # final 1.0 and 1.5 reach at 3k and 2k, its others never; uniform's at 3k, 2k, 2k, 1k).
+    assert "(ant: 0.8, hopper: 100.8)" in text
+    assert "| uniform | 1.5 [0.6, 2.4] | 2k (4/4) | 61.5 [" in text
+    assert "| per | 0.4 [0.0, 0.9] | 2500 (2/4) | 60.5 [" in text
+    assert "| cuer | 6.9 [6.0, 7.8] | 1k (4/4) | 66.9 [" in text
     rows = (tmp_path / "final_scores.csv").read_text().splitlines()
     assert rows[0] == "algo,task,sampler,seed,final_score,run_dir" and len(rows) == 1 + 24
     # 4 seeds: bands are the seeds' min..max, and the text says what the intervals are.
