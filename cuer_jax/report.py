@@ -774,7 +774,7 @@ def efficiency_lines(tasks: Sequence[str], order: Sequence[str], cells: dict,
             hit = steps_to_threshold(cells[(t, n)].returns, cells[(t, n)].eval_steps,
                                      thresholds[t])
             reached = hit[~np.isnan(hit)]
-            row.append((f"{human(int(round(float(np.median(reached)))))} " if reached.size
+            row.append((f"{round(float(np.median(reached)) / 1000, 1):g}k " if reached.size
                         else "never ")
                        + f"({reached.size}/{hit.size})")
         md.append("| " + " | ".join(row) + " |")

@@ -213,7 +213,7 @@ def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path,
     # final 1.0 and 1.5 reach at 3k and 2k, its others never; uniform's at 3k, 2k, 2k, 1k).
     assert "(ant: 0.8, hopper: 100.8)" in text
     assert "| uniform | 1.5 [0.6, 2.4] | 2k (4/4) | 61.5 [" in text
-    assert "| per | 0.4 [0.0, 0.9] | 2500 (2/4) | 60.5 [" in text
+    assert "| per | 0.4 [0.0, 0.9] | 2.5k (2/4) | 60.5 [" in text
     assert "| cuer | 6.9 [6.0, 7.8] | 1k (4/4) | 66.9 [" in text
     rows = (tmp_path / "final_scores.csv").read_text().splitlines()
     assert rows[0] == "algo,task,sampler,seed,final_score,run_dir" and len(rows) == 1 + 24
