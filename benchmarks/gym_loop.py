@@ -47,10 +47,11 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
     rows = []
     for w in workers:
         run_cfg = C.load([*BASE, f"seeds={seeds}", *overrides, f"env.host_workers={w}"])
-        envs, eval_envs = host_loop.make_envs(plan.make(run_cfg), trainer.spec)
+        run_plan = plan.make(run_cfg)
+        envs, eval_envs = host_loop.make_envs(run_plan, trainer.spec)
         out: dict[str, float] = {"workers": getattr(envs, "workers", 0)}
         try:
-            state, action = host_loop.start(plan.make(run_cfg), fns, envs, trainer.agent)
+            state, action = host_loop.start(run_plan, fns, envs, trainer.agent)
             # Fill the buffer past batch_size with warm-up steps (compiles the warm-up call).
             fill = max(cfg.batch_size // e + 1, iters)
             state, action, _, _ = host_loop.iterate(fns, False, state, action, envs, fill, s, e)
@@ -66,7 +67,7 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
                     device_times.append(device_s)
                 out[f"{phase}_env"] = statistics.median(env_times) / iters
                 out[f"{phase}_device"] = statistics.median(device_times) / iters
-            host_loop.evaluate(fns, state.agent, eval_envs, plan.make(run_cfg), 0)  # compiles
+            host_loop.evaluate(fns, state.agent, eval_envs, run_plan, 0)  # compiles act_eval
             calls = []
 
             def act_eval(*args, _act=fns.act_eval, calls=calls):
@@ -75,7 +76,7 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
 
             t0 = time.perf_counter()
             host_loop.evaluate(fns._replace(act_eval=act_eval), state.agent, eval_envs,
-                               plan.make(run_cfg), 0)
+                               run_plan, 0)
             out["eval"] = time.perf_counter() - t0
             # A barely trained policy falls within tens of steps: the evaluation of one whose
             # episodes all run to the time limit, scaled from the cost per policy step.

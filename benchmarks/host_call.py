@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cuer_jax import config as C
-from cuer_jax import host_loop, plan, sweep, xla_flags
+from cuer_jax import host_loop, plan, xla_flags
 
 xla_flags.apply()  # the training command's XLA:CPU flags
 
@@ -61,20 +61,32 @@ HEADER = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
 OP = re.compile(r"=\s*\S+\s+(fusion|custom-call|copy|scatter|gather|dot|dynamic-update-slice)\(")
 
 
-def measure(seeds: int, overrides: list[str], small_leaf: int) -> dict[str, float]:
+def prepare(seeds: int, overrides: list[str], small_leaf: int = host_loop.SMALL_LEAF,
+            pinned: bool | None = None) -> tuple[host_loop.CompiledHost, object, np.ndarray]:
+    """The compiled host functions for ``seeds`` lanes (``pinned``: ``compile_host``'s; None:
+    the config's ``env.host_pinned``), the train state past the warm-up's first batch, and one
+    packed env output ``[S, E, 2*obs_dim+3]`` on the host."""
     cfg = C.load([*BASE, f"seeds={seeds}", "env.host_workers=0", *overrides])
+    run_plan = plan.make(cfg)
     trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)), small_leaf,
-                                 pinned=cfg.env.host_pinned)
-    s, e = sweep.num_lanes(cfg), cfg.env.num_envs
-    envs, eval_envs = host_loop.make_envs(plan.make(cfg), trainer.spec)
-    state, action = host_loop.start(plan.make(cfg), fns, envs, trainer.agent)
-    state, action, _, _ = host_loop.iterate(fns, False, state, action, envs,
-                                            cfg.batch_size // e + 2, s, e)
-    packed = jnp.asarray(envs.step_packed(action).reshape(s, e, -1))
-    packed_host = np.asarray(packed)
-    envs.close()
-    eval_envs.close()
+    fns = host_loop.compile_host(trainer, host_loop.state_template(run_plan), small_leaf,
+                                 cfg.env.host_pinned if pinned is None else pinned)
+    s, e = run_plan.local_lanes, cfg.env.num_envs
+    envs, eval_envs = host_loop.make_envs(run_plan, trainer.spec)
+    try:
+        state, action = host_loop.start(run_plan, fns, envs, trainer.agent)
+        state, action, _, _ = host_loop.iterate(fns, False, state, action, envs,
+                                                cfg.batch_size // e + 2, s, e)
+        packed = np.asarray(envs.step_packed(action).reshape(s, e, -1))
+    finally:
+        envs.close()
+        eval_envs.close()
+    return fns, state, packed
+
+
+def measure(seeds: int, overrides: list[str], small_leaf: int) -> dict[str, float]:
+    fns, state, packed_host = prepare(seeds, overrides, small_leaf)
+    packed = jnp.asarray(packed_host)
     identity = jax.jit(lambda st: st, donate_argnums=0)
     box = {"state": state}
 

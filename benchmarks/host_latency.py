@@ -25,11 +25,10 @@ import time
 
 import jax
 import numpy as np
-from host_call import BASE, per_call
+from host_call import BASE, per_call, prepare
 from jax.sharding import SingleDeviceSharding
 
-from cuer_jax import config as C
-from cuer_jax import host_loop, plan, sweep, xla_flags
+from cuer_jax import host_loop, xla_flags
 
 xla_flags.apply()
 
@@ -39,17 +38,7 @@ def setup(seeds: int, overrides: list[str], pinned: bool = False
     """The compiled host functions for ``seeds`` lanes (``pinned``: see
     ``host_loop.compile_host``), a packed state past the warm-up's first batch, and one
     packed env output ``[S, E, 2*obs_dim+3]`` on the host."""
-    cfg = C.load([*BASE, f"seeds={seeds}", "env.host_workers=0", *overrides])
-    trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)), pinned=pinned)
-    s, e = sweep.num_lanes(cfg), cfg.env.num_envs
-    envs, eval_envs = host_loop.make_envs(plan.make(cfg), trainer.spec)
-    state, action = host_loop.start(plan.make(cfg), fns, envs, trainer.agent)
-    state, action, _, _ = host_loop.iterate(fns, False, state, action, envs,
-                                            cfg.batch_size // e + 2, s, e)
-    packed = np.asarray(envs.step_packed(action).reshape(s, e, -1))
-    envs.close()
-    eval_envs.close()
+    fns, state, packed = prepare(seeds, overrides, pinned=pinned)
     return fns, fns.pack(state), packed
 
 

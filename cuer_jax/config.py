@@ -300,6 +300,16 @@ def load_over(base: str, overrides: list[str]) -> TrainConfig:
     return result
 
 
+def yaml_file(directory: Path, name: str) -> Path | None:
+    """``directory/{name}.yaml``, or ``name`` itself when it is a path to a ``.yaml`` file;
+    None when neither exists."""
+    path = Path(name)
+    if path.suffix in (".yaml", ".yml") and path.is_file():
+        return path
+    candidate = directory / f"{name}.yaml"
+    return candidate if candidate.is_file() else None
+
+
 def to_yaml(config: TrainConfig) -> str:
     return OmegaConf.to_yaml(OmegaConf.structured(config))
 

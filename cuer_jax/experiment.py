@@ -44,7 +44,7 @@ from omegaconf.errors import OmegaConfBaseException
 from cuer_jax import xla_flags
 from cuer_jax.cells import bring_to_complete
 from cuer_jax.cli import exit_with, print_stdout, unwritable
-from cuer_jax.config import CONFIG_DIR, ConfigError, TrainConfig
+from cuer_jax.config import CONFIG_DIR, ConfigError, TrainConfig, yaml_file
 from cuer_jax.run_dir import experiment_dir
 
 EXPERIMENT_DIR = CONFIG_DIR / "experiment"
@@ -74,15 +74,12 @@ def available() -> list[str]:
 
 def experiment_file(name: str) -> Path:
     """``configs/experiment/{name}.yaml``, or ``name`` itself when it is a path to a file."""
-    path = Path(name)
-    if path.suffix in (".yaml", ".yml") and path.is_file():
-        return path
-    candidate = EXPERIMENT_DIR / f"{name}.yaml"
-    if not candidate.is_file():
+    found = yaml_file(EXPERIMENT_DIR, name)
+    if found is None:
         raise ConfigError(f"unknown experiment {name!r}: valid names are "
                           f"{', '.join(available())} (files in {EXPERIMENT_DIR}), or a path "
                           "to a .yaml file")
-    return candidate
+    return found
 
 
 def parse_spec(text: str, source: str) -> ExperimentSpec:

@@ -38,10 +38,9 @@ def conditional_phase() -> bool:
     """Whether G steps whose start phase is known only at run time run as one loop whose
     step branches on its phase (``schedule.conditional_schedule``), read when a learner is
     built. On CPU: the gradient step is traced once instead of up to period + 3 times,
-    which compiles faster and runs no slower, with the same numbers (BENCHMARKS.md,
-    "Compile time"). GPUs keep a static phase in every step, the schedule their timings in
-    BENCHMARKS.md were measured with (``benchmarks/train_step.py``'s ``@conditional``
-    rows measure the other)."""
+    which compiles faster, with the same numbers (BENCHMARKS.md, "Compile time"). GPUs keep
+    a static phase in every step, the schedule their timings in BENCHMARKS.md were measured
+    with (``benchmarks/train_step.py``'s ``@conditional`` rows measure the other)."""
     return jax.default_backend() == "cpu"
 
 

@@ -12,8 +12,8 @@ first JAX computation (XLA reads ``XLA_FLAGS`` when its backend starts)::
   seeds or devices beside it (docs/sweeps.md, "What is bit-identical").
 - ``xla_cpu_use_fusion_emitters=false`` (jaxlib 0.10 only; later jaxlibs lack the flag and
   abort on it): the MLIR emitters round a fusion by the program around it.
-- ``xla_backend_extra_options=xla_cpu_disable_loop_unrolling``: compiles faster, runs as fast
-  (BENCHMARKS.md, "Compile time"); XLA:CPU only.
+- ``xla_backend_extra_options=xla_cpu_disable_loop_unrolling``: shorter compiles; XLA:CPU
+  only. What the two cost a long run: BENCHMARKS.md, "CPU, 16 seeds of JAX Pendulum".
 
 A flag already in ``XLA_FLAGS`` is left as it is (``--xla_backend_extra_options=xla_none``
 compiles with unrolling). GPU programs are unaffected.

@@ -17,11 +17,7 @@ import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
-from cuer_jax.config import (
-    CONFIG_DIR,
-    ConfigError,
-    check_numbers,
-)
+from cuer_jax.config import CONFIG_DIR, ConfigError, check_numbers, yaml_file
 
 LAUNCHER_DIR = CONFIG_DIR / "launcher"
 
@@ -97,17 +93,14 @@ def available() -> list[str]:
 
 def launcher_file(name: str) -> Path:
     """``configs/launcher/{name}.yaml``, or ``name`` itself when it is a path to a file."""
-    path = Path(name)
-    if path.suffix in (".yaml", ".yml") and path.is_file():
-        return path
-    candidate = LAUNCHER_DIR / f"{name}.yaml"
-    if not candidate.is_file():
+    found = yaml_file(LAUNCHER_DIR, name)
+    if found is None:
         near = difflib.get_close_matches(name, available(), n=1)
         hint = f" Did you mean launcher={near[0]}?" if near else ""
         raise ConfigError(f"unknown launcher {name!r}.{hint} Valid names: "
                           f"{', '.join(available())} (files in {LAUNCHER_DIR}), or a path to a "
                           ".yaml file")
-    return candidate
+    return found
 
 
 def load(name: str = "sequential", overrides: Sequence[str] = ()) -> LauncherConfig:
