@@ -67,20 +67,13 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
                     device_times.append(device_s)
                 out[f"{phase}_env"] = statistics.median(env_times) / iters
                 out[f"{phase}_device"] = statistics.median(device_times) / iters
-            host_loop.evaluate(fns, state.agent, eval_envs, run_plan, 0)  # compiles act_eval
-            calls = []
-
-            def act_eval(*args, _act=fns.act_eval, calls=calls):
-                calls.append(1)
-                return _act(*args)
-
+            host_loop.evaluate(trainer.agent, state.agent, eval_envs, run_plan, 0)  # compiles
             t0 = time.perf_counter()
-            host_loop.evaluate(fns._replace(act_eval=act_eval), state.agent, eval_envs,
-                               run_plan, 0)
+            _, steps = host_loop.evaluate(trainer.agent, state.agent, eval_envs, run_plan, 0)
             out["eval"] = time.perf_counter() - t0
             # A barely trained policy falls within tens of steps: the evaluation of one whose
             # episodes all run to the time limit, scaled from the cost per policy step.
-            out["eval_full"] = out["eval"] / len(calls) * trainer.spec.episode_length
+            out["eval_full"] = out["eval"] / steps * trainer.spec.episode_length
         finally:
             envs.close()
             eval_envs.close()

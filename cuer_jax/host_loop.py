@@ -14,7 +14,10 @@ Per iteration (``log_every / E`` of them per chunk, all seeds at once)::
 So the host does the env step and one transfer each way; metrics accumulate on the device
 (``HostEnvState.sums``) and are read once per chunk. The action for step t+1 is chosen after
 the gradient steps of step t, which is the jitted loop's order too. Evaluation runs the
-deterministic policy on separate env instances (``EvalEnvs``), K episodes per seed.
+deterministic policy on separate env instances (``EvalEnvs``), K episodes per seed, on the
+host's CPU: the actors' parameters are copied to the host once per evaluation and each env
+worker runs its episodes to the end with them (:func:`lane_policy`), so no step of an
+evaluation waits for the device.
 
 A checkpoint holds the train state as for the jitted loop plus :func:`host_state` (the train
 envs' generators, time-limit counts and simulator states, and the pending action), so a
@@ -37,7 +40,7 @@ import numpy as np
 
 from cuer_jax import flat_random, sweep
 from cuer_jax import learner as shared
-from cuer_jax.agents import Agent, Transition
+from cuer_jax.agents import Agent, Transition, deterministic_policy
 from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, map_seeds
 from cuer_jax.collector import Collector
 from cuer_jax.config import ConfigError, TrainConfig
@@ -69,7 +72,6 @@ class HostTrainer(NamedTuple):
     train_step: Callable[..., tuple[TrainState, Array]]  # (state, packed, grad_steps=None)
     summarise_warmup: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
     summarise_train: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
-    act_eval: Callable[[Any, Array], Array]  # (agent_state, obs [K, d]) -> env action [K, A]
     agent: Agent
     learner: Learner  # the same post-env-step code as the jitted loop (learner.py)
     spec: gym_env.EnvSpec
@@ -162,17 +164,13 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         env = state.env._replace(sums=zero_sums(), iters=jnp.zeros((), jnp.int32))
         return state._replace(sampler=sampler_state, env=env), metrics
 
-    def act_eval(agent_state: Any, obs: Array) -> Array:
-        action = agent.act(agent_state, obs, jax.random.PRNGKey(0), True)
-        return gym_env.rescale_action(action, bounds)
-
     return HostTrainer(
         init=init, begin=begin,
         warmup_step=lambda s, p: step(s, p, False),
         train_step=lambda s, p, n=None: step(s, p, True, n),
         summarise_warmup=lambda s: summarise(s, False),
         summarise_train=lambda s: summarise(s, True),
-        act_eval=act_eval, agent=agent, learner=learner, spec=spec,
+        agent=agent, learner=learner, spec=spec,
         iters_per_chunk=config.log_every // e)
 
 
@@ -188,7 +186,6 @@ class CompiledHost(NamedTuple):
     train_step: Callable
     summarise_warmup: Callable
     summarise_train: Callable
-    act_eval: Callable
     pack: Callable
     unpack: Callable
 
@@ -283,18 +280,18 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
     def donated(fn: Callable) -> Callable:
         return jax.jit(jax.vmap(fn), donate_argnums=0)
 
-    def host_io(fn: Callable, first_in: Any) -> Callable:
-        """``fn(first, host) -> (out, host_out)`` jitted; with ``pinned``, ``host`` (NumPy) is
-        put in pinned host memory first, and both host arrays are moved by the program."""
+    def host_io(fn: Callable) -> Callable:
+        """``fn(state, host) -> (state, host_out)`` jitted, the state donated; with ``pinned``,
+        ``host`` (NumPy) is put in pinned host memory first, and both host arrays are moved
+        by the program."""
         if not pinned:
             return jax.jit(fn, donate_argnums=0)
 
         def moved(first: Any, host: Array) -> Any:
             return fn(first, jax.device_put(host, on_device))
 
-        out = (on_device, on_host) if first_in == "state" else on_host
-        jitted = jax.jit(moved, donate_argnums=() if first_in == "agent" else 0,
-                         in_shardings=(on_device, on_host), out_shardings=out)
+        jitted = jax.jit(moved, donate_argnums=0, in_shardings=(on_device, on_host),
+                         out_shardings=(on_device, on_host))
 
         def call(first: Any, host: np.ndarray) -> Any:
             return jitted(first, jax.device_put(host, on_host))
@@ -306,9 +303,8 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
         def run(packed: PackedState, host: Array) -> tuple[PackedState, Array]:
             state, action = step(packer.unpack(packed), host)
             return packer.pack(state), action
-        return host_io(run, "state")
+        return host_io(run)
 
-    act_eval = jax.vmap(trainer.act_eval)
     return CompiledHost(
         init=jax.jit(map_seeds(trainer.init)),
         begin=donated(trainer.begin),
@@ -319,7 +315,6 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
             s, p, s.grad_steps[0])),
         summarise_warmup=donated(trainer.summarise_warmup),
         summarise_train=donated(trainer.summarise_train),
-        act_eval=jax.jit(act_eval) if not pinned else host_io(act_eval, "agent"),
         pack=packer.pack_on_host,
         unpack=packer.unpack_on_host,
     )
@@ -328,17 +323,34 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 
 
-def evaluate(fns: CompiledHost, agent_state: Any, eval_envs: Any, plan: RunPlan,
-             env_steps: int) -> np.ndarray:
-    """K deterministic episodes per lane on the evaluation envs -> float32 ``[L, K]``."""
+def lane_policy(config: TrainConfig) -> gym_env.LanePolicy:
+    """One lane's evaluation policy for ``config``'s program, on the host's CPU: ``(the lane's
+    Agent.policy, obs [K, d]) -> env action [K, A]`` (NumPy). Env workers build it from a
+    pickled ``functools.partial(lane_policy, config)``, so it depends on nothing else."""
+    spec = gym_env.env_spec(config.env.name, config.env.episode_length)
+    _, act = deterministic_policy(build_agent(config, spec.obs_dim, spec.action_dim))
+    bounds = gym_env.Bounds(jnp.asarray(spec.bounds.low), jnp.asarray(spec.bounds.high))
+    cpu = jax.devices("cpu")[0]
+    act_env = jax.jit(lambda policy, obs: gym_env.rescale_action(act(policy, obs), bounds))
+
+    def run(policy: Any, obs: np.ndarray) -> np.ndarray:
+        return np.asarray(act_env(jax.device_put(policy, cpu), jax.device_put(obs, cpu)))
+
+    return run
+
+
+def evaluate(agent: Agent, agent_state: Any, eval_envs: Any, plan: RunPlan,
+             env_steps: int) -> tuple[np.ndarray, int]:
+    """K deterministic episodes per lane on the evaluation envs -> (returns float32
+    ``[L, K]``, policy steps of the longest episode). The lanes' policies (``Agent.policy``)
+    are copied to the host once; the episodes run there."""
     s, k = plan.local_lanes, plan.config.eval_episodes
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        out = fns.act_eval(agent_state, obs.reshape(s, k, -1))
-        return np.asarray(out).reshape(s * k, -1)
-
+    policy_of, _ = deterministic_policy(agent)
+    policies = jax.device_get(jax.vmap(policy_of)(agent_state))
+    lanes = [jax.tree_util.tree_map(lambda x, i=i: x[i], policies) for i in range(s)]
     seeds = lane_env_seeds(plan, k, EVAL_STREAM, env_steps)
-    return eval_envs.run(policy, seeds).reshape(s, k).astype(np.float32)
+    returns, steps = eval_envs.run_lanes(lanes, seeds)
+    return returns.reshape(s, k).astype(np.float32), steps
 
 
 def iterate(fns: CompiledHost, learn: bool, state: TrainState, action: np.ndarray,
@@ -381,7 +393,9 @@ def make_envs(plan: RunPlan, spec: gym_env.EnvSpec) -> tuple[Any, Any]:
     e = config.env.num_envs
     return env_pool.make_envs(spec, plan.local_lanes * e, lane_env_seeds(plan, e, TRAIN_STREAM),
                               plan.local_lanes * config.eval_episodes, config.env.episode_length,
-                              config.env.host_workers)
+                              config.env.host_workers,
+                              functools.partial(lane_policy, plan.program),
+                              config.eval_episodes)
 
 
 def start(plan: RunPlan, fns: CompiledHost, envs: Any, agent: Agent
@@ -468,7 +482,7 @@ def collector(plan: RunPlan):
 
     def run_eval(carry: HostCarry, env_steps: int) -> tuple[np.ndarray, dict]:
         t0 = time.perf_counter()
-        returns = evaluate(fns, carry.state.agent, opened["eval"], plan, env_steps)
+        returns, _ = evaluate(trainer.agent, carry.state.agent, opened["eval"], plan, env_steps)
         seconds = time.perf_counter() - t0
         return returns, {"host/eval_seconds": np.full((s,), seconds, np.float32)}
 

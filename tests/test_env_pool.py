@@ -3,6 +3,7 @@ bit: steps with episode ends, snapshots and restores, evaluation episodes, whole
 
 from __future__ import annotations
 
+import functools
 import json
 
 import jax
@@ -11,6 +12,7 @@ import pytest
 
 from cuer_jax import config as C
 from cuer_jax import driver, host_loop
+from cuer_jax.build import build_agent
 from cuer_jax.envs import env_pool, gym_env
 
 EPISODE = 25  # short episodes: several resets inside the test's steps
@@ -22,20 +24,21 @@ def _actions(spec: gym_env.EnvSpec, num: int, steps: int) -> list[np.ndarray]:
         np.float32), spec.bounds) for _ in range(steps)]
 
 
-def _policy(obs: np.ndarray) -> np.ndarray:
-    """A fixed deterministic policy of the observation (Hopper-v4: 11 -> 3)."""
-    return np.tanh(obs[:, :3] * 3.0).astype(np.float32)
-
-
 @pytest.mark.parametrize("env_id", ["Hopper-v4", "LunarLanderContinuous-v3"])
 def test_pool_matches_in_process_envs(env_id: str) -> None:
     spec = gym_env.env_spec(env_id, EPISODE)
     num, seeds = 5, [11, 12, 13, 14, 15]
     actions = _actions(spec, num, 60)
     local = gym_env.TrainEnvs(spec, num, seeds, EPISODE)
-    pool, pooled_eval = env_pool.make_envs(spec, num, seeds, 3, EPISODE, workers=2)
+    env_name = {"Hopper-v4": "hopper_v4", "LunarLanderContinuous-v3": "lunarlander_continuous_v3"}
+    cfg = C.load([f"env={env_name[env_id]}", "algo.hidden_sizes=[8,8]",
+                  f"env.episode_length={EPISODE}"])
+    factory = functools.partial(host_loop.lane_policy, cfg)
+    # 2 lanes x 3 evaluation episodes over 3 workers: slices [0, 2), [2, 4), [4, 6) cut lane 0
+    pool, pooled_eval = env_pool.make_envs(spec, num, seeds, 6, EPISODE, workers=3,
+                                           lane_policy=factory, per_lane=3)
     try:
-        assert isinstance(pool, env_pool.EnvPool) and pool.workers == 2
+        assert isinstance(pool, env_pool.EnvPool) and pool.workers == 3
         np.testing.assert_array_equal(pool.reset(), local.reset())
         for a in actions[:30]:
             np.testing.assert_array_equal(pool.step_packed(a), local.step_packed(a))
@@ -62,12 +65,16 @@ def test_pool_matches_in_process_envs(env_id: str) -> None:
             local_fresh.close()
         finally:
             fresh.close()
-        if env_id == "Hopper-v4":
-            local_eval = gym_env.EvalEnvs(spec, 3, EPISODE)
-            eval_seeds = gym_env.env_seeds(0, 1, 3, host_loop.EVAL_STREAM, 100)
-            np.testing.assert_array_equal(pooled_eval.run(_policy, eval_seeds),
-                                          local_eval.run(_policy, eval_seeds))
-            local_eval.close()
+        agent = build_agent(cfg, spec.obs_dim, spec.action_dim)
+        policies = [agent.policy(agent.init(jax.random.PRNGKey(i))) for i in range(2)]
+        policies = jax.device_get(policies)
+        local_eval = gym_env.EvalEnvs(spec, 6, EPISODE, factory, 3)
+        eval_seeds = gym_env.env_seeds(0, 2, 3, host_loop.EVAL_STREAM, 100)
+        pooled, pooled_steps = pooled_eval.run_lanes(policies, eval_seeds)
+        local_returns, local_steps = local_eval.run_lanes(policies, eval_seeds)
+        np.testing.assert_array_equal(pooled, local_returns)
+        assert pooled_steps == local_steps <= EPISODE
+        local_eval.close()
     finally:
         local.close()
         pool.close()
@@ -116,3 +123,18 @@ def test_host_loop_run_is_the_same_with_the_pool_and_pinned_transfers() -> None:
             if not key.startswith("host/"):
                 np.testing.assert_array_equal(m_a[key], m_b[key], err_msg=key)
     jax.tree.map(np.testing.assert_array_equal, state_a, state_b)
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_lane_policy_is_the_agents_deterministic_action(algo: str) -> None:
+    """Evaluation on the host acts as ``Agent.act(..., deterministic=True)`` on the device."""
+    cfg = C.load(["env=hopper_v4", f"algo={algo}", "algo.hidden_sizes=[8,8]"])
+    spec = gym_env.env_spec(cfg.env.name)
+    agent = build_agent(cfg, spec.obs_dim, spec.action_dim)
+    state = agent.init(jax.random.PRNGKey(3))
+    obs = np.random.default_rng(0).normal(size=(4, spec.obs_dim)).astype(np.float32)
+    want = gym_env.rescale_action(np.asarray(agent.act(state, obs, jax.random.PRNGKey(0), True)),
+                                  spec.bounds)
+    got = host_loop.lane_policy(cfg)(jax.device_get(agent.policy(state)), obs)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    assert got.shape == (4, spec.action_dim)

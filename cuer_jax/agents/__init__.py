@@ -3,7 +3,14 @@
 from cuer_jax.agents.networks import polyak, tanh_gaussian_log_prob, tanh_gaussian_sample
 from cuer_jax.agents.sac import SACConfig, make_sac, sac_target
 from cuer_jax.agents.td3 import TD3Config, make_td3, td3_target
-from cuer_jax.agents.types import Agent, AgentState, SACState, TD3State, Transition
+from cuer_jax.agents.types import (
+    Agent,
+    AgentState,
+    SACState,
+    TD3State,
+    Transition,
+    deterministic_policy,
+)
 
 __all__ = [
     "Agent",
@@ -13,6 +20,7 @@ __all__ = [
     "TD3Config",
     "TD3State",
     "Transition",
+    "deterministic_policy",
     "make_sac",
     "make_td3",
     "polyak",

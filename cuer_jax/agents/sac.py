@@ -209,7 +209,9 @@ def make_sac(obs_dim: int, action_dim: int, config: SACConfig | None = None) -> 
         }
         return new_state, info
 
-    return Agent(init=init, act=act, update=update, with_hyper=with_hyper)
+    return Agent(init=init, act=act, update=update, with_hyper=with_hyper,
+                 policy=lambda state: state.actor_params,
+                 act_deterministic=lambda params, obs: jnp.tanh(actor.apply(params, obs)[0]))
 
 
 registry.register_agent("sac", SACConfig,

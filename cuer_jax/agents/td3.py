@@ -206,7 +206,9 @@ def make_td3(obs_dim: int, action_dim: int, config: TD3Config | None = None) -> 
         }
         return new_state, info
 
-    return Agent(init=init, act=act, update=update, update_period=cfg.policy_delay)
+    return Agent(init=init, act=act, update=update, update_period=cfg.policy_delay,
+                 policy=lambda state: state.actor_params,
+                 act_deterministic=lambda params, obs: actor.apply(params, obs))
 
 
 registry.register_agent("td3", TD3Config,

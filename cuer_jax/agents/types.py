@@ -136,6 +136,11 @@ class Agent(NamedTuple):
         with_hyper: ``(state, {name: value}) -> state`` with those ``state.hyper`` fields
             set, and whatever they initialise (SAC's ``log_alpha`` from ``init_alpha``);
             only right on a freshly initialised state (a swept run's lanes).
+        policy: ``state -> policy``, the part of the state the deterministic action reads
+            (the actor's parameters), so that evaluation elsewhere is given only that.
+        act_deterministic: ``(policy, obs [..., obs_dim]) -> action`` in ``[-1, 1]``, equal to
+            ``act(state, obs, key, True)``. None for both: the whole state is the policy
+            (:func:`deterministic_policy`).
     """
 
     init: Callable[[jax.Array], Any]
@@ -143,6 +148,18 @@ class Agent(NamedTuple):
     update: Callable[..., tuple[Any, dict[str, jax.Array]]]
     update_period: int = 1
     with_hyper: Callable[[Any, dict[str, Any]], Any] | None = None  # None: set the fields
+    policy: Callable[[Any], Any] | None = None
+    act_deterministic: Callable[[Any, jax.Array], jax.Array] | None = None
+
+
+def deterministic_policy(agent: Agent) -> tuple[Callable[[Any], Any],
+                                                Callable[[Any, jax.Array], jax.Array]]:
+    """``(policy, act_deterministic)`` of ``agent``: its own, or the whole state and its
+    ``act`` with ``deterministic=True`` where it gives none."""
+    if agent.policy is not None and agent.act_deterministic is not None:
+        return agent.policy, agent.act_deterministic
+    return (lambda state: state), (lambda state, obs: agent.act(state, obs,
+                                                                jax.random.PRNGKey(0), True))
 
 
 @dataclass

@@ -12,7 +12,9 @@ each worker, spinning on that number, steps its slice, writes its rows of the pa
 (:func:`~cuer_jax.envs.gym_env.pack`) and publishes the sequence number back. No pickling and
 no system call on this path; workers that found nothing to do for a while sleep in
 ``poll`` instead of spinning. Rare operations (reset, snapshot, restore, close) go through a
-pipe per worker. The flags rely on x86-64's store order (a worker's output rows become
+pipe per worker, and so does evaluation: each worker is sent its lanes' policies and runs
+its evaluation episodes to the end on its own (the policy on its CPU core,
+:meth:`~cuer_jax.envs.gym_env.EvalEnvs.run_lanes`), with no exchange per step. The flags rely on x86-64's store order (a worker's output rows become
 visible before its sequence number); elsewhere :func:`pool_workers` gives 0 (in process).
 """
 
@@ -30,7 +32,7 @@ import numpy as np
 
 from cuer_jax.envs import gym_env
 
-STEP, EVAL_STEP = 1, 2  # fast-path operations
+STEP = 1  # the fast-path operation
 SPIN_SECONDS = 0.005  # a worker idle for longer sleeps in poll (slower to wake) instead of spinning
 POLL_SECONDS = 0.0005
 
@@ -61,29 +63,21 @@ def _view(raw: Any, dtype: Any, shape: tuple[int, ...]) -> np.ndarray:
 class _Shared:
     """The pool's shared arrays (``multiprocessing.RawArray``; handed to workers at start)."""
 
-    def __init__(self, ctx: Any, num: int, eval_num: int, obs_dim: int, action_dim: int,
+    def __init__(self, ctx: Any, num: int, obs_dim: int, action_dim: int,
                  workers: int) -> None:
         self.raw = {
             "action": ctx.RawArray("f", max(num * action_dim, 1)),
             "packed": ctx.RawArray("f", max(num * (2 * obs_dim + 3), 1)),
-            "eval_action": ctx.RawArray("f", max(eval_num * action_dim, 1)),
-            "eval_active": ctx.RawArray("b", max(eval_num, 1)),
-            "eval_out": ctx.RawArray("d", max(eval_num * (obs_dim + 2), 1)),
             "sync": ctx.RawArray("q", 2 + workers),  # [seq, op, done seq per worker]
         }
-        self.shapes = (num, eval_num, obs_dim, action_dim, workers)
+        self.shapes = (num, obs_dim, action_dim, workers)
         self.attach()
 
     def attach(self) -> None:
-        num, eval_num, d, a, w = self.shapes
+        num, d, a, w = self.shapes
         self.action = _view(self.raw["action"], np.float32, (-1,))[:num * a].reshape(num, a)
         self.packed = _view(self.raw["packed"], np.float32, (-1,))[:num * (2 * d + 3)].reshape(
             num, 2 * d + 3)
-        self.eval_action = _view(self.raw["eval_action"], np.float32, (-1,))[
-            :eval_num * a].reshape(eval_num, a)
-        self.eval_active = _view(self.raw["eval_active"], np.int8, (-1,))[:eval_num]
-        self.eval_out = _view(self.raw["eval_out"], np.float64, (-1,))[
-            :eval_num * (d + 2)].reshape(eval_num, d + 2)  # [obs, reward, done]
         self.sync = _view(self.raw["sync"], np.int64, (2 + w,))
 
     def __getstate__(self) -> dict[str, Any]:
@@ -96,13 +90,18 @@ class _Shared:
 
 def _serve(conn: Any, shared: _Shared, index: int, spec: gym_env.EnvSpec,
            episode_length: int | None, train: tuple[int, int], evals: tuple[int, int],
-           seeds: Sequence[int]) -> None:
+           seeds: Sequence[int], lane_policy: Callable[[], gym_env.LanePolicy] | None,
+           per_lane: int) -> None:
     """A worker's loop: its slice of train envs and of evaluation envs."""
     lo, hi = train
     elo, ehi = evals
     try:
+        import jax  # the evaluation policy runs on this worker's CPU, never on an accelerator
+
+        jax.config.update("jax_platforms", "cpu")
         envs = gym_env.TrainEnvs(spec, hi - lo, seeds, episode_length) if hi > lo else None
-        eval_envs = gym_env.EvalEnvs(spec, ehi - elo, episode_length) if ehi > elo else None
+        eval_envs = gym_env.EvalEnvs(spec, ehi - elo, episode_length, lane_policy, per_lane,
+                                     elo) if ehi > elo else None
     except BaseException:  # noqa: BLE001 - reported to the main process, which raises
         conn.send(("error", traceback.format_exc()))
         return
@@ -115,11 +114,6 @@ def _serve(conn: Any, shared: _Shared, index: int, spec: gym_env.EnvSpec,
             try:
                 if int(sync[1]) == STEP and envs is not None:
                     shared.packed[lo:hi] = gym_env.pack(envs.step(shared.action[lo:hi]))
-                elif int(sync[1]) == EVAL_STEP and eval_envs is not None:
-                    active = shared.eval_active[elo:ehi].astype(bool)
-                    obs, reward, done = eval_envs.step(shared.eval_action[elo:ehi], active)
-                    out = shared.eval_out[elo:ehi]
-                    out[:, :-2], out[:, -2], out[:, -1] = obs, reward, done
             except BaseException:  # noqa: BLE001
                 conn.send(("error", traceback.format_exc()))
                 sync[done_at] = -seq
@@ -153,8 +147,8 @@ def _command(envs: Any, eval_envs: Any, command: str, arg: Any) -> Any:
         return None if envs is None else envs.snapshot()
     if command == "restore":
         return None if envs is None else envs.restore(arg)
-    if command == "eval_reset":
-        return None if eval_envs is None else eval_envs.reset(arg)
+    if command == "eval_lanes":
+        return None if eval_envs is None else eval_envs.run_lanes(*arg)
     raise ValueError(f"unknown env pool command {command!r}")
 
 
@@ -164,7 +158,9 @@ class EnvPool:
     (``train``/``evals`` below give them separately)."""
 
     def __init__(self, spec: gym_env.EnvSpec, num: int, reset_seeds: Sequence[int],
-                 episode_length: int | None, workers: int, eval_num: int = 0) -> None:
+                 episode_length: int | None, workers: int, eval_num: int = 0,
+                 lane_policy: Callable[[], gym_env.LanePolicy] | None = None,
+                 per_lane: int = 1) -> None:
         if len(reset_seeds) != num:
             raise ValueError(f"need {num} reset seeds, got {len(reset_seeds)}")
         self.spec, self.num, self.eval_num = spec, num, eval_num
@@ -172,7 +168,8 @@ class EnvPool:
         self.workers = max(1, min(workers, max(num, eval_num)))
         self.train_slices = _slices(num, self.workers)
         self.eval_slices = _slices(eval_num, self.workers)
-        self.shared = _Shared(ctx, num, eval_num, spec.obs_dim, spec.action_dim, self.workers)
+        self.per_lane = per_lane
+        self.shared = _Shared(ctx, num, spec.obs_dim, spec.action_dim, self.workers)
         self.seq = 0
         self.conns, self.procs = [], []
         try:
@@ -181,7 +178,7 @@ class EnvPool:
                 ours, theirs = ctx.Pipe()
                 proc = ctx.Process(target=_serve, daemon=True, name=f"cuer_jax-env-{k}", args=(
                     theirs, self.shared, k, spec, episode_length, (lo, hi), ev,
-                    list(reset_seeds[lo:hi])))
+                    list(reset_seeds[lo:hi]), lane_policy, per_lane))
                 proc.start()
                 theirs.close()
                 self.conns.append(ours)
@@ -266,19 +263,15 @@ class EnvPool:
         return np.concatenate(fresh).astype(np.float32, copy=False) if fresh else None
 
     # -- EvalEnvs' interface --------------------------------------------------------------
-    def eval_reset(self, reset_seeds: Sequence[int]) -> np.ndarray:
-        parts = [p for p in self._all("eval_reset", [list(reset_seeds[lo:hi])
-                                                     for lo, hi in self.eval_slices])
-                 if p is not None]
-        return np.concatenate(parts)
-
-    def eval_step(self, env_action: np.ndarray, active: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        self.shared.eval_action[:] = env_action
-        self.shared.eval_active[:] = active
-        self._fast(EVAL_STEP)
-        out = self.shared.eval_out
-        return (out[:, :-2].astype(np.float32), out[:, -2].copy(), out[:, -1] > 0)
+    def run_lanes(self, policies: Sequence[Any], reset_seeds: Sequence[int]
+                  ) -> tuple[np.ndarray, int]:
+        """:meth:`~cuer_jax.envs.gym_env.EvalEnvs.run_lanes` over all evaluation envs
+        (``policies``: one per lane), each worker running its slice to the end."""
+        k = self.per_lane
+        args = [(list(policies[lo // k:(hi - 1) // k + 1]) if hi > lo else [],
+                 list(reset_seeds[lo:hi])) for lo, hi in self.eval_slices]
+        parts = [p for p in self._all("eval_lanes", args) if p is not None]
+        return np.concatenate([r for r, _ in parts]), max(n for _, n in parts)
 
     def close(self) -> None:
         for k, conn in enumerate(self.conns):
@@ -299,31 +292,31 @@ class EnvPool:
 
 
 class PooledEval:
-    """:class:`~cuer_jax.envs.gym_env.EvalEnvs`' ``run`` on an :class:`EnvPool`'s
+    """:class:`~cuer_jax.envs.gym_env.EvalEnvs`' ``run_lanes`` on an :class:`EnvPool`'s
     evaluation envs."""
 
     def __init__(self, pool: EnvPool) -> None:
         self.pool, self.spec, self.num = pool, pool.spec, pool.eval_num
 
-    def run(self, policy: Callable[[np.ndarray], np.ndarray], reset_seeds: Sequence[int]
-            ) -> np.ndarray:
-        return gym_env.run_episodes(self.pool.eval_reset, self.pool.eval_step, policy,
-                                    reset_seeds, self.num)
+    def run_lanes(self, policies: Sequence[Any], reset_seeds: Sequence[int]
+                  ) -> tuple[np.ndarray, int]:
+        return self.pool.run_lanes(policies, reset_seeds)
 
     def close(self) -> None:  # the pool closes its workers
         pass
 
 
 def make_envs(spec: gym_env.EnvSpec, num: int, reset_seeds: Sequence[int], eval_num: int,
-              episode_length: int | None = None, workers: int | None = None
+              episode_length: int | None = None, workers: int | None = None,
+              lane_policy: Callable[[], gym_env.LanePolicy] | None = None, per_lane: int = 1
               ) -> tuple[Any, Any]:
-    """The train sub-envs (``TrainEnvs``' interface) and ``eval_num`` evaluation envs
-    (``EvalEnvs``' ``run``): in this process, or over worker processes (:class:`EnvPool`)
-    when ``workers`` (None: chosen from the CPUs, see :func:`pool_workers`) is at least 1.
-    Both give the same numbers."""
+    """The train sub-envs (``TrainEnvs``' interface) and ``eval_num`` lane-major evaluation
+    envs, ``per_lane`` per lane (``EvalEnvs``' ``run_lanes`` with ``lane_policy``): in this
+    process, or over worker processes (:class:`EnvPool`) when ``workers`` (None: chosen
+    from the CPUs, see :func:`pool_workers`) is at least 1. Both give the same numbers."""
     n = pool_workers(workers, max(num, eval_num))
     if n == 0:
         return (gym_env.TrainEnvs(spec, num, reset_seeds, episode_length),
-                gym_env.EvalEnvs(spec, eval_num, episode_length))
-    pool = EnvPool(spec, num, reset_seeds, episode_length, n, eval_num)
+                gym_env.EvalEnvs(spec, eval_num, episode_length, lane_policy, per_lane))
+    pool = EnvPool(spec, num, reset_seeds, episode_length, n, eval_num, lane_policy, per_lane)
     return pool, PooledEval(pool)

@@ -350,12 +350,53 @@ def run_episodes(reset: Callable[[Sequence[int]], np.ndarray],
     return returns
 
 
-class EvalEnvs:
-    """Separate env instances for evaluation: one episode on each of ``num`` envs."""
+LanePolicy = Callable[[Any, np.ndarray], np.ndarray]
+"""``(one lane's policy, observations float32 [K, obs_dim]) -> env actions [K, A]``: the
+deterministic policy of one lane, K its evaluation episodes; given the same policy and shape
+it must give each row's action from that row alone (a matmul's rows do), so that any slice
+of a lane's envs gets the actions the whole lane would."""
 
-    def __init__(self, spec: EnvSpec, num: int, episode_length: int | None = None) -> None:
+
+def lane_slice_policy(act: LanePolicy, policies: Sequence[Any], per_lane: int, first: int,
+                      num: int) -> Callable[[np.ndarray], np.ndarray]:
+    """``policy(obs [num, d]) -> env actions`` for envs ``first .. first + num - 1`` of
+    lane-major evaluation envs (``per_lane`` per lane); ``policies`` are the lanes those envs
+    belong to, in order. Each lane's call gets its full ``[per_lane, d]`` block (rows of
+    other slices zero), so the result does not depend on where the slice starts."""
+    lanes = range(first // per_lane, (first + num - 1) // per_lane + 1)
+    if len(policies) != len(lanes):
+        raise ValueError(f"envs {first}..{first + num - 1} are of {len(lanes)} lanes, "
+                         f"got {len(policies)} policies")
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        out = None
+        for lane, params in zip(lanes, policies, strict=True):
+            lo, hi = max(first, lane * per_lane), min(first + num, (lane + 1) * per_lane)
+            block = np.zeros((per_lane, obs.shape[1]), np.float32)
+            block[lo - lane * per_lane:hi - lane * per_lane] = obs[lo - first:hi - first]
+            action = np.asarray(act(params, block))
+            if out is None:
+                out = np.zeros((num, action.shape[1]), action.dtype)
+            out[lo - first:hi - first] = action[lo - lane * per_lane:hi - lane * per_lane]
+        return out
+
+    return policy
+
+
+class EvalEnvs:
+    """Separate env instances for evaluation: one episode on each of ``num`` envs.
+
+    With ``lane_policy`` (a picklable ``() -> LanePolicy``, built on first use) these are envs
+    ``first ..`` of lane-major evaluation envs, ``per_lane`` per lane, and :meth:`run_lanes`
+    runs each lane's deterministic policy on them."""
+
+    def __init__(self, spec: EnvSpec, num: int, episode_length: int | None = None,
+                 lane_policy: Callable[[], LanePolicy] | None = None, per_lane: int = 1,
+                 first: int = 0) -> None:
         self.spec, self.num = spec, num
         self.envs = [_make_one(spec.env_id, episode_length) for _ in range(num)]
+        self.lane_policy, self.per_lane, self.first = lane_policy, per_lane, first
+        self._act: LanePolicy | None = None
 
     def reset(self, reset_seeds: Sequence[int]) -> np.ndarray:
         """Reset env i with seed ``reset_seeds[i]`` -> observations ``[num, obs_dim]`` float32."""
@@ -378,6 +419,23 @@ class EvalEnvs:
         """Undiscounted return of one episode per env, float64 ``[num]`` (see
         :func:`run_episodes`)."""
         return run_episodes(self.reset, self.step, policy, reset_seeds, self.num)
+
+    def run_lanes(self, policies: Sequence[Any], reset_seeds: Sequence[int]
+                  ) -> tuple[np.ndarray, int]:
+        """:meth:`run` with each lane's policy (``policies``: the lanes of these envs, in
+        order) -> (returns float64 ``[num]``, policy steps taken: the longest episode)."""
+        if self.lane_policy is None:
+            raise ValueError("these evaluation envs were made without a lane policy")
+        if self._act is None:
+            self._act = self.lane_policy()
+        policy = lane_slice_policy(self._act, policies, self.per_lane, self.first, self.num)
+        calls = []
+
+        def counted(obs: np.ndarray) -> np.ndarray:
+            calls.append(1)
+            return policy(obs)
+
+        return self.run(counted, reset_seeds), len(calls)
 
     def close(self) -> None:
         for env in self.envs:
