@@ -14,8 +14,10 @@ no system call on this path; workers that found nothing to do for a while sleep 
 ``poll`` instead of spinning. Rare operations (reset, snapshot, restore, close) go through a
 pipe per worker, and so does evaluation: each worker is sent its lanes' policies and runs
 its evaluation episodes to the end on its own (the policy on its CPU core,
-:meth:`~cuer_jax.envs.gym_env.EvalEnvs.run_lanes`), with no exchange per step. The flags rely on x86-64's store order (a worker's output rows become
-visible before its sequence number); elsewhere :func:`pool_workers` gives 0 (in process).
+:meth:`~cuer_jax.envs.gym_env.EvalEnvs.run_lanes`), with no exchange per step.
+
+The flags rely on x86-64's store order (a worker's output rows become visible before its
+sequence number); elsewhere :func:`pool_workers` gives 0 (in process).
 """
 
 from __future__ import annotations
