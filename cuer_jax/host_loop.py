@@ -324,8 +324,8 @@ TRAIN_STREAM, EVAL_STREAM = 0, 1
 
 
 def lane_policy(config: TrainConfig) -> gym_env.LanePolicy:
-    """One lane's evaluation policy for ``config``'s program, on the host's CPU: ``(the lane's
-    Agent.policy, obs [K, d]) -> env action [K, A]`` (NumPy). Env workers build it from a
+    """One lane's evaluation policy for ``config``'s program, on the host's CPU: ``the lane's
+    Agent.policy -> (obs [K, d] -> env action [K, A])`` (NumPy). Env workers build it from a
     pickled ``functools.partial(lane_policy, config)``, so it depends on nothing else."""
     spec = gym_env.env_spec(config.env.name, config.env.episode_length)
     _, act = deterministic_policy(build_agent(config, spec.obs_dim, spec.action_dim))
@@ -333,10 +333,11 @@ def lane_policy(config: TrainConfig) -> gym_env.LanePolicy:
     cpu = jax.devices("cpu")[0]
     act_env = jax.jit(lambda policy, obs: gym_env.rescale_action(act(policy, obs), bounds))
 
-    def run(policy: Any, obs: np.ndarray) -> np.ndarray:
-        return np.asarray(act_env(jax.device_put(policy, cpu), jax.device_put(obs, cpu)))
+    def bind(policy: Any) -> Callable[[np.ndarray], np.ndarray]:
+        on_cpu = jax.device_put(policy, cpu)  # committed: the NumPy obs follows it there
+        return lambda obs: np.asarray(act_env(on_cpu, obs))
 
-    return run
+    return bind
 
 
 def evaluate(agent: Agent, agent_state: Any, eval_envs: Any, plan: RunPlan,

@@ -135,6 +135,6 @@ def test_lane_policy_is_the_agents_deterministic_action(algo: str) -> None:
     obs = np.random.default_rng(0).normal(size=(4, spec.obs_dim)).astype(np.float32)
     want = gym_env.rescale_action(np.asarray(agent.act(state, obs, jax.random.PRNGKey(0), True)),
                                   spec.bounds)
-    got = host_loop.lane_policy(cfg)(jax.device_get(agent.policy(state)), obs)
+    got = host_loop.lane_policy(cfg)(jax.device_get(agent.policy(state)))(obs)
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
     assert got.shape == (4, spec.action_dim)

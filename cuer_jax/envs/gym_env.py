@@ -350,14 +350,14 @@ def run_episodes(reset: Callable[[Sequence[int]], np.ndarray],
     return returns
 
 
-LanePolicy = Callable[[Any, np.ndarray], np.ndarray]
-"""``(one lane's policy, observations float32 [K, obs_dim]) -> env actions [K, A]``: the
-deterministic policy of one lane, K its evaluation episodes; given the same policy and shape
-it must give each row's action from that row alone (a matmul's rows do), so that any slice
-of a lane's envs gets the actions the whole lane would."""
+LanePolicy = Callable[[Any], Callable[[np.ndarray], np.ndarray]]
+"""``one lane's policy -> (observations float32 [K, obs_dim] -> env actions [K, A])``: the
+deterministic policy of one lane (bound once per evaluation), K its evaluation episodes; it
+must give each row's action from that row alone (a matmul's rows do), so that any slice of a
+lane's envs gets the actions the whole lane would."""
 
 
-def lane_slice_policy(act: LanePolicy, policies: Sequence[Any], per_lane: int, first: int,
+def lane_slice_policy(bind: LanePolicy, policies: Sequence[Any], per_lane: int, first: int,
                       num: int) -> Callable[[np.ndarray], np.ndarray]:
     """``policy(obs [num, d]) -> env actions`` for envs ``first .. first + num - 1`` of
     lane-major evaluation envs (``per_lane`` per lane); ``policies`` are the lanes those envs
@@ -367,14 +367,18 @@ def lane_slice_policy(act: LanePolicy, policies: Sequence[Any], per_lane: int, f
     if len(policies) != len(lanes):
         raise ValueError(f"envs {first}..{first + num - 1} are of {len(lanes)} lanes, "
                          f"got {len(policies)} policies")
+    acts = [bind(params) for params in policies]
 
     def policy(obs: np.ndarray) -> np.ndarray:
         out = None
-        for lane, params in zip(lanes, policies, strict=True):
+        for lane, act in zip(lanes, acts, strict=True):
             lo, hi = max(first, lane * per_lane), min(first + num, (lane + 1) * per_lane)
-            block = np.zeros((per_lane, obs.shape[1]), np.float32)
-            block[lo - lane * per_lane:hi - lane * per_lane] = obs[lo - first:hi - first]
-            action = np.asarray(act(params, block))
+            if hi - lo == per_lane:  # the whole lane
+                block = obs[lo - first:hi - first]
+            else:
+                block = np.zeros((per_lane, obs.shape[1]), np.float32)
+                block[lo - lane * per_lane:hi - lane * per_lane] = obs[lo - first:hi - first]
+            action = np.asarray(act(block))
             if out is None:
                 out = np.zeros((num, action.shape[1]), action.dtype)
             out[lo - first:hi - first] = action[lo - lane * per_lane:hi - lane * per_lane]
