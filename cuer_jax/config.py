@@ -52,6 +52,12 @@ class EnvConfig:
     # Gymnasium host loop: each step's env output and action pass through pinned host memory,
     # moved by the jitted step itself (for a GPU's copies); the same numbers either way
     host_pinned: bool = False
+    # Gymnasium host loop: whether an iteration's gradient steps run on the device while the
+    # envs step the next action: off (the action waits for them, the jitted loop's order) |
+    # exact (only where they leave the policy as it is: TD3's critic-only steps; the same
+    # trajectory) | lagged (always: the action comes from the parameters before the
+    # iteration's steps, one update behind)
+    host_overlap: str = "off"
 
 
 @dataclass
@@ -352,6 +358,7 @@ def upgrade(data: dict) -> dict:
     return data
 
 
+HOST_OVERLAP = ("off", "exact", "lagged")  # env.host_overlap
 INT32_MAX = 2**31 - 1  # env steps, slots, quotas and counters are int32 on the device
 SEED_MAX = 2**32 - 1  # jax.random.PRNGKey keeps 32 bits of the seed
 # Integer keys of TrainConfig (and its sections) that may be 0; every other integer key is a
@@ -474,6 +481,9 @@ def validate(c: TrainConfig) -> None:
 
     need(c.env.resets in RESET_MODES,
          f"env.resets must be one of {', '.join(RESET_MODES)}, got {c.env.resets!r}")
+    need(c.env.host_overlap in HOST_OVERLAP,
+         f"env.host_overlap must be one of {', '.join(HOST_OVERLAP)}, got "
+         f"{c.env.host_overlap!r}")
     _validate_gym_env(c.env)
     from cuer_jax.envs import check_env, uses_host_loop
 
@@ -482,6 +492,9 @@ def validate(c: TrainConfig) -> None:
             check_env(c.env.name, c.env.backend)
         except ValueError as err:
             raise ConfigError(f"env: {err} (config keys env.name, env.backend)") from None
+        need(c.env.host_overlap == EnvConfig.host_overlap,
+             f"env.host_overlap={c.env.host_overlap} is a setting of the Gymnasium host loop; "
+             f"{c.env.name} runs in the jitted loop: drop it")
     if c.sweep:
         sweep.check(c, validate)  # every value point is validated as the run it equals
 

@@ -70,6 +70,10 @@ class HostTrainer(NamedTuple):
     begin: Callable[[TrainState, Array], tuple[TrainState, Array]]  # (state, obs [E, d])
     warmup_step: Callable[[TrainState, Array], tuple[TrainState, Array]]  # (state, packed)
     train_step: Callable[..., tuple[TrainState, Array]]  # (state, packed, grad_steps=None)
+    # env.host_overlap's pair: the next action from the state before the gradient steps,
+    # then train_step with that action given: (state, packed, action, grad_steps=None)
+    train_act: Callable[[TrainState, Array], tuple[Array, Array]]  # -> (action, env action)
+    train_step_given: Callable[..., TrainState]
     summarise_warmup: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
     summarise_train: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
     agent: Agent
@@ -131,8 +135,17 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         env = state.env._replace(obs=obs.astype(jnp.float32), action=action)
         return state._replace(env=env, key=key), gym_env.rescale_action(action, bounds)
 
-    def step(state: TrainState, packed: Array, learn: bool, grad_steps: Array | None = None
-             ) -> tuple[TrainState, Array]:
+    def train_act(state: TrainState, packed: Array) -> tuple[Array, Array]:
+        """The training action for the envs' new observations, chosen from ``state`` as it
+        is before :func:`step` (the same key as ``step`` would use)."""
+        _, k_act, _ = jax.random.split(state.key, 3)
+        action = choose(state, gym_env.unpack(packed, d).obs, k_act, False)
+        return action, gym_env.rescale_action(action, bounds)
+
+    def step(state: TrainState, packed: Array, learn: bool, grad_steps: Array | None = None,
+             action: Array | None = None) -> tuple[TrainState, Array]:
+        """Store (warm-up) or learn from the step's transitions, then choose the next action
+        (``action``: already chosen, by :func:`train_act`)."""
         chex.assert_shape(packed, (e, 2 * d + 3))
         host = gym_env.unpack(packed, d)
         env = state.env
@@ -150,7 +163,8 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         else:
             state = learner.store(state, transition)
         sums = {k: v + per_iter[k] if k in per_iter else v for k, v in env.sums.items()}
-        action = choose(state, host.obs, k_act, not learn)
+        if action is None:
+            action = choose(state, host.obs, k_act, not learn)
         env = HostEnvState(host.obs, action, jnp.where(done > 0, 0.0, running), sums,
                            env.iters + 1)
         return state._replace(env=env), gym_env.rescale_action(action, bounds)
@@ -168,6 +182,8 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         init=init, begin=begin,
         warmup_step=lambda s, p: step(s, p, False),
         train_step=lambda s, p, n=None: step(s, p, True, n),
+        train_act=train_act,
+        train_step_given=lambda s, p, a, n=None: step(s, p, True, n, a)[0],
         summarise_warmup=lambda s: summarise(s, False),
         summarise_train=lambda s: summarise(s, True),
         agent=agent, learner=learner, spec=spec,
@@ -188,6 +204,12 @@ class CompiledHost(NamedTuple):
     summarise_train: Callable
     pack: Callable
     unpack: Callable
+    train_act: Callable  # (packed state, env output) -> (action, env action), not donated
+    train_step_given: Callable  # (packed state, env output, action) -> packed state
+    put: Callable  # an env output onto the device (or into pinned host memory), once
+    overlap: str = "off"  # env.host_overlap
+    update_period: int = 1  # the agent's
+    grad_steps: int = 1  # G per iteration
 
 
 class PackedState(NamedTuple):
@@ -266,9 +288,10 @@ class StatePacker:
 
 
 def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LEAF,
-                 pinned: bool = False) -> CompiledHost:
+                 pinned: bool = False, overlap: str = "off") -> CompiledHost:
     """The jitted functions; ``template`` is the vmapped state's shape (:func:`state_template`
-    or ``jax.eval_shape`` of ``init``); ``small_leaf``: see :class:`PackedState`.
+    or ``jax.eval_shape`` of ``init``); ``small_leaf``: see :class:`PackedState`;
+    ``overlap``: ``env.host_overlap`` (:func:`overlapped`).
 
     ``pinned`` (``env.host_pinned``) places each step's env output and action in pinned host
     memory, and the step moves them to and from the device itself: a GPU then copies them
@@ -280,23 +303,28 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
     def donated(fn: Callable) -> Callable:
         return jax.jit(jax.vmap(fn), donate_argnums=0)
 
-    def host_io(fn: Callable) -> Callable:
-        """``fn(state, host) -> (state, host_out)`` jitted, the state donated; with ``pinned``,
-        ``host`` (NumPy) is put in pinned host memory first, and both host arrays are moved
-        by the program."""
+    def host_io(fn: Callable, donate: bool = True, host_out: tuple[bool, ...] = (False, True),
+                rest: int = 0) -> Callable:
+        """``fn(state, host, *rest) -> outputs`` jitted (the state donated if ``donate``);
+        with ``pinned``, ``host`` (NumPy) is put in pinned host memory first, and it and the
+        outputs marked in ``host_out`` are moved by the program."""
+        donated_args = (0,) if donate else ()
         if not pinned:
-            return jax.jit(fn, donate_argnums=0)
+            return jax.jit(fn, donate_argnums=donated_args)
 
-        def moved(first: Any, host: Array) -> Any:
-            return fn(first, jax.device_put(host, on_device))
+        def moved(first: Any, host: Array, *more: Any) -> Any:
+            return fn(first, jax.device_put(host, on_device), *more)
 
-        jitted = jax.jit(moved, donate_argnums=0, in_shardings=(on_device, on_host),
-                         out_shardings=(on_device, on_host))
+        outs = tuple(on_host if h else on_device for h in host_out)
+        jitted = jax.jit(moved, donate_argnums=donated_args,
+                         in_shardings=(on_device, on_host, *(on_device,) * rest),
+                         out_shardings=outs if len(outs) > 1 else outs[0])
 
-        def call(first: Any, host: np.ndarray) -> Any:
-            return jitted(first, jax.device_put(host, on_host))
+        def call(first: Any, host: np.ndarray, *more: Any) -> Any:
+            return jitted(first, jax.device_put(host, on_host), *more)
 
-        call.lower = lambda first, host: jitted.lower(first, jax.device_put(host, on_host))
+        call.lower = lambda first, host, *more: jitted.lower(
+            first, jax.device_put(host, on_host), *more)
         return call
 
     def packed_step(step: Callable) -> Callable:
@@ -305,18 +333,32 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
             return packer.pack(state), action
         return host_io(run)
 
+    # Seeds run in lockstep: seed 0's grad-step count, unbatched, fixes the agent's update
+    # schedule while tracing (see loop.vmap_train_chunk).
+    def train_act(packed: PackedState, host: Array) -> tuple[Array, Array]:
+        return jax.vmap(trainer.train_act)(packer.unpack(packed), host)
+
+    def train_step_given(packed: PackedState, host: Array, action: Array) -> PackedState:
+        state = packer.unpack(packed)
+        return packer.pack(jax.vmap(trainer.train_step_given, in_axes=(0, 0, 0, None))(
+            state, host, action, state.grad_steps[0]))
+
+    agent = trainer.agent
     return CompiledHost(
         init=jax.jit(map_seeds(trainer.init)),
         begin=donated(trainer.begin),
         warmup_step=packed_step(jax.vmap(trainer.warmup_step)),
-        # Seeds run in lockstep: seed 0's grad-step count, unbatched, fixes the agent's update
-        # schedule while tracing (see loop.vmap_train_chunk).
         train_step=packed_step(lambda s, p: jax.vmap(trainer.train_step, in_axes=(0, 0, None))(
             s, p, s.grad_steps[0])),
+        train_act=host_io(train_act, donate=False),
+        train_step_given=host_io(train_step_given, host_out=(False,), rest=1),
         summarise_warmup=donated(trainer.summarise_warmup),
         summarise_train=donated(trainer.summarise_train),
         pack=packer.pack_on_host,
         unpack=packer.unpack_on_host,
+        put=(lambda x: jax.device_put(x, on_host)) if pinned else jax.device_put,
+        overlap=overlap, update_period=agent.update_period,
+        grad_steps=trainer.learner.grad_steps,
     )
 
 
@@ -354,24 +396,48 @@ def evaluate(agent: Agent, agent_state: Any, eval_envs: Any, plan: RunPlan,
     return returns.reshape(s, k).astype(np.float32), steps
 
 
+def overlapped(mode: str, update_period: int, grad_steps: int, first_grad_step: int,
+               iters: int) -> list[bool]:
+    """For each of ``iters`` training iterations from agent step ``first_grad_step``: whether
+    its ``grad_steps`` gradient steps run while the envs step (``env.host_overlap``). ``exact``
+    overlaps an iteration none of whose steps is at phase 0 of the agent's ``update_period``
+    (those leave the policy as it is: ``Agent.update_period``); ``lagged`` overlaps all."""
+    if mode == "lagged":
+        return [True] * iters
+    if mode == "off" or update_period == 1:
+        return [False] * iters
+    return [all((first_grad_step + i * grad_steps + j) % update_period
+                for j in range(grad_steps)) for i in range(iters)]
+
+
 def iterate(fns: CompiledHost, learn: bool, state: TrainState, action: np.ndarray,
             envs: Any, iters: int, seeds: int, num_envs: int
             ) -> tuple[TrainState, np.ndarray, float, float]:
     """``iters`` host-loop iterations (warm-up steps, or training steps if ``learn``): env
-    step + pack (host), then one jitted call.
+    step + pack (host), then one jitted call, or with ``fns.overlap`` (:func:`overlapped`) two:
+    the next action first, then the gradient steps, which run while the envs step.
 
     ``action`` [S*E, A] is in the env's bounds. Returns the state, the next action and the
-    seconds spent in the env step (with packing) and in the jitted call (with the wait for
-    the action, so the device's compute is all counted there)."""
+    seconds spent in the env step (with packing) and in the jitted calls (with the wait for
+    the action, so the device's compute is counted there unless it overlaps the envs)."""
     step_fn = fns.train_step if learn else fns.warmup_step
     env_seconds = device_seconds = 0.0
     action_dim = action.shape[-1]
+    split = [False] * iters
+    if learn and fns.overlap != "off":
+        first = int(np.asarray(jax.device_get(state.grad_steps))[0])
+        split = overlapped(fns.overlap, fns.update_period, fns.grad_steps, first, iters)
     packed_state = fns.pack(state)
-    for _ in range(iters):
+    for overlap in split:
         t0 = time.perf_counter()
         packed = envs.step_packed(action).reshape(seeds, num_envs, -1)
         t1 = time.perf_counter()
-        packed_state, action = step_fn(packed_state, packed)
+        if overlap:
+            packed = fns.put(packed)
+            policy_action, action = fns.train_act(packed_state, packed)
+            packed_state = fns.train_step_given(packed_state, packed, policy_action)
+        else:
+            packed_state, action = step_fn(packed_state, packed)
         action = np.asarray(action).reshape(seeds * num_envs, action_dim)
         env_seconds += t1 - t0
         device_seconds += time.perf_counter() - t1
@@ -459,7 +525,8 @@ def collector(plan: RunPlan):
     s, e = plan.local_lanes, config.env.num_envs
     trainer = make_host_train(plan.program)  # swept keys: see cuer_jax.sweep
     template = jax.eval_shape(map_seeds(trainer.init), plan.keys())
-    fns = compile_host(trainer, template, pinned=config.env.host_pinned)
+    fns = compile_host(trainer, template, pinned=config.env.host_pinned,
+                       overlap=config.env.host_overlap)
     opened: dict[str, Any] = {}  # the envs, once start made them
 
     def open_run(restored: Restored | None) -> HostCarry:

@@ -105,16 +105,23 @@ def test_worker_count_is_chosen_from_the_cpus(monkeypatch) -> None:
     assert env_pool.pool_workers(None, 18) == 0  # 3 CPUs: in process
 
 
-def test_host_loop_run_is_the_same_with_the_pool_and_pinned_transfers() -> None:
-    """Worker processes (env.host_workers) and pinned host memory for the step's inputs and
-    outputs (env.host_pinned, the default on a GPU) change where things run, not the numbers."""
+def test_host_loop_run_is_the_same_with_the_pool_pinned_transfers_and_exact_overlap() -> None:
+    """Worker processes (env.host_workers), pinned host memory for the step's inputs and
+    outputs (env.host_pinned) and TD3's critic-only steps overlapping the env step
+    (env.host_overlap=exact) change where and when things run, not the numbers; a lagged
+    overlap acts one update behind once learning starts."""
     base = ["env=pendulum_v1", "seeds=2", "env.num_envs=2", "warmup_steps=100",
             "log_every=50", "eval_every=100", "total_steps=150", "algo.hidden_sizes=[8,8]",
             "batch_size=16", "buffer_capacity=500", "eval_episodes=2", "progress=false",
             "tensorboard=false", "env.episode_length=40"]
-    runs = [driver.run(C.load([*base, f"env.host_workers={w}", f"env.host_pinned={p}"]))
-            for w, p in ((0, "false"), (3, "true"))]
-    (state_a, hist_a), (state_b, hist_b) = runs
+    runs = [driver.run(C.load([*base, f"env.host_workers={w}", f"env.host_pinned={p}",
+                               f"env.host_overlap={o}"]))
+            for w, p, o in ((0, "false", "off"), (3, "true", "exact"), (0, "false", "lagged"))]
+    (state_a, hist_a), (state_b, hist_b), (state_c, hist_c) = runs
+    warmup, train = hist_c[:2], hist_c[2:]  # 100 warm-up steps in chunks of 50
+    for (m_a, _), (m_c, _) in zip(hist_a[:2], warmup, strict=True):
+        np.testing.assert_array_equal(m_a["reward_mean"], m_c["reward_mean"])
+    assert not np.array_equal(hist_a[2][0]["reward_mean"], train[0][0]["reward_mean"])
     for (m_a, r_a), (m_b, r_b) in zip(hist_a, hist_b, strict=True):
         assert (r_a is None) == (r_b is None)
         if r_a is not None:

@@ -311,6 +311,23 @@ def test_reset_modes_are_refused_for_gymnasium_envs() -> None:
         C.load(["env=pendulum_v1", "env.resets=lazy", *TINY])
 
 
+def test_host_overlap_is_a_host_loop_setting_with_three_modes() -> None:
+    with pytest.raises(C.ConfigError, match="env.host_overlap must be one of off, exact, "
+                                            "lagged, got 'always'"):
+        C.load(["env=pendulum_v1", "env.host_overlap=always", *TINY])
+    with pytest.raises(C.ConfigError, match="env.host_overlap=exact is a setting of the "
+                                            "Gymnasium host loop; pendulum runs in the jitted"):
+        C.load(["env=pendulum", "env.host_overlap=exact"])
+    # exact: iterations with no step at phase 0 of TD3's policy delay (2), G steps each
+    assert host_loop.overlapped("exact", 2, 1, 0, 4) == [False, True, False, True]
+    assert host_loop.overlapped("exact", 2, 1, 7, 2) == [True, False]  # from step 7
+    assert host_loop.overlapped("exact", 3, 2, 0, 4) == [False, False, True, False]
+    assert host_loop.overlapped("exact", 2, 2, 0, 3) == [False] * 3  # G = 2: every one acts
+    assert host_loop.overlapped("exact", 1, 1, 0, 2) == [False] * 2  # SAC: every step acts
+    assert host_loop.overlapped("lagged", 1, 1, 0, 2) == [True] * 2
+    assert host_loop.overlapped("off", 2, 1, 0, 2) == [False] * 2
+
+
 def test_missing_extra_names_the_install(monkeypatch) -> None:
     real = gym_env.importlib.import_module
 
