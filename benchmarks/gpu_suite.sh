@@ -19,6 +19,8 @@
 #                                             MuJoCo's C step, threads) gym_loop (the Gymnasium
 #                                             host loop at 1, 6, 18 lanes, Hopper-v4, 1M buffers)
 #                                             gym_loop_cmdbuf (the same, command buffers on)
+#                                             gym_modes (18 lanes under MODES: pinned transfers,
+#                                             gradient steps overlapping the env step)
 #                                             gym_loop_x3 (uniform, PER, CUER x 6 seeds: three
 #                                             processes sharing the card) host_call
 #                                             host_call_cmdbuf (benchmarks/host_call.py: the
@@ -154,6 +156,18 @@ for stage in "$@"; do
             run_root=/tmp/study launcher=local launcher.workers=3 'launcher.gpus=[0,0,0]' ${EXTRA:-} \
             > "$OUT/study_$task.log" 2>&1; echo "=== study rc=$? $((SECONDS - t0)) s"; tail -4 "$OUT/study_$task.log"
           tar czf "$OUT/study_$task.tar.gz" -C /tmp/study --exclude=checkpoints --exclude=tb . ;;
+    gym_modes)  # the host loop at SEEDS (18) lanes, Hopper-v4, under each of MODES: pinned
+          # transfers (env.host_pinned) and the gradient steps overlapping the env step
+          # (env.host_overlap), one process each, the first the default
+          for mode in ${MODES:-off plain+exact pinned pinned+exact pinned+lagged}; do
+            over="env.host_pinned=false env.host_overlap=off"
+            case $mode in *pinned*) over="env.host_pinned=true env.host_overlap=off" ;; esac
+            case $mode in *exact) over="${over% *} env.host_overlap=exact" ;;
+                          *lagged) over="${over% *} env.host_overlap=lagged" ;; esac
+            run gym_modes_${mode/+/_} ${LIMIT:-140} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-18} \
+              --workers ${WORKERS:-null} --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} \
+              algo=${ALGO:-td3} buffer_capacity=1000000 eval_episodes=5 $over ${EXTRA:-}
+          done ;;
     gym_loop_x3)  # uniform, PER, CUER x 6 seeds as three processes sharing the card, 5-6
           # CPUs each (taskset), timed over the same window (--barrier)
           samplers=(uniform per cuer); cores=(0-4 5-9 10-15); bar=/tmp/gym_loop_x3_$$

@@ -42,7 +42,7 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
     cfg = C.load([*BASE, f"seeds={seeds}", *overrides])
     trainer = host_loop.make_host_train(cfg)
     fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)),
-                                 pinned=cfg.env.host_pinned)
+                                 pinned=cfg.env.host_pinned, overlap=cfg.env.host_overlap)
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
     rows = []
     for w in workers:

@@ -132,7 +132,8 @@ class Agent(NamedTuple):
         update_period: the schedule's period in update calls (TD3: ``policy_delay``; SAC: 1,
             every update is the same). Phase 0 may differ from the others; phases 1 ..
             ``update_period - 1`` must be one and the same update (TD3: critic only), which
-            the learner relies on to trace fewer copies of it.
+            the learner relies on to trace fewer copies of it, and must leave ``policy(state)``
+            as it is, which the host loop's ``env.host_overlap=exact`` relies on.
         with_hyper: ``(state, {name: value}) -> state`` with those ``state.hyper`` fields
             set, and whatever they initialise (SAC's ``log_alpha`` from ``init_alpha``);
             only right on a freshly initialised state (a swept run's lanes).
