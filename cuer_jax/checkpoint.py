@@ -173,10 +173,17 @@ def first_nonfinite(named: dict[str, Any]) -> tuple[int, str] | None:
 
 # ----------------------------------------------------------------------------- resume rules
 
+def results_keys(flat: dict[str, Any]) -> dict[str, Any]:
+    """A dotted config without the keys that cannot change the results: those of
+    :data:`RESUME_ALLOWED` and :data:`RESUME_IGNORED`, and ``paper.*`` (a record of the
+    protocol the config follows)."""
+    return {k: v for k, v in flat.items()
+            if k not in RESUME_ALLOWED + RESUME_IGNORED and not k.startswith("paper.")}
+
+
 def relevant_config(config: TrainConfig) -> dict[str, Any]:
     """Dotted ``key: value`` of every config key that can change the results."""
-    flat = _flat(as_dict(config))
-    return {k: v for k, v in flat.items() if k not in RESUME_ALLOWED + RESUME_IGNORED}
+    return results_keys(_flat(as_dict(config)))
 
 
 def fingerprint(config: TrainConfig) -> str:
@@ -218,9 +225,7 @@ def check_resumable(stored: TrainConfig, new: TrainConfig, run_dir: Path) -> Non
     """Refuse a resume whose config differs from the stored one outside the allowed keys."""
     old, cur = _flat(as_dict(stored)), _flat(as_dict(new))
     allowed = allowed_on_resume(stored)
-    skip = set(RESUME_ALLOWED) | set(RESUME_IGNORED)
-    diff = differing_keys({k: v for k, v in old.items() if k not in skip},
-                          {k: v for k, v in cur.items() if k not in skip})
+    diff = differing_keys(results_keys(old), results_keys(cur))
     if stored.sampler.name == "per" and stored.total_steps != new.total_steps:
         diff.append(f"total_steps ({stored.total_steps} -> {new.total_steps}; PER anneals "
                     "beta over total_steps)")
@@ -498,9 +503,9 @@ class Checkpoints:
         missing = {"fingerprint", "config", "layout", "checksums", "progress"} - set(meta)
         if missing:
             raise self._corrupted(step, f"its metadata lacks {', '.join(sorted(missing))}")
-        if meta["fingerprint"] != fingerprint(config) and (
-                upgraded_record(meta["config"]) != relevant_config(config)):
-            diff = differing_keys(upgraded_record(meta["config"]), relevant_config(config))
+        stored = results_keys(upgraded_record(meta["config"]))  # older ones held paper.*
+        if meta["fingerprint"] != fingerprint(config) and stored != relevant_config(config):
+            diff = differing_keys(stored, relevant_config(config))
             raise CheckpointError(f"{where} was written by a different run: its config differs "
                                   f"from {config_path(self.run_dir)} in "
                                   f"{', '.join(diff) or 'the fingerprint'}; it does not belong "

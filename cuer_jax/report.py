@@ -86,6 +86,7 @@ class Run(NamedTuple):
     random_return: float  # mean training-episode return during the random warm-up (NaN: none)
     counters: dict[str, np.ndarray] | None  # replay_counters.npz: use_count [S, M], ...
     settings: dict[str, Any] = {}  # SETTINGS keys of its config.yaml (key -> value)
+    thesis_says: str = ""  # paper.thesis_says of its config: the thesis's claim on this cell
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -385,7 +386,8 @@ def load_run(run_dir: Path) -> Run:
                config.buffer_capacity, config.total_steps, is_finished(run_dir),
                np.asarray(steps), returns, np.asarray(chunks), diags,
                float(np.mean(warm)) if warm else math.nan, load_counters(run_dir),
-               {k: OmegaConf.select(OmegaConf.structured(config), k) for k in SETTINGS})
+               {k: OmegaConf.select(OmegaConf.structured(config), k) for k in SETTINGS},
+               str((config.paper or {}).get("thesis_says", "")))
 
 
 def load_runs(run_dir: Path) -> list[Run]:
@@ -657,7 +659,10 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
         md.append("| " + " | ".join(row) + " |")
     md.append("")
 
-    md += efficiency_lines(tasks, order, cells, scores, reps, seed)
+    aucs = {n: np.stack([area_under_curve(cells[(t, n)].returns, cells[(t, n)].eval_steps)
+                         for t in tasks], axis=1) for n in order}
+    md += efficiency_lines(tasks, order, cells, scores, aucs, reps, seed)
+    md += per_task_lines(tasks, order, cells, scores, aucs, reps, seed)
 
     finals = np.concatenate([scores[n] for n in order])
     warmup_returns = [[cells[(t, n)].random_return for n in order] for t in tasks]
@@ -747,11 +752,11 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
 
 
 def efficiency_lines(tasks: Sequence[str], order: Sequence[str], cells: dict,
-                     scores: dict[str, np.ndarray], reps: int, seed: int) -> list[str]:
-    """The sample-efficiency table: area under the curve (IQM over seeds with its bootstrap
-    interval) and env steps to a threshold per task and sampler."""
-    aucs = {n: np.stack([area_under_curve(cells[(t, n)].returns, cells[(t, n)].eval_steps)
-                         for t in tasks], axis=1) for n in order}
+                     scores: dict[str, np.ndarray], aucs: dict[str, np.ndarray], reps: int,
+                     seed: int) -> list[str]:
+    """The sample-efficiency table: area under the curve (``aucs`` label -> [S, tasks]; IQM
+    over seeds with its bootstrap interval) and env steps to a threshold per task and
+    sampler."""
     per_task = {t: interval_estimates({n: aucs[n][:, [k]] for n in order}, reps, seed)
                 for k, t in enumerate(tasks)}
     # A level every sampler reaches on average by the end: the lowest sampler mean final score.
@@ -778,6 +783,53 @@ def efficiency_lines(tasks: Sequence[str], order: Sequence[str], cells: dict,
                         else "never ")
                        + f"({reached.size}/{hit.size})")
         md.append("| " + " | ".join(row) + " |")
+    return [*md, ""]
+
+
+def verdict(other: str, low: float, high: float) -> str:
+    """What a 95% interval of P(cuer > ``other``) says: ahead of, behind or level with."""
+    if low > 0.5:
+        return f"ahead of {other}"
+    if high < 0.5:
+        return f"behind {other}"
+    return f"level with {other}"
+
+
+def per_task_lines(tasks: Sequence[str], order: Sequence[str], cells: dict,
+                   scores: dict[str, np.ndarray], aucs: dict[str, np.ndarray], reps: int,
+                   seed: int) -> list[str]:
+    """Per task: the thesis's claim (``paper.thesis_says`` of the runs' configs, where they
+    carry one) beside P(cuer > X) of the final scores and of the areas under the curve, with
+    95% stratified-bootstrap intervals, and what those intervals say."""
+    others = [n for n in order if n != REFERENCE]
+    if REFERENCE not in order or not others:
+        return []
+    claims = {t: next((cells[(t, n)].thesis_says for n in order if cells[(t, n)].thesis_says),
+                      "") for t in tasks}
+    with_claims = any(claims.values())
+    head = ["task", *(["the thesis says"] if with_claims else []),
+            *(f"P({REFERENCE} > {x}), final" for x in others),
+            *(f"P({REFERENCE} > {x}), AUC" for x in others), "we measured"]
+    md = ["### Per task: " + ("the thesis says / we measured" if with_claims
+                              else f"{REFERENCE} against each other sampler"), "",
+          f"P({REFERENCE} > X) on one task: the probability that a random seed of "
+          f"{REFERENCE} scores higher than a random seed of X (ties count half), of the final "
+          "scores and of the areas under the curve (sample efficiency), with 95% "
+          "stratified-bootstrap intervals; 'ahead' / 'behind' where the interval lies above "
+          "/ below 0.5, 'level' where it holds 0.5.", "",
+          "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for k, t in enumerate(tasks):
+        row, said = [t, *([claims[t] or "-"] if with_claims else [])], []
+        for what, values in (("final", scores), ("AUC", aucs)):
+            point, ci = improvement({n: values[n][:, [k]] for n in order}, REFERENCE, reps,
+                                    seed)
+            parts = []
+            for x in others:
+                key = f"{REFERENCE},{x}"
+                row.append(fmt(point[key], ci[key][0], ci[key][1]))
+                parts.append(verdict(x, ci[key][0], ci[key][1]))
+            said.append(f"{what}: {', '.join(parts)}")
+        md.append("| " + " | ".join([*row, "; ".join(said)]) + " |")
     return [*md, ""]
 
 

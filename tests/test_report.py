@@ -193,6 +193,8 @@ def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path,
                               counters=counters)]
         if task == "hopper":  # no episode ended in its warm-ups
             task_runs = [run._replace(random_return=math.nan) for run in task_runs]
+        else:  # the claim a paper config records, on one of the task's runs
+            task_runs[2] = task_runs[2]._replace(thesis_says="CUER ahead of both")
         runs += task_runs
     path = R.build_report(runs, tmp_path, reps=REPS)
     text = path.read_text()
@@ -215,6 +217,12 @@ def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path,
     assert "| uniform | 1.5 [0.6, 2.4] | 2k (4/4) | 61.5 [" in text
     assert "| per | 0.4 [0.0, 0.9] | 2.5k (2/4) | 60.5 [" in text
     assert "| cuer | 6.9 [6.0, 7.8] | 1k (4/4) | 66.9 [" in text
+    # Per task, the thesis's claim (where a run's config records one) beside what we measured.
+    assert ("| task | the thesis says | P(cuer > uniform), final | P(cuer > per), final | "
+            "P(cuer > uniform), AUC | P(cuer > per), AUC | we measured |") in text
+    assert ("| ant | CUER ahead of both | " + "1.00 [1.00, 1.00] | " * 4 + "final: ahead of "
+            "uniform, ahead of per; AUC: ahead of uniform, ahead of per |") in text
+    assert "| hopper | - | 1.00 [1.00, 1.00] |" in text
     rows = (tmp_path / "final_scores.csv").read_text().splitlines()
     assert rows[0] == "algo,task,sampler,seed,final_score,run_dir" and len(rows) == 1 + 24
     # 4 seeds: bands are the seeds' min..max, and the text says what the intervals are.
@@ -229,6 +237,25 @@ def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path,
         ["uniform", "per", "cuer"],  # performance profiles
         ["cuer (4 seeds; band: min..max)"],  # sample counts: only cuer has counters
         [f"{n} (4 seeds; band: min..max)" for n in ("uniform", "per", "cuer")]]  # diagnostics
+
+
+def test_per_task_verdicts_follow_the_intervals() -> None:
+    assert R.verdict("per", 0.6, 0.9) == "ahead of per"
+    assert R.verdict("per", 0.1, 0.4) == "behind per"
+    assert R.verdict("per", 0.3, 0.7) == "level with per"
+    # cuer equal to uniform seed for seed (P = 0.5 exactly), below every per seed (P = 0).
+    runs = [make_run("ant", "uniform", np.arange(1.0, 7.0)),
+            make_run("ant", "per", np.arange(11.0, 17.0)),
+            make_run("ant", "cuer", np.arange(1.0, 7.0))]
+    tasks, order, scores = R.score_table(runs, R.labels(runs), 1)
+    cells = {(r.task, n): r for r, n in zip(runs, R.labels(runs), strict=True)}
+    aucs = {n: scores[n] * 0.6 for n in order}
+    lines = R.per_task_lines(tasks, order, cells, scores, aucs, REPS, 0)
+    assert lines[0] == "### Per task: cuer against each other sampler"  # no claims recorded
+    row = lines[-2].split(" | ")
+    assert row[0] == "| ant" and row[1].startswith("0.50 [") and row[2] == "0.00 [0.00, 0.00]"
+    assert row[-1] == ("final: level with uniform, behind per; AUC: level with uniform, behind "
+                       "per |")
 
 
 def test_load_run_reads_a_run_directory(tmp_path: Path) -> None:
@@ -261,6 +288,9 @@ def test_load_run_reads_a_run_directory(tmp_path: Path) -> None:
     assert run.random_return == pytest.approx(-50.5)
     assert run.counters["use_count"].shape == (2, 4000)
     assert run.settings["batch_size"] == 32 and run.settings["algo.hidden_sizes"] == [256, 256]
+    assert run.thesis_says == ""  # no paper config
+    (tmp_path / "config.yaml").write_text(C.to_yaml(C.load(["paper=td3_hopper_v4"])))
+    assert R.load_run(tmp_path).thesis_says.startswith("figure 3.4: CUER's gains are less")
 
 
 def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:

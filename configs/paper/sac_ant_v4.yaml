@@ -10,6 +10,7 @@ defaults:
 paper:
   source: "thesis section 3.2.2, Gymnasium Ant-v4"
   seeds_in_thesis: 6
+  thesis_says: "figure 3.8: CUER shows a notable improvement over vanilla replay and PER: higher returns, reached faster, with less variance."
 env:
   num_envs: 1
 total_steps: 1000000

@@ -10,6 +10,7 @@ defaults:
 paper:
   source: "thesis section 3.2.2, Gymnasium Humanoid-v4"
   seeds_in_thesis: 6
+  thesis_says: "figure 3.11: CUER's gains are less pronounced: better returns than vanilla replay and PER, the differences minimal, the variance similar."
 env:
   num_envs: 1
 total_steps: 1000000

@@ -11,6 +11,7 @@ defaults:
 paper:
   source: "thesis section 3.2.2, Gymnasium LunarLanderContinuous-v3 (v2 in the thesis)"
   seeds_in_thesis: 6
+  thesis_says: "figure 3.12: CUER shows a notable improvement over vanilla replay and PER: higher returns, reached faster, with less variance."
 env:
   num_envs: 1
 total_steps: 1000000

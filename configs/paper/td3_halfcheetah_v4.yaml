@@ -10,6 +10,7 @@ defaults:
 paper:
   source: "thesis section 3.2.2, Gymnasium HalfCheetah-v4"
   seeds_in_thesis: 6
+  thesis_says: "figure 3.3: CUER significantly outperforms vanilla replay and PER: higher returns reached much faster, with less variance. Buffer ablation, figure 3.16: vanilla replay with a 100k or 250k buffer does not match CUER."
 env:
   num_envs: 1
 total_steps: 1000000

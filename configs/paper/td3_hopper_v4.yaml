@@ -10,6 +10,7 @@ defaults:
 paper:
   source: "thesis section 3.2.2, Gymnasium Hopper-v4"
   seeds_in_thesis: 6
+  thesis_says: "figure 3.4: CUER's gains are less pronounced: slightly better returns and lower variance than vanilla replay and PER, the differences minimal (the section also says CUER improves on every task but Hopper-v4). Buffer ablation, figure 3.17: vanilla replay with a 100k or 250k buffer does not match CUER."
 env:
   num_envs: 1
 total_steps: 1000000

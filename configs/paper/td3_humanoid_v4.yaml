@@ -10,6 +10,7 @@ defaults:
 paper:
   source: "thesis section 3.2.2, Gymnasium Humanoid-v4"
   seeds_in_thesis: 6
+  thesis_says: "figure 3.5: CUER's gains are less pronounced: slightly better returns and lower variance than vanilla replay and PER, the differences minimal. Buffer ablation, figure 3.18: vanilla replay with a 100k or 250k buffer does not match CUER."
 env:
   num_envs: 1
 total_steps: 1000000

@@ -10,6 +10,7 @@ defaults:
 paper:
   source: "thesis section 3.2.2, Gymnasium Walker2d-v4"
   seeds_in_thesis: 6
+  thesis_says: "figure 3.7: CUER significantly outperforms vanilla replay and PER: higher returns reached much faster, with less variance, improving rapidly and staying ahead throughout. Buffer ablation, figure 3.20: vanilla replay with a 100k or 250k buffer does not match CUER: a noticeable drop, slower convergence and higher variance."
 env:
   num_envs: 1
 total_steps: 1000000
