@@ -146,13 +146,14 @@ for stage in "$@"; do
               buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-}
           done ;;
     study)  # issue 44: one task's comparison (TASK; STUDY=paper_td3 or paper_sac): uniform, PER
-          # and CUER x 6 seeds as three cells sharing the card, STUDY_STEPS env steps; stopped
-          # by SIGINT at LIMIT (the cells checkpoint; killed 40 s later if still writing); the
-          # same stage on the same machine resumes them; metrics, summaries and configs to
-          # $OUT/study_<task>.tar.gz
+          # and CUER x 6 seeds as three cells sharing the card (CELLS: other cells, e.g. for
+          # STUDY=paper_buffer_ablation CELLS='TASK__uniform_100k,TASK__uniform_250k'),
+          # STUDY_STEPS env steps; stopped by SIGINT at LIMIT (the cells checkpoint; killed 40 s
+          # later if still writing); the same stage on the same machine resumes them; metrics,
+          # summaries and configs to $OUT/study_<task>.tar.gz
           task=${TASK:-halfcheetah_v4}; t0=$SECONDS; echo "=== study $task"
           timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
-            "only=${task}__uniform,${task}__per,${task}__cuer" total_steps=${STUDY_STEPS:-200000} \
+            "only=${CELLS:-${task}__uniform,${task}__per,${task}__cuer}" total_steps=${STUDY_STEPS:-200000} \
             run_root=/tmp/study launcher=local launcher.workers=3 'launcher.gpus=[0,0,0]' ${EXTRA:-} \
             > "$OUT/study_$task.log" 2>&1; echo "=== study rc=$? $((SECONDS - t0)) s"; tail -4 "$OUT/study_$task.log"
           tar czf "$OUT/study_$task.tar.gz" -C /tmp/study --exclude=checkpoints --exclude=tb . ;;
