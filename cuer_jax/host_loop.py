@@ -435,6 +435,7 @@ def iterate(fns: CompiledHost, learn: bool, state: TrainState, action: np.ndarra
         if overlap:
             packed = fns.put(packed)
             policy_action, action = fns.train_act(packed_state, packed)
+            action.copy_to_host_async()  # as soon as it is ready, not after the next dispatch
             packed_state = fns.train_step_given(packed_state, packed, policy_action)
         else:
             packed_state, action = step_fn(packed_state, packed)
