@@ -13,11 +13,12 @@ Per iteration (``log_every / E`` of them per chunk, all seeds at once)::
 
 So the host does the env step and one transfer each way; metrics accumulate on the device
 (``HostEnvState.sums``) and are read once per chunk. The action for step t+1 is chosen after
-the gradient steps of step t, which is the jitted loop's order too. Evaluation runs the
-deterministic policy on separate env instances (``EvalEnvs``), K episodes per seed, on the
-host's CPU: the actors' parameters are copied to the host once per evaluation and each env
-worker runs its episodes to the end with them (:func:`lane_policy`), so no step of an
-evaluation waits for the device.
+the gradient steps of step t, which is the jitted loop's order too (``env.host_overlap``:
+the action first, where that changes nothing or, ``lagged``, always; :func:`overlapped`).
+Evaluation runs the deterministic policy on separate env instances (``EvalEnvs``), K episodes
+per seed, on the host's CPU: the actors' parameters are copied to the host once per
+evaluation and each env worker runs its episodes to the end with them (:func:`lane_policy`),
+so no step of an evaluation waits for the device.
 
 A checkpoint holds the train state as for the jitted loop plus :func:`host_state` (the train
 envs' generators, time-limit counts and simulator states, and the pending action), so a
@@ -333,12 +334,12 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
             return packer.pack(state), action
         return host_io(run)
 
-    # Seeds run in lockstep: seed 0's grad-step count, unbatched, fixes the agent's update
-    # schedule while tracing (see loop.vmap_train_chunk).
     def train_act(packed: PackedState, host: Array) -> tuple[Array, Array]:
         return jax.vmap(trainer.train_act)(packer.unpack(packed), host)
 
     def train_step_given(packed: PackedState, host: Array, action: Array) -> PackedState:
+        # Seeds run in lockstep: seed 0's grad-step count, unbatched, fixes the agent's update
+        # schedule while tracing (see loop.vmap_train_chunk); so in train_step below.
         state = packer.unpack(packed)
         return packer.pack(jax.vmap(trainer.train_step_given, in_axes=(0, 0, 0, None))(
             state, host, action, state.grad_steps[0]))
