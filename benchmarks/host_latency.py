@@ -9,8 +9,8 @@ Per lane count, ms per iteration of the training call (``host_loop.compile_host`
 - ``to host``: the call and ``np.asarray`` of its action (what the host loop does);
 - ``pinned out``: the same program with the action placed in pinned host memory by the
   program itself (``out_shardings`` of memory kind ``pinned_host``), then ``np.asarray``;
-- ``pinned in and out``: ``compile_host(pinned=True)`` (``env.host_pinned``, the default on a
-  GPU): the env output goes in through pinned host memory too;
+- ``pinned in and out``: ``compile_host(pinned=True)`` (``env.host_pinned=true``): the env
+  output goes in through pinned host memory too;
 - ``groups G``: the lanes split into G programs of S/G lanes, all G dispatched before any
   action is fetched (how much of the wait overlaps when several calls are in flight).
 

@@ -492,9 +492,11 @@ def validate(c: TrainConfig) -> None:
             check_env(c.env.name, c.env.backend)
         except ValueError as err:
             raise ConfigError(f"env: {err} (config keys env.name, env.backend)") from None
-        need(c.env.host_overlap == EnvConfig.host_overlap,
-             f"env.host_overlap={c.env.host_overlap} is a setting of the Gymnasium host loop; "
-             f"{c.env.name} runs in the jitted loop: drop it")
+        for key in ("host_overlap", "host_pinned"):
+            value = getattr(c.env, key)
+            need(value == getattr(EnvConfig, key),
+                 f"env.{key}={str(value).lower()} is a setting of the Gymnasium host loop; "
+                 f"{c.env.name} runs in the jitted loop: drop it")
     if c.sweep:
         sweep.check(c, validate)  # every value point is validated as the run it equals
 
