@@ -21,6 +21,8 @@
 #                                             gym_loop_cmdbuf (the same, command buffers on)
 #                                             gym_modes (18 lanes under MODES: pinned transfers,
 #                                             gradient steps overlapping the env step)
+#                                             gym_groups (uniform, PER, CUER x 6 seeds as
+#                                             lane groups of one process: sweep.sampler.name)
 #                                             gym_loop_x3 (uniform, PER, CUER x 6 seeds: three
 #                                             processes sharing the card) host_call
 #                                             host_call_cmdbuf (benchmarks/host_call.py: the
@@ -169,6 +171,12 @@ for stage in "$@"; do
               --workers ${WORKERS:-null} --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} \
               algo=${ALGO:-td3} buffer_capacity=1000000 eval_episodes=5 $over ${EXTRA:-}
           done ;;
+    gym_groups)  # uniform, PER, CUER x SEEDS (6) as lane groups of one process
+          # (sweep.sampler.name: their steps in one jitted call, one env pool for all 18 lanes)
+          run gym_groups ${LIMIT:-160} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-6} \
+            --workers ${WORKERS:-null} --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} \
+            algo=${ALGO:-td3} 'sweep.sampler.name=[uniform,per,cuer]' buffer_capacity=1000000 \
+            eval_episodes=5 ${EXTRA:-} ;;
     gym_loop_x3)  # uniform, PER, CUER x 6 seeds as three processes sharing the card, 5-6
           # CPUs each (taskset), timed over the same window (--barrier)
           samplers=(uniform per cuer); cores=(0-4 5-9 10-15); bar=/tmp/gym_loop_x3_$$

@@ -40,8 +40,9 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
     part) for warm-up and training iterations, and of one evaluation. The device functions
     are compiled once for all settings."""
     cfg = C.load([*BASE, f"seeds={seeds}", *overrides])
-    trainer = host_loop.make_host_train(cfg)
-    fns = host_loop.compile_host(trainer, host_loop.state_template(plan.make(cfg)),
+    groups = host_loop.lane_groups(plan.make(cfg))  # one per sampler of sweep.sampler.name
+    trainer = groups.trainers[0]
+    fns = host_loop.compile_host(groups, host_loop.state_template(plan.make(cfg), groups),
                                  pinned=cfg.env.host_pinned, overlap=cfg.env.host_overlap)
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
     rows = []
@@ -67,9 +68,9 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
                     device_times.append(device_s)
                 out[f"{phase}_env"] = statistics.median(env_times) / iters
                 out[f"{phase}_device"] = statistics.median(device_times) / iters
-            host_loop.evaluate(trainer.agent, state.agent, eval_envs, run_plan, 0)  # compiles
+            host_loop.evaluate(trainer.agent, state, eval_envs, run_plan, 0)  # compiles
             t0 = time.perf_counter()
-            _, steps = host_loop.evaluate(trainer.agent, state.agent, eval_envs, run_plan, 0)
+            _, steps = host_loop.evaluate(trainer.agent, state, eval_envs, run_plan, 0)
             out["eval"] = time.perf_counter() - t0
             # A barely trained policy falls within tens of steps: the evaluation of one whose
             # episodes all run to the time limit, scaled from the cost per policy step.
@@ -77,7 +78,7 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
         finally:
             envs.close()
             eval_envs.close()
-        out["env_steps_per_iter"] = s * e
+        out["env_steps_per_iter"], out["lanes"] = s * e, s
         rows.append(out)
     return rows
 
@@ -111,7 +112,7 @@ def main() -> None:
                 env_s, dev_s = r[f"{phase}_env"], r[f"{phase}_device"]
                 total = env_s + dev_s
                 share = r["eval_full"] / (r["eval_full"] + 5000 * total)
-                print(f"| {seeds} | {r['workers']} | {phase} | "
+                print(f"| {r['lanes']} | {r['workers']} | {phase} | "
                       f"{r['env_steps_per_iter'] / total:.0f} | {total * 1e3:.3f} | "
                       f"{env_s * 1e3:.3f} ms | {dev_s * 1e3:.3f} ms | "
                       f"{100 * env_s / total:.0f}% | {r['eval']:.2f} s | {r['eval_full']:.2f} s | "

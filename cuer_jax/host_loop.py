@@ -191,6 +191,75 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         iters_per_chunk=config.log_every // e)
 
 
+class LaneGroups(NamedTuple):
+    """The host loop's programs over a run's lanes: one :class:`HostTrainer` per lane group
+    (one group, or one per sampler of ``sweep.sampler.name``: ``RunPlan.groups``), each
+    over its consecutive lanes. The state of several groups is a dict of theirs by sampler
+    name (``RunPlan.group_states``); the groups' steps run in one jitted call."""
+
+    trainers: tuple[HostTrainer, ...]
+    lanes: tuple[slice, ...]  # each group's lanes among the call's
+    names: tuple[str, ...]  # each group's sampler
+
+    def split(self, state: Any) -> list[Any]:
+        return [state] if len(self.names) == 1 else [state[n] for n in self.names]
+
+    def join(self, states: list[Any]) -> Any:
+        return states[0] if len(self.names) == 1 else dict(zip(self.names, states, strict=True))
+
+    def over_lanes(self, make: Callable[[HostTrainer], Callable], outs: str,
+                   with_state: bool = True) -> Callable:
+        """``(state, *lane_args) -> outputs``: each group's ``make(trainer)`` on its state and
+        its lanes of each argument (leading axis); ``outs``, one letter per output: ``s`` a
+        state (the groups' joined), ``l`` lane arrays (concatenated), ``m`` metrics (a tuple
+        of the groups' dicts: :func:`merge_metrics`)."""
+        fns = [make(t) for t in self.trainers]
+
+        def call(*args: Any) -> Any:
+            states = self.split(args[0]) if with_state else [None] * len(fns)
+            lane_args = args[1:] if with_state else args
+            results = []
+            for fn, state, lanes in zip(fns, states, self.lanes, strict=True):
+                mine = tuple(a[lanes] for a in lane_args)
+                out = fn(state, *mine) if with_state else fn(*mine)
+                results.append(out if len(outs) > 1 else (out,))
+            joined = []
+            for k, kind in enumerate(outs):
+                parts = [r[k] for r in results]
+                joined.append(self.join(parts) if kind == "s" else tuple(parts) if kind == "m"
+                              else jax.tree_util.tree_map(
+                                  lambda *x: x[0] if len(x) == 1 else jnp.concatenate(x), *parts))
+            return tuple(joined) if len(outs) > 1 else joined[0]
+
+        return call
+
+
+def lane_groups(plan: RunPlan) -> LaneGroups:
+    """The :class:`LaneGroups` of ``plan``'s lanes in this process."""
+    return LaneGroups(tuple(make_host_train(program) for program, _ in plan.groups),
+                      tuple(lanes for _, lanes in plan.groups), plan.group_names)
+
+
+def merge_metrics(parts: tuple[dict[str, Any], ...]) -> dict[str, np.ndarray]:
+    """The lane groups' chunk metrics (host arrays ``[lanes of the group]``) as one dict of
+    ``[lanes]``: a key some groups lack (a sampler's own diagnostics), or whose dtype differs
+    between them, is an object array holding None for the lanes without it."""
+    if len(parts) == 1:
+        return dict(parts[0])
+    out: dict[str, np.ndarray] = {}
+    for key in dict.fromkeys(k for part in parts for k in part):
+        values = [part.get(key) for part in parts]
+        if all(v is not None for v in values) and len({v.dtype for v in values}) == 1:
+            out[key] = np.concatenate(values)
+            continue
+        lanes = []
+        for part, v in zip(parts, values, strict=True):
+            n = len(next(iter(part.values())))
+            lanes.extend([None] * n if v is None else list(v))
+        out[key] = np.array(lanes + [None], dtype=object)[:-1]  # 1-D even if all are None
+    return out
+
+
 class CompiledHost(NamedTuple):
     """The vmapped (over seeds), jitted functions; state arguments are donated.
 
@@ -211,6 +280,7 @@ class CompiledHost(NamedTuple):
     overlap: str = "off"  # env.host_overlap
     update_period: int = 1  # the agent's
     grad_steps: int = 1  # G per iteration
+    grad_step_count: Callable = lambda state: state.grad_steps  # [lanes of a group]
 
 
 class PackedState(NamedTuple):
@@ -288,21 +358,24 @@ class StatePacker:
         return self._unpack(packed, self._split)
 
 
-def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LEAF,
+def compile_host(groups: LaneGroups | HostTrainer, template: Any, small_leaf: int = SMALL_LEAF,
                  pinned: bool = False, overlap: str = "off") -> CompiledHost:
-    """The jitted functions; ``template`` is the vmapped state's shape (:func:`state_template`
-    or ``jax.eval_shape`` of ``init``); ``small_leaf``: see :class:`PackedState`;
-    ``overlap``: ``env.host_overlap`` (:func:`overlapped`).
+    """The jitted functions of ``groups`` (a :class:`LaneGroups`, or one trainer over all
+    lanes); ``template`` is the vmapped state's shape (:func:`state_template` or
+    ``jax.eval_shape`` of ``init``); ``small_leaf``: see :class:`PackedState`; ``overlap``:
+    ``env.host_overlap`` (:func:`overlapped`).
 
     ``pinned`` (``env.host_pinned``) places each step's env output and action in pinned host
     memory, and the step moves them to and from the device itself: a GPU then copies them
     without staging through pageable memory. The numbers are the same either way."""
+    if isinstance(groups, HostTrainer):
+        groups = LaneGroups((groups,), (slice(None),), ("",))
     packer = StatePacker(template, small_leaf)
     on_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     on_host = on_device.with_memory_kind("pinned_host")
 
     def donated(fn: Callable) -> Callable:
-        return jax.jit(jax.vmap(fn), donate_argnums=0)
+        return jax.jit(fn, donate_argnums=0)
 
     def host_io(fn: Callable, donate: bool = True, host_out: tuple[bool, ...] = (False, True),
                 rest: int = 0) -> Callable:
@@ -334,32 +407,38 @@ def compile_host(trainer: HostTrainer, template: Any, small_leaf: int = SMALL_LE
             return packer.pack(state), action
         return host_io(run)
 
+    # Seeds run in lockstep: a group's seed 0 grad-step count, unbatched, fixes the agent's
+    # update schedule while tracing (see loop.vmap_train_chunk).
+    act = groups.over_lanes(lambda t: jax.vmap(t.train_act), "ll")
+    given = groups.over_lanes(lambda t: lambda s, p, a: jax.vmap(
+        t.train_step_given, in_axes=(0, 0, 0, None))(s, p, a, s.grad_steps[0]), "s")
+
     def train_act(packed: PackedState, host: Array) -> tuple[Array, Array]:
-        return jax.vmap(trainer.train_act)(packer.unpack(packed), host)
+        return act(packer.unpack(packed), host)
 
     def train_step_given(packed: PackedState, host: Array, action: Array) -> PackedState:
-        # Seeds run in lockstep: seed 0's grad-step count, unbatched, fixes the agent's update
-        # schedule while tracing (see loop.vmap_train_chunk); so in train_step below.
-        state = packer.unpack(packed)
-        return packer.pack(jax.vmap(trainer.train_step_given, in_axes=(0, 0, 0, None))(
-            state, host, action, state.grad_steps[0]))
+        return packer.pack(given(packer.unpack(packed), host, action))
 
+    trainer = groups.trainers[0]
     agent = trainer.agent
     return CompiledHost(
-        init=jax.jit(map_seeds(trainer.init)),
-        begin=donated(trainer.begin),
-        warmup_step=packed_step(jax.vmap(trainer.warmup_step)),
-        train_step=packed_step(lambda s, p: jax.vmap(trainer.train_step, in_axes=(0, 0, None))(
-            s, p, s.grad_steps[0])),
+        init=jax.jit(groups.over_lanes(lambda t: map_seeds(t.init), "s", with_state=False)),
+        begin=donated(groups.over_lanes(lambda t: jax.vmap(t.begin), "sl")),
+        warmup_step=packed_step(groups.over_lanes(lambda t: jax.vmap(t.warmup_step), "sl")),
+        train_step=packed_step(groups.over_lanes(lambda t: lambda s, p: jax.vmap(
+            t.train_step, in_axes=(0, 0, None))(s, p, s.grad_steps[0]), "sl")),
         train_act=host_io(train_act, donate=False),
         train_step_given=host_io(train_step_given, host_out=(False,), rest=1),
-        summarise_warmup=donated(trainer.summarise_warmup),
-        summarise_train=donated(trainer.summarise_train),
+        summarise_warmup=donated(groups.over_lanes(lambda t: jax.vmap(t.summarise_warmup),
+                                                   "sm")),
+        summarise_train=donated(groups.over_lanes(lambda t: jax.vmap(t.summarise_train),
+                                                  "sm")),
         pack=packer.pack_on_host,
         unpack=packer.unpack_on_host,
         put=(lambda x: jax.device_put(x, on_host)) if pinned else jax.device_put,
         overlap=overlap, update_period=agent.update_period,
         grad_steps=trainer.learner.grad_steps,
+        grad_step_count=lambda state: groups.split(state)[0].grad_steps,
     )
 
 
@@ -383,15 +462,19 @@ def lane_policy(config: TrainConfig) -> gym_env.LanePolicy:
     return bind
 
 
-def evaluate(agent: Agent, agent_state: Any, eval_envs: Any, plan: RunPlan,
+def evaluate(agent: Agent, state: Any, eval_envs: Any, plan: RunPlan,
              env_steps: int) -> tuple[np.ndarray, int]:
     """K deterministic episodes per lane on the evaluation envs -> (returns float32
-    ``[L, K]``, policy steps of the longest episode). The lanes' policies (``Agent.policy``)
-    are copied to the host once; the episodes run there."""
+    ``[L, K]``, policy steps of the longest episode). ``state``: the train state of
+    ``plan``'s lanes. The lanes' policies (``Agent.policy``) are copied to the host once;
+    the episodes run there."""
     s, k = plan.local_lanes, plan.config.eval_episodes
     policy_of, _ = deterministic_policy(agent)
-    policies = jax.device_get(jax.vmap(policy_of)(agent_state))
-    lanes = [jax.tree_util.tree_map(lambda x, i=i: x[i], policies) for i in range(s)]
+    lanes = []
+    for group in plan.group_states(state):
+        policies = jax.device_get(jax.vmap(policy_of)(group.agent))
+        n = len(jax.tree_util.tree_leaves(policies)[0])
+        lanes.extend(jax.tree_util.tree_map(lambda x, i=i: x[i], policies) for i in range(n))
     seeds = lane_env_seeds(plan, k, EVAL_STREAM, env_steps)
     returns, steps = eval_envs.run_lanes(lanes, seeds)
     return returns.reshape(s, k).astype(np.float32), steps
@@ -426,7 +509,7 @@ def iterate(fns: CompiledHost, learn: bool, state: TrainState, action: np.ndarra
     action_dim = action.shape[-1]
     split = [False] * iters
     if learn and fns.overlap != "off":
-        first = int(np.asarray(jax.device_get(state.grad_steps))[0])
+        first = int(np.asarray(jax.device_get(fns.grad_step_count(state)))[0])
         split = overlapped(fns.overlap, fns.update_period, fns.grad_steps, first, iters)
     packed_state = fns.pack(state)
     for overlap in split:
@@ -472,15 +555,20 @@ def start(plan: RunPlan, fns: CompiledHost, envs: Any, agent: Agent
     """Initial state of all lanes (swept values written in, ``sweep.apply``) and the first
     env action ``[L*E, A]`` (envs reset)."""
     s, e, spec = plan.local_lanes, plan.config.env.num_envs, envs.spec
-    state = sweep.apply(fns.init(plan.keys()), plan.lane_points[plan.local], agent)
+    points = plan.lane_points[plan.local]
+    state = plan.join_groups([sweep.apply(group, points[lanes], agent) for group, (_, lanes)
+                              in zip(plan.group_states(fns.init(plan.keys())), plan.groups,
+                                     strict=True)])
     state, action = fns.begin(state, envs.reset().reshape(s, e, spec.obs_dim))
     return state, np.asarray(action).reshape(s * e, spec.action_dim)
 
 
-def state_template(plan: RunPlan) -> TrainState:
-    """Shapes and dtypes of the vmapped train state ``plan`` builds (nothing compiled)."""
-    trainer = make_host_train(plan.program)
-    return jax.eval_shape(map_seeds(trainer.init), plan.keys())
+def state_template(plan: RunPlan, groups: LaneGroups | None = None) -> Any:
+    """Shapes and dtypes of the vmapped train state ``plan`` builds (nothing compiled;
+    ``groups``: ``lane_groups(plan)``, if built)."""
+    groups = groups or lane_groups(plan)
+    return jax.eval_shape(groups.over_lanes(lambda t: map_seeds(t.init), "s", with_state=False),
+                          plan.keys())
 
 
 def host_state(envs: Any, action: np.ndarray) -> dict[str, Any]:
@@ -504,8 +592,10 @@ def resume(plan: RunPlan, fns: CompiledHost, envs: Any, state: TrainState,
     if fresh is None:
         action = np.frombuffer(base64.b64decode(host["action"]), np.float32)
         return state, action.reshape(host["action_shape"]).copy()
-    env = state.env._replace(episode_return=jnp.zeros_like(state.env.episode_return))
-    state, action = fns.begin(state._replace(env=env), fresh.reshape(s, e, spec.obs_dim))
+    state = plan.join_groups([group._replace(env=group.env._replace(
+        episode_return=jnp.zeros_like(group.env.episode_return)))
+        for group in plan.group_states(state)])
+    state, action = fns.begin(state, fresh.reshape(s, e, spec.obs_dim))
     return state, np.asarray(action).reshape(s * e, spec.action_dim)
 
 
@@ -525,9 +615,10 @@ def collector(plan: RunPlan):
     including the wait for the action) and ``host/eval_seconds``."""
     config = plan.config
     s, e = plan.local_lanes, config.env.num_envs
-    trainer = make_host_train(plan.program)  # swept keys: see cuer_jax.sweep
-    template = jax.eval_shape(map_seeds(trainer.init), plan.keys())
-    fns = compile_host(trainer, template, pinned=config.env.host_pinned,
+    groups = lane_groups(plan)  # swept keys: see cuer_jax.sweep
+    trainer = groups.trainers[0]
+    template = state_template(plan, groups)
+    fns = compile_host(groups, template, pinned=config.env.host_pinned,
                        overlap=config.env.host_overlap)
     opened: dict[str, Any] = {}  # the envs, once start made them
 
@@ -544,7 +635,7 @@ def collector(plan: RunPlan):
         state, action, env_seconds, device_seconds = iterate(
             fns, learn, carry.state, carry.action, opened["envs"], trainer.iters_per_chunk, s, e)
         state, metrics = (fns.summarise_train if learn else fns.summarise_warmup)(state)
-        metrics = jax.device_get(metrics)
+        metrics = merge_metrics(jax.device_get(metrics))
         for key, value in (("host/env_seconds", env_seconds),
                            ("host/device_seconds", device_seconds), ("host/eval_seconds", 0.0)):
             metrics[key] = np.full((s,), value, np.float32)
@@ -552,7 +643,7 @@ def collector(plan: RunPlan):
 
     def run_eval(carry: HostCarry, env_steps: int) -> tuple[np.ndarray, dict]:
         t0 = time.perf_counter()
-        returns, _ = evaluate(trainer.agent, carry.state.agent, opened["eval"], plan, env_steps)
+        returns, _ = evaluate(trainer.agent, carry.state, opened["eval"], plan, env_steps)
         seconds = time.perf_counter() - t0
         return returns, {"host/eval_seconds": np.full((s,), seconds, np.float32)}
 

@@ -34,6 +34,9 @@ class RunPlan(NamedTuple):
     lane_points: tuple[dict[str, Any], ...]  # every lane's swept values ({} without a sweep)
     point_lanes: tuple[tuple[dict[str, Any], slice], ...]  # each value point and its lanes
     where: SeedPlacement  # this process's block of lanes and its devices
+    # Each lane group's program (one unless sweep.sampler.name is swept) and its lanes among
+    # this process's; ``program`` is the first group's.
+    groups: tuple[tuple[TrainConfig, slice], ...] = ()
 
     @property
     def lanes(self) -> int:
@@ -53,6 +56,21 @@ class RunPlan(NamedTuple):
     @property
     def swept(self) -> bool:
         return bool(self.config.sweep)
+
+    @property
+    def group_names(self) -> tuple[str, ...]:
+        """The sampler of each lane group (``groups``)."""
+        return tuple(program.sampler.name for program, _ in self.groups)
+
+    def group_states(self, state: Any) -> list[Any]:
+        """The train state of each lane group, in lane order: ``state`` itself for one group;
+        with several (``sweep.sampler.name``) the state is a dict of them by sampler name."""
+        return [state] if len(self.groups) == 1 else [state[n] for n in self.group_names]
+
+    def join_groups(self, states: list[Any]) -> Any:
+        """The inverse of :meth:`group_states`."""
+        return states[0] if len(self.groups) == 1 else dict(zip(self.group_names, states,
+                                                                strict=True))
 
     def keys(self) -> jax.Array:
         """This process's lane keys ``[local lanes, 2]``: lane i gets the key of its seed, as
@@ -82,9 +100,12 @@ def make(config: TrainConfig, process_id: int = 0, num_processes: int = 1) -> Ru
             where = seed_placement(lanes, config.devices, process_id, num_processes)
         except ValueError as err:
             raise ConfigError(f"{err} (config keys seeds, devices)") from None
-    return RunPlan(config, sweep.program_config(config), backend,
-                   sweep.lane_seeds(config), tuple(sweep.lane_points(config)),
-                   tuple(sweep.point_lanes(config)), where)
+    groups = sweep.group_programs(config)
+    if len(groups) == 1:  # a process's block of a run of one program (sweeps: one process)
+        groups = [(groups[0][0], slice(0, where.num_seeds))]
+    return RunPlan(config, groups[0][0], backend, sweep.lane_seeds(config),
+                   tuple(sweep.lane_points(config)), tuple(sweep.point_lanes(config)), where,
+                   tuple(groups))
 
 
 def for_process(config: TrainConfig) -> RunPlan:

@@ -180,12 +180,15 @@ class RunWriter:
         """Save the state with ``progress``, refusing an agent with non-finite parameters."""
         import jax
 
-        bad = checkpoint.first_nonfinite(checkpoint.named_leaves(jax.device_get(state.agent)))
-        if bad is not None:
-            raise TrainingError(f"agent parameter {bad[1]} became non-finite for seed "
-                                f"{self.first + bad[0]} by env step {steps}: lower the "
-                                "learning rates; "
-                                f"{self.ckpts.last_good()}")
+        offset = 0
+        for group in self.plan.group_states(state):  # lane groups: RunPlan.groups
+            bad = checkpoint.first_nonfinite(checkpoint.named_leaves(jax.device_get(
+                group.agent)))
+            if bad is not None:
+                raise TrainingError(f"agent parameter {bad[1]} became non-finite for seed "
+                                    f"{self.first + offset + bad[0]} by env step {steps}: "
+                                    f"lower the learning rates; {self.ckpts.last_good()}")
+            offset += len(jax.tree_util.tree_leaves(group.key)[0])
         self.ckpts.save(state, self.progress, self.config, host)
 
     def close(self) -> None:
@@ -213,7 +216,9 @@ class RunWriter:
         returns = np.asarray(progress.eval_returns)  # [evals, seeds]
         # Each process of a multi-process run summarises its own seeds (the report merges them).
         process = process_of(config)
-        write_replay_counters(counters_path(run_dir, process), final_state.sampler, self.first)
+        write_replay_counters(counters_path(run_dir, process),
+                              [g.sampler for g in self.plan.group_states(final_state)],
+                              self.first)
         groups = [(sweep.label(p), lanes) for p, lanes in self.plan.point_lanes] if (
             self.plan.swept and returns.shape[1] == self.plan.lanes) else ()
         plot_curve(curve_path(run_dir, process), progress.eval_steps, returns, self.title,
@@ -320,6 +325,8 @@ def _row(metrics: dict, seed: int, extra: dict) -> dict:
     row = {}
     for key, value in metrics.items():
         v = np.asarray(value)[seed]
+        if v is None:  # a key of another lane group's sampler (host_loop.merge_metrics)
+            continue
         row[key] = int(v) if np.issubdtype(v.dtype, np.integer) else float(v)
     row.update(extra)
     return row
@@ -419,20 +426,29 @@ class _WandbRuns:
         checkpoint.write_text_atomic(self._path(seed), json.dumps(self.kept[seed]))
 
 
+def _present(values: Any) -> np.ndarray:
+    """A metric's lanes as numbers, 0 where a lane's sampler has no such key (None:
+    ``host_loop.merge_metrics``)."""
+    values = np.asarray(values)
+    if values.dtype != object:
+        return values
+    return np.asarray([0 if v is None else v for v in values], np.float64)
+
+
 def check_finite(metrics: dict, seeds: int, first: int = 0) -> None:
     """Stop at the first NaN/inf loss, Q value or priority, naming seed, step and quantity
     (``first``: the global index of this process's first seed)."""
     watched = [k for k in metrics if k.endswith("_loss") or k in ("q_mean", "alpha")]
     steps = np.asarray(metrics["env_steps"])
     for key in watched:
-        values = np.asarray(metrics[key])
+        values = _present(metrics[key])
         bad = np.nonzero(~np.isfinite(values))[0]
         if bad.size:
             s = int(bad[0])
             raise TrainingError(f"{key} became {values[s]} for seed {first + s} by env step "
                                 f"{int(steps[s])}: lower the learning rates or check the env's "
                                 "rewards/observations")
-    bad_priorities = np.asarray(metrics.get("replay/nonfinite_priorities", np.zeros(seeds)))
+    bad_priorities = _present(metrics.get("replay/nonfinite_priorities", np.zeros(seeds)))
     if (bad_priorities > 0).any():
         s = int(np.nonzero(bad_priorities > 0)[0][0])
         raise TrainingError(f"PER received NaN/inf TD errors for seed {first + s} by env step "
@@ -443,13 +459,16 @@ def write_replay_counters(path: Path, sampler_state: Any, first_seed: int) -> No
     """The sampler's final per-slot counters (for the thesis's sample-count figures 3.1/3.14).
 
     ``sampler_state.stats`` is a :class:`~cuer_jax.replay.stats.SlotStats` with a leading seed
-    axis S. Writes ``use_count`` int32 [S, M], ``insert_step`` int32 [S, M] (-1: never
-    written), ``num_added`` int32 [S], ``size`` int32 [S] (filled slots of each lane's own
-    buffer), ``lifetime_hist`` int32 [S, H] and ``seed`` int32 [S] (global seed indices).
+    axis S (a list of sampler states: lane groups, their lanes in order). Writes
+    ``use_count`` int32 [S, M], ``insert_step`` int32 [S, M] (-1: never written),
+    ``num_added`` int32 [S], ``size`` int32 [S] (filled slots of each lane's own buffer),
+    ``lifetime_hist`` int32 [S, H] and ``seed`` int32 [S] (global seed indices).
     """
     import jax
 
-    stats = jax.device_get(sampler_state.stats)
+    groups = sampler_state if isinstance(sampler_state, list) else [sampler_state]
+    stats = jax.tree_util.tree_map(lambda *x: np.concatenate(x),
+                                   *[jax.device_get(g.stats) for g in groups])
     use_count = np.asarray(stats.use_count, np.int32)
     num_added = np.asarray(stats.num_added, np.int32)
     # A lane's own ring length: in a buffer_capacity sweep, M is only the largest lane's.

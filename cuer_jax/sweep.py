@@ -12,6 +12,13 @@ field of the agent's or the sampler's ``hyper`` (the keys their configs list in
 allocated once, at the largest value; each lane's ring wraps at its own). A run without a
 sweep carries the same values, so on CPU lane (point p, seed s) computes, bit for bit, what
 the separate run with p's values and seed s computes.
+
+``sweep.sampler.name=[uniform,per,cuer]`` (Gymnasium envs, the host loop) runs samplers side
+by side: one program per sampler over its own lanes, the samplers' steps in one jitted call
+(``cuer_jax.host_loop``). The run's ``sampler`` section configures its own sampler; every
+other one takes its defaults, with the keys all samplers (or all tree samplers) share
+(:data:`SHARED_SAMPLER_KEYS`: ``cer``, ``update_every``, ``arity``, ...) as the run sets
+them. ``sampler.name`` varies slowest, so each sampler's lanes are consecutive.
 """
 
 from __future__ import annotations
@@ -36,12 +43,14 @@ _NOT_TRACED = {
     "env.name": "it picks another env (another program)",
     "algo.name": "it picks another agent (another program)",
     "algo.hidden_sizes": "it sets the shapes of the networks",
-    "sampler.name": "it picks another sampler (another program)",
     "sampler.arity": "it sets the shape of the sum-tree",
     "seeds": "the seeds are the other axis of the lanes",
 }
 _HOW = ("make it an axis of an experiment instead (configs/experiment/, "
         "python -m cuer_jax.experiment)")
+SAMPLER_NAME = "sampler.name"  # swept as lane groups, one program each (host loop only)
+# The sampler keys a sampler other than the run's own takes from the run's sampler section.
+SHARED_SAMPLER_KEYS = ("cer", "cer_num_recent", "update_every", "arity", "tree_kernel")
 
 
 def flat(sweep: dict | None) -> dict[str, list]:
@@ -71,8 +80,13 @@ def swept(config: TrainConfig) -> dict[str, list]:
     """The swept keys and their values; a ConfigError names a key that cannot be swept or
     a value list that is not one."""
     keys = flat(config.sweep)
+    if SAMPLER_NAME in keys:  # slowest: each sampler's lanes consecutive
+        keys = {SAMPLER_NAME: keys.pop(SAMPLER_NAME), **keys}
+        _check_sampler_names(config, keys)
     allowed = sweepable_keys(config)
     for key, values in keys.items():
+        if key == SAMPLER_NAME:
+            continue
         if key in _NOT_TRACED:
             raise ConfigError(f"sweep.{key} cannot be swept in one program: "
                               f"{_NOT_TRACED[key]}; {_HOW}")
@@ -89,6 +103,51 @@ def swept(config: TrainConfig) -> dict[str, list]:
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ConfigError(f"sweep.{key} values must be numbers, got {v!r}")
     return keys
+
+
+def _check_sampler_names(config: TrainConfig, keys: dict[str, Any]) -> None:
+    """Refuse a ``sweep.sampler.name`` that cannot run, naming the fix."""
+    from cuer_jax import registry
+    from cuer_jax.envs import uses_host_loop
+
+    names = keys[SAMPLER_NAME]
+    if not uses_host_loop(config.env.name, config.env.backend):
+        raise ConfigError(f"sweep.sampler.name runs samplers side by side in the Gymnasium "
+                          f"host loop only; {config.env.name} runs in the jitted loop: {_HOW}")
+    if not isinstance(names, list) or not names:
+        raise ConfigError("sweep.sampler.name must be a non-empty list of sampler names, e.g. "
+                          f"sweep.sampler.name=[uniform,per,cuer], got {names!r}")
+    known = registry.samplers()
+    for name in names:
+        if name not in known:
+            raise ConfigError(f"sweep.sampler.name: {name!r} is not a sampler; samplers: "
+                              f"{', '.join(sorted(known))}")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"sweep.sampler.name lists a sampler twice: {names}")
+    own = [k for k in keys if k.startswith("sampler.") and k != SAMPLER_NAME]
+    if own:
+        raise ConfigError(f"sweep.{own[0]} with sweep.sampler.name: not every sampler has "
+                          f"{own[0]}; sweep it in a run of one sampler, or {_HOW}")
+
+
+def sampler_names(config: TrainConfig) -> list[str]:
+    """The samplers of the run's lane groups: ``sweep.sampler.name``'s, else the run's own."""
+    names = flat(config.sweep).get(SAMPLER_NAME)
+    return list(names) if names else [config.sampler.name]
+
+
+def with_sampler(config: TrainConfig, name: str) -> TrainConfig:
+    """``config`` with sampler ``name``: the run's own sampler section if it names it, else
+    that sampler's defaults with the shared keys (:data:`SHARED_SAMPLER_KEYS`) of the run's."""
+    from cuer_jax import registry
+
+    if name == config.sampler.name:
+        return config
+    schema = registry.sampler(name).config
+    fields = {f.name for f in dataclasses.fields(schema)}
+    shared = {k: getattr(config.sampler, k) for k in SHARED_SAMPLER_KEYS
+              if k in fields and hasattr(config.sampler, k)}
+    return dataclasses.replace(config, sampler=schema(**shared))
 
 
 def points(config: TrainConfig) -> list[dict[str, Any]]:
@@ -120,14 +179,20 @@ def point_lanes(config: TrainConfig) -> list[tuple[dict[str, Any], slice]]:
 
 
 def label(point: dict[str, Any]) -> str:
-    """``initial_quota=64,alpha=0.4``: a point as a name (the last part of each key)."""
-    return ",".join(f"{key.rpartition('.')[2]}={value}" for key, value in point.items())
+    """``initial_quota=64,alpha=0.4``: a point as a name (the last part of each key;
+    ``sampler=per`` for ``sampler.name``)."""
+    return ",".join(f"{'sampler' if key == SAMPLER_NAME else key.rpartition('.')[2]}={value}"
+                    for key, value in point.items())
 
 
 def _with(config: TrainConfig, values: dict[str, Any]) -> TrainConfig:
     """``config`` with dotted ``values`` set and no sweep."""
     out = dataclasses.replace(config, sweep={})
+    if SAMPLER_NAME in values:
+        out = with_sampler(out, values[SAMPLER_NAME])
     for key, value in values.items():
+        if key == SAMPLER_NAME:
+            continue
         section, _, name = key.rpartition(".")
         if section:
             part = getattr(out, section)
@@ -146,8 +211,21 @@ def point_config(config: TrainConfig, point: dict[str, Any]) -> TrainConfig:
 def program_config(config: TrainConfig) -> TrainConfig:
     """The config the swept program is built from: each swept key at its largest value (the
     allocation for ``buffer_capacity``, the size checks for the rest); the lanes' own values
-    go into the state (:func:`apply`)."""
-    return _with(config, {key: max(values) for key, values in swept(config).items()})
+    go into the state (:func:`apply`). With ``sweep.sampler.name``: the first sampler's
+    (:func:`group_programs` gives each sampler's)."""
+    return group_programs(config)[0][0]
+
+
+def group_programs(config: TrainConfig) -> list[tuple[TrainConfig, slice]]:
+    """Each lane group's program config (:func:`program_config` of one sampler) and its
+    lanes: one group unless ``sweep.sampler.name`` is swept."""
+    keys = swept(config)
+    top = {key: max(values) for key, values in keys.items() if key != SAMPLER_NAME}
+    names = sampler_names(config)
+    per_group = num_lanes(config) // len(names)
+    return [(_with(config, {SAMPLER_NAME: name, **top}), slice(g * per_group,
+                                                              (g + 1) * per_group))
+            for g, name in enumerate(names)]
 
 
 def check(config: TrainConfig, validate: Callable[[TrainConfig], None]) -> None:
@@ -182,7 +260,7 @@ def apply(state: Any, lane_points: Sequence[dict[str, Any]], agent: Any) -> Any:
     the run's Agent, whose ``with_hyper`` sets its own)."""
     import jax.numpy as jnp
 
-    keys = list(lane_points[0]) if lane_points else []
+    keys = [k for k in (lane_points[0] if lane_points else ()) if k != SAMPLER_NAME]
     if not keys:
         return state
     # The config's values as given (float64 / int): each component casts them as its init does.
