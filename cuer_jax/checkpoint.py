@@ -44,6 +44,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from cuer_jax import sweep
 from cuer_jax.config import ConfigError, TrainConfig, as_dict, load_over, upgrade
 from cuer_jax.run_dir import (
     check_writable,
@@ -204,7 +205,7 @@ def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
 def allowed_on_resume(config: TrainConfig) -> tuple[str, ...]:
     """:data:`RESUME_ALLOWED`, minus total_steps for PER (it sets the beta schedule's length,
     so a longer run would anneal beta differently from the start)."""
-    if config.sampler.name == "per":
+    if "per" in sweep.sampler_names(config):  # PER alone, or among sweep.sampler.name's
         return tuple(k for k in RESUME_ALLOWED if k != "total_steps")
     return RESUME_ALLOWED
 
@@ -226,7 +227,7 @@ def check_resumable(stored: TrainConfig, new: TrainConfig, run_dir: Path) -> Non
     old, cur = _flat(as_dict(stored)), _flat(as_dict(new))
     allowed = allowed_on_resume(stored)
     diff = differing_keys(results_keys(old), results_keys(cur))
-    if stored.sampler.name == "per" and stored.total_steps != new.total_steps:
+    if "per" in sweep.sampler_names(stored) and stored.total_steps != new.total_steps:
         diff.append(f"total_steps ({stored.total_steps} -> {new.total_steps}; PER anneals "
                     "beta over total_steps)")
     if diff:

@@ -402,8 +402,12 @@ def load_runs(run_dir: Path) -> list[Run]:
         return [run]
     out = []
     for point, lanes in sweep.point_lanes(config):
-        shown = {k: v for k, v in point.items() if k != "buffer_capacity"}
-        name = run.sampler + (f" {sweep.label(shown)}" if shown else "")
+        shown = {k: v for k, v in point.items() if k not in ("buffer_capacity",
+                                                             sweep.SAMPLER_NAME)}
+        # A lane group of sweep.sampler.name is labelled as a run of its sampler would be.
+        own = sampler_label(sweep.point_config(config, point)) if (
+            sweep.SAMPLER_NAME in point) else run.sampler
+        name = own + (f" {sweep.label(shown)}" if shown else "")
         counters = None if run.counters is None else {
             k: v[lanes] for k, v in run.counters.items()}
         out.append(run._replace(

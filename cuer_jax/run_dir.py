@@ -12,6 +12,8 @@ directories ``{run_root}/{experiment}/{cell}``; its locks and job files are in
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import re
@@ -138,7 +140,12 @@ def stamp() -> str:
 
 def sampler_label(config: TrainConfig) -> str:
     """``cuer``, ``cuer+cer``, ``per@iteration`` (``sampler.update_every=iteration``): runs
-    of different rules never share a label in run names and reports."""
+    of different rules never share a label in run names and reports; ``uniform,per,cuer``
+    for a run of several (``sweep.sampler.name``)."""
+    names = sweep.flat(config.sweep).get(sweep.SAMPLER_NAME)
+    if names:
+        return ",".join(sampler_label(sweep.with_sampler(dataclasses.replace(config, sweep={}),
+                                                         name)) for name in names)
     s = config.sampler
     return s.name + ("+cer" if s.cer else "") + ("" if s.update_every == "batch"
                                                   else f"@{s.update_every}")

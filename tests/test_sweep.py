@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -182,7 +183,9 @@ def test_replay_counters_give_each_lane_its_own_buffer_size(tmp_path: Path) -> N
 @pytest.mark.parametrize("override,message", [
     ("sweep.batch_size=[32,64]", "sweep.batch_size cannot be swept in one program: it sets "
                                  "the shape of every batch; make it an axis of an experiment"),
-    ("sweep.sampler.name=[per,cuer]", "it picks another sampler (another program)"),
+    ("sweep.sampler.name=[per,cuer]", "sweep.sampler.name runs samplers side by side in the "
+                                      "Gymnasium host loop only; pointmass runs in the jitted "
+                                      "loop: make it an axis of an experiment"),
     ("sweep.sampler.alpha=[0.5]", "sweep.sampler.alpha cannot be swept: sampler.alpha is not "
                                   "a traced value of this run's program; sweepable with "
                                   "algo=td3 and sampler=cuer: buffer_capacity, "
@@ -197,6 +200,24 @@ def test_replay_counters_give_each_lane_its_own_buffer_size(tmp_path: Path) -> N
 def test_sweep_keys_that_cannot_run_are_refused(override: str, message: str) -> None:
     with pytest.raises(C.ConfigError) as err:
         C.load([*TINY, "sampler=cuer", override])
+    assert message in str(err.value)
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["sweep.sampler.name=[per,per]"], "sweep.sampler.name lists a sampler twice: ['per', 'per']"),
+    (["sweep.sampler.name=[uniform,cuerr]"], "sweep.sampler.name: 'cuerr' is not a sampler; "
+                                             "samplers: cuer, per, uniform"),
+    (["sweep.sampler.name=uniform"], "sweep.sampler.name must be a non-empty list of sampler "
+                                     "names, e.g. sweep.sampler.name=[uniform,per,cuer]"),
+    (["sweep.sampler.name=[uniform,cuer]", "sweep.sampler.initial_quota=[4,8]"],
+     "sweep.sampler.initial_quota with sweep.sampler.name: not every sampler has "
+     "sampler.initial_quota"),
+    (["sweep.sampler.name=[uniform,cuer]", "sampler.initial_quota=100000000"],
+     "sampler: capacity x initial_quota = 100000 x 100000000"),
+])
+def test_sampler_groups_that_cannot_run_are_refused(overrides: list[str], message: str) -> None:
+    with pytest.raises(C.ConfigError) as err:
+        C.load(["env=pendulum_v1", "sampler=cuer", *overrides])
     assert message in str(err.value)
 
 
@@ -219,3 +240,97 @@ def test_host_loop_sweep_lanes_equal_separate_runs() -> None:
     assert_lanes_equal(swept, 0, (state, list(zip(strip, [r for _, r in history],
                                                      strict=True))), (separate[0], strip1))
     assert not np.array_equal(history[-1][1][:2], history[-1][1][2:])  # the points differ
+
+
+# uniform, PER and CUER side by side (sweep.sampler.name): lane groups of one host-loop run.
+GROUPS = ["env=pendulum_v1", "sampler=cuer", "seeds=2", "warmup_steps=100", "log_every=50",
+          "eval_every=100", "total_steps=300", "algo.hidden_sizes=[8,8]", "batch_size=16",
+          "eval_episodes=2", "progress=false", "tensorboard=false", "env.episode_length=40",
+          "buffer_capacity=120", "sweep.sampler.name=[uniform,per,cuer]"]
+
+
+@pytest.fixture(scope="module")
+def sampler_groups_run():
+    """The three samplers' run, once for the tests below (one xdist worker runs them)."""
+    config = C.load(GROUPS)
+    return config, driver.run(config)
+
+
+def host_metrics(history: list) -> list:
+    return [({k: v for k, v in m.items() if not k.startswith("host/")}, r) for m, r in history]
+
+
+@shares_sweeps
+def test_sampler_groups_equal_separate_runs(sampler_groups_run) -> None:
+    """Each sampler's lanes compute, bit for bit, what the separate run of that sampler does
+    (so each follows its own sampler's rule); a metric another sampler lacks is None in its
+    lanes; CUER's lanes conserve their quota through evictions (the 120-slot ring wraps)."""
+    config, (state, history) = sampler_groups_run
+    assert set(state) == {"uniform", "per", "cuer"}
+    for g, name in enumerate(["uniform", "per", "cuer"]):
+        separate = C.load([o for o in GROUPS if not o.startswith("sweep.")] + [f"sampler={name}"])
+        assert separate.sampler == sweep.point_config(config, sweep.points(config)[g]).sampler
+        state1, history1 = driver.run(separate)
+        lanes = slice(2 * g, 2 * g + 2)
+        for (m, r), (m1, r1) in zip(host_metrics(history), host_metrics(history1), strict=True):
+            mine = {k: v for k, v in m.items() if np.asarray(v)[lanes][0] is not None}
+            assert mine.keys() == m1.keys()
+            for key in m1:
+                np.testing.assert_array_equal(np.asarray(m[key])[lanes].astype(m1[key].dtype),
+                                              m1[key], err_msg=f"{name} {key}")
+            if r is not None:
+                np.testing.assert_array_equal(np.asarray(r)[lanes], r1)
+        for a, b in zip(jax.tree.leaves(state[name]), jax.tree.leaves(state1), strict=True):
+            np.testing.assert_array_equal(a, b, err_msg=name)
+    m = history[-1][0]
+    assert list(m["replay/beta"][:2]) == [None, None] and m["replay/beta"][2] is not None
+    cuer = jax.device_get(state["cuer"].sampler)
+    assert (cuer.quota_evicted > 0).all()
+    from cuer_jax.replay import sumtree
+    for lane in range(2):
+        tree = jax.tree.map(lambda x, i=lane: x[i], cuer.tree)
+        total = int(sumtree.total(tree))
+        assert total == cuer.quota_added[lane] - cuer.quota_consumed[lane] - cuer.quota_evicted[
+            lane] == int(np.asarray(sumtree.leaves(tree, 120)).sum())
+
+
+@shares_sweeps
+def test_cli_sampler_groups_label_lanes_resume_and_report(tmp_path: Path, sampler_groups_run,
+                                                          capsys) -> None:
+    """The CLI run of the three samplers, resumed from its checkpoint at 200 env steps (as
+    if killed before the last one was written): each metrics row names its lane's sampler
+    and equals the uninterrupted run's, the summary gives each sampler's final return, the
+    replay counters hold every lane, and the report reads one run per sampler, labelled as
+    separate runs are. A longer resume is refused: PER's lanes anneal beta over
+    total_steps."""
+    _, (_, history) = sampler_groups_run
+    args = [*GROUPS, "tensorboard=true", f"run_root={tmp_path}", "run_name=groups",
+            "checkpoint_every=100"]
+    assert T.main(args) == 0
+    run = tmp_path / "groups"
+    shutil.rmtree(run / "checkpoints" / "300")
+    (run / "summary.txt").unlink()
+    assert T.main([f"resume={run}", "total_steps=400"]) == 2
+    assert "PER anneals beta over total_steps" in capsys.readouterr().err
+    assert T.main([f"resume={run}"]) == 0
+    for lane in range(6):
+        name, seed = ["uniform", "per", "cuer"][lane // 2], lane % 2
+        rows = [json.loads(x) for x in (run / f"metrics_seed{lane}.jsonl").read_text()
+                .splitlines()]
+        assert [r["env_steps"] for r in rows] == [50, 100, 150, 200, 250, 300]
+        assert {(r["lane"], r["seed"], r["sampler.name"]) for r in rows} == {(lane, seed, name)}
+        for row, (chunk_metrics, returns) in zip(rows, host_metrics(history), strict=True):
+            present = {k: np.asarray(v)[lane] for k, v in chunk_metrics.items()}
+            assert {k: row[k] for k in row if k in chunk_metrics} == {
+                k: v.item() for k, v in present.items() if v is not None}
+            assert (returns is None) == ("eval_return_mean" not in row)
+        assert any((run / "tb" / f"sampler={name}" / f"seed{seed}").iterdir())
+    summary = (run / "summary.txt").read_text()
+    assert "task     Pendulum-v1 | td3 | uniform,per,cuer | 3 value points x 2 seed(s)" in summary
+    assert "sweep    sampler=per: final" in summary and "(lanes 2-3)" in summary
+    runs = report.load_runs(run)
+    assert [r.sampler for r in runs] == ["uniform", "per", "cuer"]
+    assert [r.returns.shape[0] for r in runs] == [2] * 3
+    assert [r.counters["use_count"].shape for r in runs] == [(2, 120)] * 3
+    code = report.main([str(run), "--out", str(tmp_path / "report"), "--reps", "50"])
+    assert code == 0, capsys.readouterr().err
