@@ -32,8 +32,8 @@
 #                                             lane groups in flight together) gym_tasks (the
 #                                             host loop at 18 lanes on each paper task, TASKS)
 #                                             study (issue 44: TASK's uniform/PER/CUER
-#                                             comparison as one run, STUDY_STEPS steps,
-#                                             resumable on a warm machine)
+#                                             comparison, three processes or GROUPED=1 one
+#                                             run, STUDY_STEPS steps, resumable)
 #                                             peers (issue 43 goal 4: SBX's TD3 and a JAX TD3 in
 #                                             CleanRL's style, PEER_PROCS processes at once)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
@@ -148,25 +148,27 @@ for stage in "$@"; do
               --workers null --iters ${ITERS:-100} --repeats 2 -- env=$env algo=$algo \
               buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-}
           done ;;
-    study)  # issue 44: one task's comparison (TASK, ALGO=td3|sac): uniform, PER and CUER x 6
-          # seeds as lane groups of one run (sweep.sampler.name; SAMPLERS), STUDY_STEPS env
-          # steps; stopped by SIGINT at LIMIT (it checkpoints; killed 40 s later if still
-          # writing); the same stage on the same machine resumes it. CELLS instead runs those
-          # cells of experiment STUDY (paper_td3, paper_sac, paper_buffer_ablation), three
-          # processes sharing the card. Metrics, summaries and configs to $OUT/study_<task>.tar.gz
+    study)  # issue 44: one task's comparison (TASK): uniform, PER and CUER x 6 seeds as three
+          # cells of experiment STUDY (paper_td3, paper_sac; CELLS: others, e.g. for
+          # STUDY=paper_buffer_ablation CELLS='TASK__uniform_100k,TASK__uniform_250k') sharing
+          # the card, or with GROUPED=1 as lane groups of one run (sweep.sampler.name; ALGO,
+          # SAMPLERS); STUDY_STEPS env steps; stopped by SIGINT at LIMIT (it checkpoints;
+          # killed 40 s later if still writing); the same stage on the same machine resumes.
+          # Metrics, summaries and configs to $OUT/study_<task>.tar.gz
           task=${TASK:-halfcheetah_v4}; t0=$SECONDS; echo "=== study $task"
           dir=/tmp/study/${ALGO:-td3}_$task
-          if [ -n "${CELLS:-}" ]; then
+          if [ -z "${GROUPED:-}" ]; then
             timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
-              "only=$CELLS" total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study launcher=local \
+              "only=${CELLS:-${task}__uniform,${task}__per,${task}__cuer}" \
+              total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study launcher=local \
               launcher.workers=3 'launcher.gpus=[0,0,0]' ${EXTRA:-} > "$OUT/study_$task.log" 2>&1
           elif [ -f "$dir/config.yaml" ]; then
             timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.train resume=$dir \
-              total_steps=${STUDY_STEPS:-1000000} > "$OUT/study_$task.log" 2>&1
+              total_steps=${STUDY_STEPS:-200000} > "$OUT/study_$task.log" 2>&1
           else
             timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.train paper=${ALGO:-td3}_$task \
               seeds=${SEEDS:-6} "sweep.sampler.name=[${SAMPLERS:-uniform,per,cuer}]" \
-              total_steps=${STUDY_STEPS:-1000000} run_root=/tmp/study run_name=${ALGO:-td3}_$task \
+              total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study run_name=${ALGO:-td3}_$task \
               progress=false ${EXTRA:-} > "$OUT/study_$task.log" 2>&1
           fi
           echo "=== study rc=$? $((SECONDS - t0)) s"; tail -4 "$OUT/study_$task.log"

@@ -42,8 +42,9 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
     cfg = C.load([*BASE, f"seeds={seeds}", *overrides])
     groups = host_loop.lane_groups(plan.make(cfg))  # one per sampler of sweep.sampler.name
     trainer = groups.trainers[0]
+    pinned, overlap = host_loop.transfer_modes(cfg)
     fns = host_loop.compile_host(groups, host_loop.state_template(plan.make(cfg), groups),
-                                 pinned=cfg.env.host_pinned, overlap=cfg.env.host_overlap)
+                                 pinned=pinned, overlap=overlap)
     s, e = sweep.num_lanes(cfg), cfg.env.num_envs
     rows = []
     for w in workers:

@@ -64,13 +64,13 @@ OP = re.compile(r"=\s*\S+\s+(fusion|custom-call|copy|scatter|gather|dot|dynamic-
 def prepare(seeds: int, overrides: list[str], small_leaf: int = host_loop.SMALL_LEAF,
             pinned: bool | None = None) -> tuple[host_loop.CompiledHost, object, np.ndarray]:
     """The compiled host functions for ``seeds`` lanes (``pinned``: ``compile_host``'s; None:
-    the config's ``env.host_pinned``), the train state past the warm-up's first batch, and one
-    packed env output ``[S, E, 2*obs_dim+3]`` on the host."""
+    the config's ``env.host_pinned``, as the run would use it), the train state past the
+    warm-up's first batch, and one packed env output ``[S, E, 2*obs_dim+3]`` on the host."""
     cfg = C.load([*BASE, f"seeds={seeds}", "env.host_workers=0", *overrides])
     run_plan = plan.make(cfg)
     trainer = host_loop.make_host_train(cfg)
     fns = host_loop.compile_host(trainer, host_loop.state_template(run_plan), small_leaf,
-                                 cfg.env.host_pinned if pinned is None else pinned)
+                                 host_loop.transfer_modes(cfg)[0] if pinned is None else pinned)
     s, e = run_plan.local_lanes, cfg.env.num_envs
     envs, eval_envs = host_loop.make_envs(run_plan, trainer.spec)
     try:

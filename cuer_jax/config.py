@@ -50,14 +50,16 @@ class EnvConfig:
     # cuer_jax.envs.env_pool)
     host_workers: int | None = None
     # Gymnasium host loop: each step's env output and action pass through pinned host memory,
-    # moved by the jitted step itself (for a GPU's copies); the same numbers either way
-    host_pinned: bool = False
+    # moved by the jitted step itself (for a GPU's copies); the same numbers either way.
+    # None: on where the run's device is not the CPU
+    host_pinned: bool | None = None
     # Gymnasium host loop: whether an iteration's gradient steps run on the device while the
     # envs step the next action: off (the action waits for them, the jitted loop's order) |
     # exact (only where they leave the policy as it is: TD3's critic-only steps; the same
     # trajectory) | lagged (always: the action comes from the parameters before the
-    # iteration's steps, one update behind)
-    host_overlap: str = "off"
+    # iteration's steps, one update behind) | auto (exact where the run's device is not the
+    # CPU, else off: the same numbers either way)
+    host_overlap: str = "auto"
 
 
 @dataclass
@@ -358,7 +360,7 @@ def upgrade(data: dict) -> dict:
     return data
 
 
-HOST_OVERLAP = ("off", "exact", "lagged")  # env.host_overlap
+HOST_OVERLAP = ("auto", "off", "exact", "lagged")  # env.host_overlap
 INT32_MAX = 2**31 - 1  # env steps, slots, quotas and counters are int32 on the device
 SEED_MAX = 2**32 - 1  # jax.random.PRNGKey keeps 32 bits of the seed
 # Integer keys of TrainConfig (and its sections) that may be 0; every other integer key is a

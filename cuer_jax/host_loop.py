@@ -445,6 +445,17 @@ def compile_host(groups: LaneGroups | HostTrainer, template: Any, small_leaf: in
 TRAIN_STREAM, EVAL_STREAM = 0, 1
 
 
+def transfer_modes(config: TrainConfig) -> tuple[bool, str]:
+    """``(env.host_pinned, env.host_overlap)`` as the run uses them: unset (None, ``auto``),
+    pinned transfers and ``exact`` overlap where the run's device is not the CPU, neither on
+    the CPU; the numbers are the same either way."""
+    on_cpu = jax.default_backend() == "cpu"
+    env = config.env
+    pinned = (not on_cpu) if env.host_pinned is None else env.host_pinned
+    overlap = ("off" if on_cpu else "exact") if env.host_overlap == "auto" else env.host_overlap
+    return pinned, overlap
+
+
 def lane_policy(config: TrainConfig) -> gym_env.LanePolicy:
     """One lane's evaluation policy for ``config``'s program, on the host's CPU: ``the lane's
     Agent.policy -> (obs [K, d] -> env action [K, A])`` (NumPy). Env workers build it from a
@@ -618,8 +629,8 @@ def collector(plan: RunPlan):
     groups = lane_groups(plan)  # swept keys: see cuer_jax.sweep
     trainer = groups.trainers[0]
     template = state_template(plan, groups)
-    fns = compile_host(groups, template, pinned=config.env.host_pinned,
-                       overlap=config.env.host_overlap)
+    pinned, overlap = transfer_modes(config)
+    fns = compile_host(groups, template, pinned=pinned, overlap=overlap)
     opened: dict[str, Any] = {}  # the envs, once start made them
 
     def open_run(restored: Restored | None) -> HostCarry:

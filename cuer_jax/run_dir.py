@@ -13,7 +13,6 @@ directories ``{run_root}/{experiment}/{cell}``; its locks and job files are in
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import os
 import re

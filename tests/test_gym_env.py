@@ -312,9 +312,13 @@ def test_reset_modes_are_refused_for_gymnasium_envs() -> None:
 
 
 def test_host_overlap_is_a_host_loop_setting_with_three_modes() -> None:
-    with pytest.raises(C.ConfigError, match="env.host_overlap must be one of off, exact, "
-                                            "lagged, got 'always'"):
+    with pytest.raises(C.ConfigError, match="env.host_overlap must be one of auto, off, "
+                                            "exact, lagged, got 'always'"):
         C.load(["env=pendulum_v1", "env.host_overlap=always", *TINY])
+    # Unset: pinned transfers and exact overlap where the device is not the CPU.
+    assert host_loop.transfer_modes(C.load(["env=pendulum_v1", *TINY])) == (False, "off")
+    assert host_loop.transfer_modes(C.load(["env=pendulum_v1", "env.host_pinned=true",
+                                            "env.host_overlap=lagged", *TINY])) == (True, "lagged")
     with pytest.raises(C.ConfigError, match="env.host_overlap=exact is a setting of the "
                                             "Gymnasium host loop; pendulum runs in the jitted"):
         C.load(["env=pendulum", "env.host_overlap=exact"])
