@@ -41,6 +41,7 @@ import numpy as np
 
 from cuer_jax import flat_random, sweep
 from cuer_jax import learner as shared
+from cuer_jax import plan as run_plan
 from cuer_jax.agents import Agent, Transition, deterministic_policy
 from cuer_jax.build import Restored, TrainState, build_agent, build_sampler, map_seeds
 from cuer_jax.collector import Collector
@@ -202,10 +203,10 @@ class LaneGroups(NamedTuple):
     names: tuple[str, ...]  # each group's sampler
 
     def split(self, state: Any) -> list[Any]:
-        return [state] if len(self.names) == 1 else [state[n] for n in self.names]
+        return run_plan.split_groups(self.names, state)
 
     def join(self, states: list[Any]) -> Any:
-        return states[0] if len(self.names) == 1 else dict(zip(self.names, states, strict=True))
+        return run_plan.join_groups(self.names, states)
 
     def over_lanes(self, make: Callable[[HostTrainer], Callable], outs: str,
                    with_state: bool = True) -> Callable:

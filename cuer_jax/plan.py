@@ -63,19 +63,29 @@ class RunPlan(NamedTuple):
         return tuple(program.sampler.name for program, _ in self.groups)
 
     def group_states(self, state: Any) -> list[Any]:
-        """The train state of each lane group, in lane order: ``state`` itself for one group;
-        with several (``sweep.sampler.name``) the state is a dict of them by sampler name."""
-        return [state] if len(self.groups) == 1 else [state[n] for n in self.group_names]
+        """The train state of each lane group, in lane order (:func:`split_groups`)."""
+        return split_groups(self.group_names, state)
 
     def join_groups(self, states: list[Any]) -> Any:
         """The inverse of :meth:`group_states`."""
-        return states[0] if len(self.groups) == 1 else dict(zip(self.group_names, states,
-                                                                strict=True))
+        return join_groups(self.group_names, states)
 
     def keys(self) -> jax.Array:
         """This process's lane keys ``[local lanes, 2]``: lane i gets the key of its seed, as
         the run without the sweep gives that seed."""
         return seed_keys(self.config.seed, self.config.seeds)[self.lane_seeds][self.local]
+
+
+def split_groups(names: tuple[str, ...], state: Any) -> list[Any]:
+    """The train state of each lane group named in ``names``, in lane order: ``state`` itself
+    for one group; with several (``sweep.sampler.name``) the state is a dict of them by
+    sampler name."""
+    return [state] if len(names) == 1 else [state[n] for n in names]
+
+
+def join_groups(names: tuple[str, ...], states: list[Any]) -> Any:
+    """The inverse of :func:`split_groups`."""
+    return states[0] if len(names) == 1 else dict(zip(names, states, strict=True))
 
 
 def make(config: TrainConfig, process_id: int = 0, num_processes: int = 1) -> RunPlan:
