@@ -21,8 +21,9 @@
 #                                             gym_loop_cmdbuf (the same, command buffers on)
 #                                             gym_modes (18 lanes under MODES: pinned transfers,
 #                                             gradient steps overlapping the env step)
-#                                             gym_groups (uniform, PER, CUER x 6 seeds as
-#                                             lane groups of one process: sweep.sampler.name)
+#                                             gym_groups gym_groups_cmdbuf (uniform, PER,
+#                                             CUER x 6 seeds as lane groups of one process:
+#                                             sweep.sampler.name)
 #                                             gym_loop_x3 (uniform, PER, CUER x 6 seeds: three
 #                                             processes sharing the card) host_call
 #                                             host_call_cmdbuf (benchmarks/host_call.py: the
@@ -185,9 +186,11 @@ for stage in "$@"; do
               --workers ${WORKERS:-null} --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} \
               algo=${ALGO:-td3} buffer_capacity=1000000 eval_episodes=5 $over ${EXTRA:-}
           done ;;
-    gym_groups)  # uniform, PER, CUER x SEEDS (6) as lane groups of one process
-          # (sweep.sampler.name: their steps in one jitted call, one env pool for all 18 lanes)
-          run gym_groups ${LIMIT:-160} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-6} \
+    gym_groups|gym_groups_cmdbuf)  # uniform, PER, CUER x SEEDS (6) as lane groups of one
+          # process (sweep.sampler.name: their steps in one jitted call, one env pool for all
+          # 18 lanes); _cmdbuf: XLA's command buffers on
+          flags=${XLA_FLAGS:-}; [ $stage = gym_groups_cmdbuf ] && flags="$CMDBUF"
+          XLA_FLAGS="$flags" run $stage ${LIMIT:-160} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-6} \
             --workers ${WORKERS:-null} --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} \
             algo=${ALGO:-td3} 'sweep.sampler.name=[uniform,per,cuer]' buffer_capacity=1000000 \
             eval_episodes=5 ${EXTRA:-} ;;
