@@ -162,7 +162,7 @@ for stage in "$@"; do
             timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
               "only=${CELLS:-${task}__uniform,${task}__per,${task}__cuer}" \
               total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study launcher=local \
-              launcher.workers=3 'launcher.gpus=[0,0,0]' ${EXTRA:-} > "$OUT/study_$task.log" 2>&1
+              launcher.workers=3 "launcher.gpus=${GPUS:-[0,0,0]}" ${EXTRA:-} > "$OUT/study_$task.log" 2>&1
           elif [ -f "$dir/config.yaml" ]; then
             timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.train resume=$dir \
               total_steps=${STUDY_STEPS:-200000} > "$OUT/study_$task.log" 2>&1
