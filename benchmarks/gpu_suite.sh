@@ -187,8 +187,8 @@ for stage in "$@"; do
               algo=${ALGO:-td3} buffer_capacity=1000000 eval_episodes=5 $over ${EXTRA:-}
           done ;;
     gym_groups|gym_groups_cmdbuf)  # uniform, PER, CUER x SEEDS (6) as lane groups of one
-          # process (sweep.sampler.name: their steps in one jitted call, one env pool for all
-          # 18 lanes); _cmdbuf: XLA's command buffers on
+          # process (sweep.sampler.name: one jitted call, the agent's update over all lanes,
+          # one env pool for all 18 lanes); _cmdbuf: XLA's command buffers on
           flags=${XLA_FLAGS:-}; [ $stage = gym_groups_cmdbuf ] && flags="$CMDBUF"
           XLA_FLAGS="$flags" run $stage ${LIMIT:-160} python3 benchmarks/gym_loop.py --seeds ${SEEDS:-6} \
             --workers ${WORKERS:-null} --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} \

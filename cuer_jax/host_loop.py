@@ -82,6 +82,23 @@ class HostTrainer(NamedTuple):
     learner: Learner  # the same post-env-step code as the jitted loop (learner.py)
     spec: gym_env.EnvSpec
     iters_per_chunk: int
+    # train_step's two halves around the learner (lane groups call the agent's update once
+    # for all their lanes in between: learner.make_group_learner)
+    prepare: Callable[[TrainState, Array], tuple[TrainState, Prepared]]
+    finish: Callable[..., tuple[TrainState, Array]]  # (state, prep, infos, learn, action)
+    sampler: Any  # replay.Sampler
+
+
+class Prepared(NamedTuple):
+    """A step's env output made ready for the learner (``HostTrainer.prepare``)."""
+
+    transition: Transition
+    host: gym_env.HostStep
+    done: Array  # [E] float32: terminated or truncated
+    running: Array  # [E] float32: the episodes' returns including this step
+    per_iter: dict[str, Array]  # episode statistics of this step
+    k_act: Array  # the next action's key
+    k_update: Array  # the gradient steps' key
 
 
 def make_host_train(config: TrainConfig) -> HostTrainer:
@@ -144,10 +161,9 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         action = choose(state, gym_env.unpack(packed, d).obs, k_act, False)
         return action, gym_env.rescale_action(action, bounds)
 
-    def step(state: TrainState, packed: Array, learn: bool, grad_steps: Array | None = None,
-             action: Array | None = None) -> tuple[TrainState, Array]:
-        """Store (warm-up) or learn from the step's transitions, then choose the next action
-        (``action``: already chosen, by :func:`train_act`)."""
+    def prepare(state: TrainState, packed: Array) -> tuple[TrainState, Prepared]:
+        """The step's transitions and episode statistics from the env output (reads only
+        ``state.env`` and ``state.key``)."""
         chex.assert_shape(packed, (e, 2 * d + 3))
         host = gym_env.unpack(packed, d)
         env = state.env
@@ -155,21 +171,36 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
                                 next_obs=host.next_obs, terminal=host.terminated)
         done = jnp.maximum(host.terminated, host.truncated)
         running = env.episode_return + host.reward
-        per_iter = episode_stats(host.reward, done, running)
         key, k_act, k_update = jax.random.split(state.key, 3)
-        state = state._replace(key=key)
-        if learn:
-            phase = None if grad_steps is None else grad_steps % agent.update_period
-            state, infos = learner.learn(state, transition, k_update, phase)
-            per_iter.update(infos)
-        else:
-            state = learner.store(state, transition)
+        return state._replace(key=key), Prepared(transition, host, done, running,
+                                                 episode_stats(host.reward, done, running),
+                                                 k_act, k_update)
+
+    def finish(state: TrainState, prep: Prepared, infos: dict[str, Array], learn: bool,
+               action: Array | None = None) -> tuple[TrainState, Array]:
+        """After storing or learning: the metric sums and the next action (``action``:
+        already chosen, by :func:`train_act`)."""
+        per_iter = {**prep.per_iter, **infos}
+        env = state.env
         sums = {k: v + per_iter[k] if k in per_iter else v for k, v in env.sums.items()}
         if action is None:
-            action = choose(state, host.obs, k_act, not learn)
-        env = HostEnvState(host.obs, action, jnp.where(done > 0, 0.0, running), sums,
-                           env.iters + 1)
+            action = choose(state, prep.host.obs, prep.k_act, not learn)
+        env = HostEnvState(prep.host.obs, action, jnp.where(prep.done > 0, 0.0, prep.running),
+                           sums, env.iters + 1)
         return state._replace(env=env), gym_env.rescale_action(action, bounds)
+
+    def step(state: TrainState, packed: Array, learn: bool, grad_steps: Array | None = None,
+             action: Array | None = None) -> tuple[TrainState, Array]:
+        """Store (warm-up) or learn from the step's transitions, then choose the next action
+        (``action``: already chosen, by :func:`train_act`)."""
+        state, prep = prepare(state, packed)
+        infos: dict[str, Array] = {}
+        if learn:
+            phase = None if grad_steps is None else grad_steps % agent.update_period
+            state, infos = learner.learn(state, prep.transition, prep.k_update, phase)
+        else:
+            state = learner.store(state, prep.transition)
+        return finish(state, prep, infos, learn, action)
 
     def summarise(state: TrainState, with_infos: bool) -> tuple[TrainState, dict[str, Array]]:
         sums, n = state.env.sums, jnp.maximum(state.env.iters, 1).astype(jnp.float32)
@@ -189,21 +220,24 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         summarise_warmup=lambda s: summarise(s, False),
         summarise_train=lambda s: summarise(s, True),
         agent=agent, learner=learner, spec=spec,
-        iters_per_chunk=config.log_every // e)
+        iters_per_chunk=config.log_every // e,
+        prepare=prepare, finish=finish, sampler=sampler)
 
 
 class LaneGroups(NamedTuple):
     """The host loop's programs over a run's lanes: one :class:`HostTrainer` per lane group
     (one group, or one per sampler of ``sweep.sampler.name``: ``RunPlan.groups``), each
-    over its consecutive lanes. The state of several groups is a dict of theirs by sampler
-    name (``RunPlan.group_states``); the groups' steps run in one jitted call."""
+    over its consecutive lanes. The state of several groups is one lanes-level state whose
+    sampler and storage are dicts by sampler name (``plan.split_groups``); their training
+    step updates the agent once for all lanes (:func:`_group_train_step`), their other steps
+    are each group's own, all in one jitted call."""
 
     trainers: tuple[HostTrainer, ...]
     lanes: tuple[slice, ...]  # each group's lanes among the call's
     names: tuple[str, ...]  # each group's sampler
 
     def split(self, state: Any) -> list[Any]:
-        return run_plan.split_groups(self.names, state)
+        return run_plan.split_groups(self.names, self.lanes, state)
 
     def join(self, states: list[Any]) -> Any:
         return run_plan.join_groups(self.names, states)
@@ -310,8 +344,8 @@ class StatePacker:
         groups: dict[str, list[int]] = {}
         self.large = []
         for i, (x, size) in enumerate(zip(leaves, self.sizes, strict=True)):
-            if size <= small_leaf:
-                groups.setdefault(str(x.dtype), []).append(i)
+            if size <= small_leaf:  # one buffer per dtype and lane count (lane groups)
+                groups.setdefault(f"{x.dtype}/{x.shape[0]}", []).append(i)
             else:
                 self.large.append(i)
         self.small = list(groups.values())
@@ -411,8 +445,14 @@ def compile_host(groups: LaneGroups | HostTrainer, template: Any, small_leaf: in
     # Seeds run in lockstep: a group's seed 0 grad-step count, unbatched, fixes the agent's
     # update schedule while tracing (see loop.vmap_train_chunk).
     act = groups.over_lanes(lambda t: jax.vmap(t.train_act), "ll")
-    given = groups.over_lanes(lambda t: lambda s, p, a: jax.vmap(
-        t.train_step_given, in_axes=(0, 0, 0, None))(s, p, a, s.grad_steps[0]), "s")
+    if len(groups.trainers) == 1:
+        given = groups.over_lanes(lambda t: lambda s, p, a: jax.vmap(
+            t.train_step_given, in_axes=(0, 0, 0, None))(s, p, a, s.grad_steps[0]), "s")
+        train = groups.over_lanes(lambda t: lambda s, p: jax.vmap(
+            t.train_step, in_axes=(0, 0, None))(s, p, s.grad_steps[0]), "sl")
+    else:  # one update of the agent for every group's lanes (learner.make_group_learner)
+        train = functools.partial(_group_train_step, groups)
+        given = lambda s, p, a: _group_train_step(groups, s, p, a)[0]  # noqa: E731
 
     def train_act(packed: PackedState, host: Array) -> tuple[Array, Array]:
         return act(packer.unpack(packed), host)
@@ -426,8 +466,7 @@ def compile_host(groups: LaneGroups | HostTrainer, template: Any, small_leaf: in
         init=jax.jit(groups.over_lanes(lambda t: map_seeds(t.init), "s", with_state=False)),
         begin=donated(groups.over_lanes(lambda t: jax.vmap(t.begin), "sl")),
         warmup_step=packed_step(groups.over_lanes(lambda t: jax.vmap(t.warmup_step), "sl")),
-        train_step=packed_step(groups.over_lanes(lambda t: lambda s, p: jax.vmap(
-            t.train_step, in_axes=(0, 0, None))(s, p, s.grad_steps[0]), "sl")),
+        train_step=packed_step(train),
         train_act=host_io(train_act, donate=False),
         train_step_given=host_io(train_step_given, host_out=(False,), rest=1),
         summarise_warmup=donated(groups.over_lanes(lambda t: jax.vmap(t.summarise_warmup),
@@ -441,6 +480,31 @@ def compile_host(groups: LaneGroups | HostTrainer, template: Any, small_leaf: in
         grad_steps=trainer.learner.grad_steps,
         grad_step_count=lambda state: groups.split(state)[0].grad_steps,
     )
+
+
+def _group_train_step(groups: LaneGroups, state: TrainState, packed: Array,
+                      action: Array | None = None) -> tuple[TrainState, Array]:
+    """A training step of several lane groups (the lanes-level state of
+    ``plan.split_groups``): each lane's env part as its own :class:`HostTrainer` does it,
+    the gradient steps through ``learner.make_group_learner`` (the agent's update vmapped
+    over every lane, each group's sampler over its own)."""
+    first = groups.trainers[0]
+    learner = shared.make_group_learner(first.agent, tuple(t.sampler for t in groups.trainers),
+                                        groups.names, groups.lanes, first.learner.num_envs,
+                                        first.learner.grad_steps)
+    lanes_only = state._replace(sampler=None, storage=None)
+    lanes_only, prep = jax.vmap(first.prepare)(lanes_only, packed)
+    phase = state.grad_steps[0] % first.agent.update_period
+    state, infos = learner.learn(state._replace(key=lanes_only.key), prep.transition,
+                                 prep.k_update, phase)
+    lanes_only = state._replace(sampler=None, storage=None)
+    if action is None:
+        lanes_only, env_action = jax.vmap(lambda s, p, i: first.finish(s, p, i, True))(
+            lanes_only, prep, infos)
+    else:
+        lanes_only, env_action = jax.vmap(lambda s, p, i, a: first.finish(s, p, i, True, a))(
+            lanes_only, prep, infos, action)
+    return state._replace(env=lanes_only.env), env_action
 
 
 TRAIN_STREAM, EVAL_STREAM = 0, 1

@@ -136,3 +136,119 @@ def make_learner(agent: Agent, sampler: replay.Sampler, obs_dim: int, action_dim
         return state, jax.tree.map(metrics.ordered_mean, infos)
 
     return Learner(init, store, learn, functools.partial(metrics.summarise, sampler), e, g)
+
+
+class GroupLearner(NamedTuple):
+    """:func:`make_group_learner`'s lanes-level ``learn`` (the caller does not vmap it)."""
+
+    learn: Callable[..., tuple[Any, dict[str, Array]]]  # (state, transition, key, phase)
+    grad_steps: int
+
+
+def make_group_learner(agent: Agent, samplers: tuple[replay.Sampler, ...],
+                       names: tuple[str, ...], lanes: tuple[slice, ...], num_envs: int,
+                       grad_steps: int) -> GroupLearner:
+    """``learn`` over all lanes of several lane groups, one sampler each: a lanes-level
+    ``state`` (``TrainState`` whose ``agent``, ``key``, ``env_steps`` and ``grad_steps`` have
+    a leading lanes axis, ``sampler`` and ``storage`` dicts by group name, each over its
+    ``lanes``) and ``transition``, ``key`` ``[L, ...]``. Per gradient step each group draws
+    its batches from its own sampler and storage, and one update of the agent, vmapped over
+    every lane, learns from them all; each lane computes what :func:`make_learner`'s ``learn``
+    computes for it. Returns the state and each lane's mean scalar infos ``[L]``."""
+    e, g = num_envs, grad_steps
+    plans = tuple(replay.step_plan(s) for s in samplers)
+    ordered_write = jax.default_backend() == "cpu"  # as make_learner: storage.read_token
+    conditional = conditional_phase()
+
+    def run_grad_steps(agent_state, sampler_states, storages, pending, key, phase):
+        """:func:`make_learner`'s G steps, the agent's update over all lanes at once."""
+        sample_keys, update_keys = jnp.moveaxis(jax.vmap(lambda k: jax.vmap(jax.random.split)(
+            jax.random.split(k, g)))(key), 2, 0)  # [L, G, 2] each
+        with jax.named_scope("replay_sample"):
+            begun = [jax.vmap(plan.begin)(s, sample_keys[sl])
+                     for plan, s, sl in zip(plans, sampler_states, lanes, strict=True)]
+        held = [b[0] for b in begun]
+        carries = tuple(b[1] for b in begun)
+        inputs = (jnp.moveaxis(update_keys, 1, 0),  # [G, L, 2]
+                  tuple(jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), b[2]) for b in begun))
+        layouts: list = [None] * len(plans)
+
+        def step(carry, step_input, phase):
+            (agent_state, carries), (k_update, plan_inputs) = carry, step_input
+            with jax.named_scope("replay_sample"):
+                batches = [jax.vmap(plan.draw)(c, x)
+                           for plan, c, x in zip(plans, carries, plan_inputs, strict=True)]
+            with jax.named_scope("replay_gather"):
+                data = [jax.vmap(replay_storage.gather_pending)(
+                    storage, b.indices, jax.tree.map(lambda x, sl=sl: x[sl], pending))
+                    for storage, b, sl in zip(storages, batches, lanes, strict=True)]
+                data = jax.tree.map(lambda *x: jnp.concatenate(x), *data)
+                weights = jnp.concatenate([b.weights for b in batches])
+            with jax.named_scope("agent_update"):
+                agent_state, info = jax.vmap(lambda s, d, w, k: agent.update(s, d, w, k, phase))(
+                    agent_state, data, weights, k_update)
+            scalars = {k: v for k, v in info.items() if jnp.ndim(v) == 1}
+            scalars["read_token"] = (jax.vmap(replay_storage.read_token)(data) if ordered_write
+                                     else jnp.zeros(weights.shape[:1], jnp.int32))
+            new_carries, rows = [], []
+            for i, (plan, c, x, b, sl) in enumerate(zip(plans, carries, plan_inputs, batches,
+                                                        lanes, strict=True)):
+                with jax.named_scope("replay_update"):
+                    c, record = jax.vmap(plan.feed)(c, x, b, info["td_error"][sl])
+                new_carries.append(c)
+
+                def packed(s, r, i=i):
+                    row, layouts[i] = schedule.pack_row(s, r)
+                    return row
+
+                rows.append(jax.vmap(packed)({k: v[sl] for k, v in scalars.items()},
+                                             record).reshape(-1))
+            return (agent_state, tuple(new_carries)), jnp.concatenate(rows)
+
+        (agent_state, carries), rows = schedule.run(
+            step, (agent_state, carries), inputs, g, agent.update_period, phase, conditional)
+        infos, states, offset = [], [], 0
+        for plan, h, c, sl, layout in zip(plans, held, carries, lanes, layouts, strict=True):
+            n = sl.stop - sl.start
+            part = rows[:, offset:offset + n * _row_width(layout)]
+            offset += part.shape[1]
+            scalars, records = jax.vmap(lambda r, lay=layout: schedule.unpack_rows(r, lay),
+                                        in_axes=1)(
+                part.reshape(g, n, -1))
+            with jax.named_scope("replay_update"):
+                states.append(jax.vmap(plan.end)(h, c, records))
+            infos.append(scalars)
+        infos = jax.tree.map(lambda *x: jnp.concatenate(x), *infos)  # [L, G]
+        token = infos.pop("read_token").sum(axis=1).astype(jnp.int32)
+        return agent_state, tuple(states), infos, token
+
+    def learn(state: Any, transition: Transition, key: Array, phase: Array | None = None
+              ) -> tuple[Any, dict[str, Array]]:
+        with jax.named_scope("replay_add"):
+            samplers_in, storages_in = [], []
+            for name, sampler in zip(names, samplers, strict=True):
+                storage = state.storage[name]
+                slots = jax.vmap(lambda s: replay_storage.next_slots(s, e))(storage)
+                samplers_in.append(jax.vmap(sampler.on_add)(state.sampler[name], slots))
+                storages_in.append(storage)
+        agent_state, sampler_states, infos, token = run_grad_steps(
+            state.agent, tuple(samplers_in), tuple(storages_in), transition, key, phase)
+        storages = {}
+        with jax.named_scope("replay_add"):  # after every batch read (storage.read_token)
+            for name, storage, sl in zip(names, storages_in, lanes, strict=True):
+                storages[name] = jax.vmap(lambda s, t, k: replay_storage.add_after(s, t, k)[0])(
+                    storage, jax.tree.map(lambda x, sl=sl: x[sl], transition), token[sl])
+        state = state._replace(agent=agent_state, sampler=dict(zip(names, sampler_states,
+                                                                   strict=True)),
+                               storage=storages, env_steps=state.env_steps + e,
+                               grad_steps=state.grad_steps + g)
+        return state, jax.tree.map(jax.vmap(metrics.ordered_mean), infos)
+
+    return GroupLearner(learn, g)
+
+
+def _row_width(layout: schedule.RowLayout) -> int:
+    """The length of one row of ``layout`` (:func:`schedule.pack_row`)."""
+    import math
+
+    return len(layout.names) + sum(math.prod(shape) for shape, _ in layout.leaves)

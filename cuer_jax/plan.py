@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from cuer_jax import sweep
@@ -58,13 +59,18 @@ class RunPlan(NamedTuple):
         return bool(self.config.sweep)
 
     @property
+    def group_lanes(self) -> tuple[slice, ...]:
+        """The lanes of each lane group (``groups``)."""
+        return tuple(lanes for _, lanes in self.groups)
+
+    @property
     def group_names(self) -> tuple[str, ...]:
         """The sampler of each lane group (``groups``)."""
         return tuple(program.sampler.name for program, _ in self.groups)
 
     def group_states(self, state: Any) -> list[Any]:
         """The train state of each lane group, in lane order (:func:`split_groups`)."""
-        return split_groups(self.group_names, state)
+        return split_groups(self.group_names, self.group_lanes, state)
 
     def join_groups(self, states: list[Any]) -> Any:
         """The inverse of :meth:`group_states`."""
@@ -76,16 +82,32 @@ class RunPlan(NamedTuple):
         return seed_keys(self.config.seed, self.config.seeds)[self.lane_seeds][self.local]
 
 
-def split_groups(names: tuple[str, ...], state: Any) -> list[Any]:
-    """The train state of each lane group named in ``names``, in lane order: ``state`` itself
-    for one group; with several (``sweep.sampler.name``) the state is a dict of them by
-    sampler name."""
-    return [state] if len(names) == 1 else [state[n] for n in names]
+def split_groups(names: tuple[str, ...], lanes: tuple[slice, ...], state: Any) -> list[Any]:
+    """Each lane group's train state, in lane order: ``state`` itself for one group. With
+    several (``sweep.sampler.name``) the state is one ``TrainState`` whose ``sampler`` and
+    ``storage`` are dicts by group name and whose other fields have every lane; a group's
+    state is its lanes of those and its own sampler and storage."""
+    if len(names) == 1:
+        return [state]
+    return [state._replace(**{k: jax.tree.map(lambda x, sl=sl: x[sl], getattr(state, k))
+                              for k in _ALL_LANES},
+                           sampler=state.sampler[name], storage=state.storage[name])
+            for name, sl in zip(names, lanes, strict=True)]
 
 
 def join_groups(names: tuple[str, ...], states: list[Any]) -> Any:
     """The inverse of :func:`split_groups`."""
-    return states[0] if len(names) == 1 else dict(zip(names, states, strict=True))
+    if len(names) == 1:
+        return states[0]
+    joined = {k: jax.tree.map(lambda *x: jnp.concatenate(x), *[getattr(s, k) for s in states])
+              for k in _ALL_LANES}
+    return states[0]._replace(**joined, sampler=dict(zip(names, [s.sampler for s in states],
+                                                         strict=True)),
+                              storage=dict(zip(names, [s.storage for s in states],
+                                               strict=True)))
+
+
+_ALL_LANES = ("agent", "env", "key", "env_steps", "grad_steps")  # TrainState's fields over L
 
 
 def make(config: TrainConfig, process_id: int = 0, num_processes: int = 1) -> RunPlan:

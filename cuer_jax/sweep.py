@@ -14,9 +14,10 @@ sweep carries the same values, so on CPU lane (point p, seed s) computes, bit fo
 the separate run with p's values and seed s computes.
 
 ``sweep.sampler.name=[uniform,per,cuer]`` (Gymnasium envs, the host loop) runs samplers side
-by side: one program per sampler over its own lanes, the samplers' steps in one jitted call
-(``cuer_jax.host_loop``). The run's ``sampler`` section configures its own sampler; every
-other one takes its defaults, with the keys all samplers (or all tree samplers) share
+by side: each sampler draws for its own lanes from their own buffers, the agent's update runs
+over all lanes at once, in one jitted call (``cuer_jax.host_loop``, ``learner``). The run's
+``sampler`` section configures its own sampler; every other one takes its defaults, with the
+keys all samplers (or all tree samplers) share
 (:data:`SHARED_SAMPLER_KEYS`: ``cer``, ``update_every``, ``arity``, ...) as the run sets
 them. ``sampler.name`` varies slowest, so each sampler's lanes are consecutive.
 """
