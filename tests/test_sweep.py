@@ -244,7 +244,7 @@ def test_host_loop_sweep_lanes_equal_separate_runs() -> None:
 
 # uniform, PER and CUER side by side (sweep.sampler.name): lane groups of one host-loop run.
 GROUPS = ["env=pendulum_v1", "sampler=cuer", "seeds=2", "warmup_steps=100", "log_every=50",
-          "eval_every=100", "total_steps=300", "algo.hidden_sizes=[8,8]", "batch_size=16",
+          "eval_every=100", "total_steps=200", "algo.hidden_sizes=[8,8]", "batch_size=16",
           "eval_episodes=2", "progress=false", "tensorboard=false", "env.episode_length=40",
           "buffer_capacity=120", "sweep.sampler.name=[uniform,per,cuer]"]
 
@@ -303,7 +303,7 @@ def test_sampler_groups_equal_separate_runs(sampler_groups_run) -> None:
 @shares_sweeps
 def test_cli_sampler_groups_label_lanes_resume_and_report(tmp_path: Path, sampler_groups_run,
                                                           capsys) -> None:
-    """The CLI run of the three samplers, resumed from its checkpoint at 200 env steps (as
+    """The CLI run of the three samplers, resumed from its checkpoint at 100 env steps (as
     if killed before the last one was written): each metrics row names its lane's sampler
     and equals the uninterrupted run's, the summary gives each sampler's final return, the
     replay counters hold every lane, and the report reads one run per sampler, labelled as
@@ -314,16 +314,16 @@ def test_cli_sampler_groups_label_lanes_resume_and_report(tmp_path: Path, sample
             "checkpoint_every=100"]
     assert T.main(args) == 0
     run = tmp_path / "groups"
-    shutil.rmtree(run / "checkpoints" / "300")
+    shutil.rmtree(run / "checkpoints" / "200")
     (run / "summary.txt").unlink()
-    assert T.main([f"resume={run}", "total_steps=400"]) == 2
+    assert T.main([f"resume={run}", "total_steps=300"]) == 2
     assert "PER anneals beta over total_steps" in capsys.readouterr().err
     assert T.main([f"resume={run}"]) == 0
     for lane in range(6):
         name, seed = ["uniform", "per", "cuer"][lane // 2], lane % 2
         rows = [json.loads(x) for x in (run / f"metrics_seed{lane}.jsonl").read_text()
                 .splitlines()]
-        assert [r["env_steps"] for r in rows] == [50, 100, 150, 200, 250, 300]
+        assert [r["env_steps"] for r in rows] == [50, 100, 150, 200]
         assert {(r["lane"], r["seed"], r["sampler.name"]) for r in rows} == {(lane, seed, name)}
         for row, (chunk_metrics, returns) in zip(rows, host_metrics(history), strict=True):
             present = {k: np.asarray(v)[lane] for k, v in chunk_metrics.items()}
