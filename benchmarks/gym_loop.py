@@ -69,9 +69,9 @@ def measure(seeds: int, overrides: list[str], iters: int, repeats: int,
                     device_times.append(device_s)
                 out[f"{phase}_env"] = statistics.median(env_times) / iters
                 out[f"{phase}_device"] = statistics.median(device_times) / iters
-            host_loop.evaluate(trainer.agent, state, eval_envs, run_plan, 0)  # compiles
+            host_loop.evaluate(trainer.agent, state.agent, eval_envs, run_plan, 0)  # compiles
             t0 = time.perf_counter()
-            _, steps = host_loop.evaluate(trainer.agent, state, eval_envs, run_plan, 0)
+            _, steps = host_loop.evaluate(trainer.agent, state.agent, eval_envs, run_plan, 0)
             out["eval"] = time.perf_counter() - t0
             # A barely trained policy falls within tens of steps: the evaluation of one whose
             # episodes all run to the time limit, scaled from the cost per policy step.

@@ -315,7 +315,6 @@ class CompiledHost(NamedTuple):
     overlap: str = "off"  # env.host_overlap
     update_period: int = 1  # the agent's
     grad_steps: int = 1  # G per iteration
-    grad_step_count: Callable = lambda state: state.grad_steps  # [lanes of a group]
 
 
 class PackedState(NamedTuple):
@@ -478,7 +477,6 @@ def compile_host(groups: LaneGroups | HostTrainer, template: Any, small_leaf: in
         put=(lambda x: jax.device_put(x, on_host)) if pinned else jax.device_put,
         overlap=overlap, update_period=agent.update_period,
         grad_steps=trainer.learner.grad_steps,
-        grad_step_count=lambda state: groups.split(state)[0].grad_steps,
     )
 
 
@@ -538,19 +536,16 @@ def lane_policy(config: TrainConfig) -> gym_env.LanePolicy:
     return bind
 
 
-def evaluate(agent: Agent, state: Any, eval_envs: Any, plan: RunPlan,
+def evaluate(agent: Agent, agent_state: Any, eval_envs: Any, plan: RunPlan,
              env_steps: int) -> tuple[np.ndarray, int]:
     """K deterministic episodes per lane on the evaluation envs -> (returns float32
-    ``[L, K]``, policy steps of the longest episode). ``state``: the train state of
-    ``plan``'s lanes. The lanes' policies (``Agent.policy``) are copied to the host once;
-    the episodes run there."""
+    ``[L, K]``, policy steps of the longest episode). ``agent_state``: every lane's (lane
+    groups' too). The lanes' policies (``Agent.policy``) are copied to the host once; the
+    episodes run there."""
     s, k = plan.local_lanes, plan.config.eval_episodes
     policy_of, _ = deterministic_policy(agent)
-    lanes = []
-    for group in plan.group_states(state):
-        policies = jax.device_get(jax.vmap(policy_of)(group.agent))
-        n = len(jax.tree_util.tree_leaves(policies)[0])
-        lanes.extend(jax.tree_util.tree_map(lambda x, i=i: x[i], policies) for i in range(n))
+    policies = jax.device_get(jax.vmap(policy_of)(agent_state))
+    lanes = [jax.tree_util.tree_map(lambda x, i=i: x[i], policies) for i in range(s)]
     seeds = lane_env_seeds(plan, k, EVAL_STREAM, env_steps)
     returns, steps = eval_envs.run_lanes(lanes, seeds)
     return returns.reshape(s, k).astype(np.float32), steps
@@ -585,7 +580,7 @@ def iterate(fns: CompiledHost, learn: bool, state: TrainState, action: np.ndarra
     action_dim = action.shape[-1]
     split = [False] * iters
     if learn and fns.overlap != "off":
-        first = int(np.asarray(jax.device_get(fns.grad_step_count(state)))[0])
+        first = int(np.asarray(jax.device_get(state.grad_steps))[0])
         split = overlapped(fns.overlap, fns.update_period, fns.grad_steps, first, iters)
     packed_state = fns.pack(state)
     for overlap in split:
@@ -668,10 +663,8 @@ def resume(plan: RunPlan, fns: CompiledHost, envs: Any, state: TrainState,
     if fresh is None:
         action = np.frombuffer(base64.b64decode(host["action"]), np.float32)
         return state, action.reshape(host["action_shape"]).copy()
-    state = plan.join_groups([group._replace(env=group.env._replace(
-        episode_return=jnp.zeros_like(group.env.episode_return)))
-        for group in plan.group_states(state)])
-    state, action = fns.begin(state, fresh.reshape(s, e, spec.obs_dim))
+    env = state.env._replace(episode_return=jnp.zeros_like(state.env.episode_return))
+    state, action = fns.begin(state._replace(env=env), fresh.reshape(s, e, spec.obs_dim))
     return state, np.asarray(action).reshape(s * e, spec.action_dim)
 
 
@@ -719,7 +712,7 @@ def collector(plan: RunPlan):
 
     def run_eval(carry: HostCarry, env_steps: int) -> tuple[np.ndarray, dict]:
         t0 = time.perf_counter()
-        returns, _ = evaluate(trainer.agent, carry.state, opened["eval"], plan, env_steps)
+        returns, _ = evaluate(trainer.agent, carry.state.agent, opened["eval"], plan, env_steps)
         seconds = time.perf_counter() - t0
         return returns, {"host/eval_seconds": np.full((s,), seconds, np.float32)}
 

@@ -180,15 +180,13 @@ class RunWriter:
         """Save the state with ``progress``, refusing an agent with non-finite parameters."""
         import jax
 
-        offset = 0
-        for group in self.plan.group_states(state):  # lane groups: RunPlan.groups
-            bad = checkpoint.first_nonfinite(checkpoint.named_leaves(jax.device_get(
-                group.agent)))
-            if bad is not None:
-                raise TrainingError(f"agent parameter {bad[1]} became non-finite for seed "
-                                    f"{self.first + offset + bad[0]} by env step {steps}: "
-                                    f"lower the learning rates; {self.ckpts.last_good()}")
-            offset += len(jax.tree_util.tree_leaves(group.key)[0])
+        # state.agent holds every lane, lane groups' too (plan.split_groups)
+        bad = checkpoint.first_nonfinite(checkpoint.named_leaves(jax.device_get(state.agent)))
+        if bad is not None:
+            raise TrainingError(f"agent parameter {bad[1]} became non-finite for seed "
+                                f"{self.first + bad[0]} by env step {steps}: lower the "
+                                "learning rates; "
+                                f"{self.ckpts.last_good()}")
         self.ckpts.save(state, self.progress, self.config, host)
 
     def close(self) -> None:
