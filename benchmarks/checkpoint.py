@@ -1,8 +1,9 @@
-"""Checkpoint size and write/restore time for a full 1M-capacity buffer on brax Ant.
+"""Checkpoint size and write/restore time for full 1M-capacity buffers.
 
-Builds the real training state of ``paper=td3_ant`` (or ``paper=sac_ant``) for each sampler
-(brax ant: obs 27, action 8; 2x256 networks; 1M transitions), fills every storage and sampler
-leaf with random bits (a full buffer after 1M steps; random floats barely compress, so the
+Builds the training state of a paper config (``--paper``, default ``td3_ant``: brax ant, obs
+27, action 8; 2x256 networks; 1M transitions per lane; ``td3_hopper_v4`` etc. are the
+Gymnasium host loop's) for each sampler at ``seeds=`` lanes, fills every storage and sampler
+leaf with random bits (full buffers after 1M steps; random floats barely compress, so the
 sizes are close to an upper bound), then writes it with :class:`cuer_jax.checkpoint.Checkpoints`
 as the trainer does. Columns:
 
@@ -16,6 +17,7 @@ Median of ``--repeats`` (default 3) writes per sampler.
 
     python benchmarks/checkpoint.py
     python benchmarks/checkpoint.py --repeats 5 algo=sac seeds=2
+    python benchmarks/checkpoint.py --paper td3_hopper_v4 --samplers cuer --repeats 1 seeds=6
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import numpy as np
 
 from cuer_jax import checkpoint as ck
 from cuer_jax import config as C
-from cuer_jax import loop, xla_flags
+from cuer_jax import driver, loop, plan, xla_flags
 
 xla_flags.apply()  # the training command's XLA:CPU flags
 
@@ -57,12 +59,21 @@ def du_bytes(path: Path) -> int:
                               check=True).stdout.split()[0])
 
 
-def measure(overrides: list[str], repeats: int, root: Path) -> dict[str, float]:
-    cfg = C.load(["paper=td3_ant", *overrides])
+def initial_state(cfg: C.TrainConfig) -> tuple[loop.TrainState, loop.TrainState]:
+    """(the lanes' initial state on the host, its shapes): the jitted loop's real init; the
+    host loop's zeros (only the storage and sampler leaves matter for the sizes)."""
+    run_plan = plan.make(cfg)
+    template = driver.state_template(run_plan)
+    if run_plan.backend == plan.HOST:
+        return jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template), template
     trainer = loop.make_train(cfg)
-    keys = loop.seed_keys(cfg.seed, cfg.seeds)
-    state = scrambled(jax.device_get(jax.jit(jax.vmap(trainer.init))(keys)))
-    template = jax.eval_shape(jax.vmap(trainer.init), keys)
+    return jax.device_get(jax.jit(jax.vmap(trainer.init))(run_plan.keys())), template
+
+
+def measure(paper: str, overrides: list[str], repeats: int, root: Path) -> dict[str, float]:
+    cfg = C.load([f"paper={paper}", *overrides])
+    state, template = initial_state(cfg)
+    state = scrambled(state)
     state_bytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(state))
     blocking, write, restore, disk, copy_crc = [], [], [], [], []
     for r in range(repeats):
@@ -82,7 +93,8 @@ def measure(overrides: list[str], repeats: int, root: Path) -> dict[str, float]:
         restored, _ = ckpts.restore(1_000_000, template, cfg)
         t3 = time.perf_counter()
         ckpts.close()
-        assert ck.named_leaves(restored)["storage/data/obs"].shape[-2:] == (1_000_000, 27)
+        obs = ck.named_leaves(restored)["storage/data/obs"]
+        assert obs.shape[-2] == cfg.buffer_capacity, obs.shape
         blocking.append(t1 - t0)
         write.append(t2 - t0)
         restore.append(t3 - t2)
@@ -98,19 +110,21 @@ def measure(overrides: list[str], repeats: int, root: Path) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--paper", default="td3_ant", help="a paper config, e.g. td3_hopper_v4")
+    parser.add_argument("--samplers", nargs="+", default=["uniform", "per", "cuer"])
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. algo=sac seeds=2")
     args = parser.parse_args()
     ck.quiet_orbax_logging()
     device = jax.devices()[0]
-    print(f"# checkpoint of a full 1M buffer, brax ant (obs 27, act 8), {device.platform}, "
-          f"jax {jax.__version__}, {time.strftime('%Y-%m-%d')}; paper=td3_ant "
-          f"{' '.join(args.overrides)}\n")
+    print(f"# checkpoint of full buffers, {device.platform}, jax {jax.__version__}, "
+          f"{time.strftime('%Y-%m-%d')}; paper={args.paper} {' '.join(args.overrides)}\n")
     print("| sampler | state MB | on disk MB | blocking s | copy+crc s | write s | write MB/s "
           "| restore s |")
     print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory(dir=".") as tmp:
-        for sampler in ("uniform", "per", "cuer"):
-            m = measure([f"sampler={sampler}", *args.overrides], args.repeats, Path(tmp))
+        for sampler in args.samplers:
+            m = measure(args.paper, [f"sampler={sampler}", *args.overrides], args.repeats,
+                        Path(tmp))
             print(f"| {sampler} | {m['state'] / 1e6:.0f} | {m['disk'] / 1e6:.0f} | "
                   f"{m['blocking']:.2f} | {m['copy_crc']:.2f} | {m['write']:.2f} | "
                   f"{m['state'] / 1e6 / m['write']:.0f} | {m['restore']:.2f} |", flush=True)

@@ -37,8 +37,13 @@ def test_groups_and_overrides_compose() -> None:
 
 @pytest.mark.parametrize("paper", sorted(p.stem for p in (ROOT / "configs/paper").glob("*.yaml")))
 def test_every_paper_config_loads(paper: str) -> None:
+    """Each loads with the thesis's networks; its 1M-slot buffers are checkpointed every 100k
+    steps, not at every evaluation; the Gymnasium tasks evaluate the thesis's five episodes."""
     c = C.load([f"paper={paper}"])
     assert c.algo.name == paper.split("_")[0] and c.algo.hidden_sizes == [256, 256]
+    assert c.buffer_capacity == 1_000_000 and c.checkpoint_every == 100_000
+    if paper.endswith(("_v4", "_v3")):
+        assert c.eval_episodes == 5 and c.eval_every == 5_000
 
 
 @pytest.mark.parametrize("overrides,message", [

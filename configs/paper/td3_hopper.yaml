@@ -19,3 +19,5 @@ buffer_capacity: 1000000
 eval_every: 5000
 eval_episodes: 10
 log_every: 5000
+# a checkpoint holds every lane's 1M-slot buffers (seconds to write: BENCHMARKS "Checkpoints")
+checkpoint_every: 100000

@@ -21,3 +21,5 @@ buffer_capacity: 1000000
 eval_every: 5000
 eval_episodes: 5  # the thesis: "five test episodes" every 5,000 steps
 log_every: 5000
+# a checkpoint holds every lane's 1M-slot buffers (seconds to write: BENCHMARKS "Checkpoints")
+checkpoint_every: 100000
