@@ -40,7 +40,7 @@ def child() -> None:
 
     times, last = [], [time.perf_counter()]
 
-    def on_chunk(state, metrics, returns, host_state) -> None:
+    def on_chunk(state, metrics, returns, host_state, ended_at) -> None:
         jax.block_until_ready(state)
         now = time.perf_counter()
         times.append(now - last[0])

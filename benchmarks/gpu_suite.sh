@@ -32,6 +32,9 @@
 #                                             the call's wait for its action, pinned memory,
 #                                             lane groups in flight together) gym_tasks (the
 #                                             host loop at 18 lanes on each paper task, TASKS)
+#                                             gym_train (the train CLI at 18 lanes,
+#                                             evaluation included, EVALS: evaluation workers
+#                                             aside or not; benchmarks/run_speed.py's table)
 #                                             study (issue 44: TASK's uniform/PER/CUER
 #                                             comparison, three processes or GROUPED=1 one
 #                                             run, STUDY_STEPS steps, resumable)
@@ -194,6 +197,18 @@ for stage in "$@"; do
             --workers ${WORKERS:-null} --iters ${ITERS:-200} --repeats 3 -- env=${GYM_ENV:-hopper_v4} \
             algo=${ALGO:-td3} 'sweep.sampler.name=[uniform,per,cuer]' buffer_capacity=1000000 \
             eval_episodes=5 ${EXTRA:-} ;;
+    gym_train)  # issue 43 goal 1, evaluation included: the train CLI itself at 18 lanes
+          # (uniform, PER, CUER x 6 seeds as lane groups), paper=ALGO_TASK, STEPS env steps
+          # (25k warm-up, then an evaluation every 5k), once per EVALS value of
+          # env.host_eval_workers (0: training waits for each evaluation; null: it runs aside)
+          rm -rf /tmp/gym_train
+          for ev in ${EVALS:-0 null}; do
+            run gym_train_eval_$ev ${LIMIT:-240} python3 -m cuer_jax.train \
+              paper=${ALGO:-td3}_${TASK:-hopper_v4} seeds=6 "sweep.sampler.name=[uniform,per,cuer]" \
+              total_steps=${STEPS:-45000} checkpoint_every=0 env.host_eval_workers=$ev \
+              run_root=/tmp/gym_train run_name=eval_$ev progress=false tensorboard=false ${EXTRA:-}
+          done
+          python3 benchmarks/run_speed.py /tmp/gym_train/eval_* | tee "$OUT/gym_train.md" ;;
     gym_loop_x3)  # uniform, PER, CUER x 6 seeds as three processes sharing the card, 5-6
           # CPUs each (taskset), timed over the same window (--barrier)
           samplers=(uniform per cuer); cores=(0-4 5-9 10-15); bar=/tmp/gym_loop_x3_$$

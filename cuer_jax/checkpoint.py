@@ -60,10 +60,11 @@ FORMAT_VERSION = 1
 # Keys that may differ on resume because they cannot change the training trajectory:
 # evaluation reads the agent with its own key stream (fold_in(seed, step)) and never writes
 # the train state; checkpoints, the progress bar, TensorBoard and W&B are host-side only.
-# total_steps only moves the end (except for PER, see allowed_on_resume).
+# total_steps only moves the end (except for PER, see allowed_on_resume); where the host
+# loop's evaluation runs changes when its rows are written, not what they hold.
 RESUME_ALLOWED = ("total_steps", "eval_every", "checkpoint_every", "keep_checkpoints",
                   "progress", "tensorboard", "wandb", "wandb_project", "wandb_entity",
-                  "wandb_group", "wandb_mode", "wandb_tags")
+                  "wandb_group", "wandb_mode", "wandb_tags", "env.host_eval_workers")
 # Not compared at all: the run directory is given by resume= itself; each process of a
 # multi-process run resumes its own block (checkpoints/process{id}) with its own id.
 RESUME_IGNORED = ("resume", "run_root", "run_name", "distributed.process_id",

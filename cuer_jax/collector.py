@@ -19,8 +19,11 @@ class Collector(NamedTuple):
     template: Any  # shapes and dtypes of the vmapped train state (what a restore must match)
     start: Callable[[Restored | None], Any]  # fresh (None) or restored -> carry
     chunk: Callable[[Any, bool], tuple[Any, dict]]  # (carry, learn) -> carry, metrics on the host
-    evaluate: Callable[[Any, int], tuple[np.ndarray, dict]]  # (carry, env steps) ->
-    #   returns float [lanes, eval_episodes] and metrics to add to the chunk's row
+    # (carry, env steps) -> the call giving the evaluation's returns float [lanes,
+    # eval_episodes] and metrics to add to the chunk's row; started from the carry's
+    # parameters before it returns, so the next chunk may train before the call is made
+    evaluate: Callable[[Any, int], Callable[[], tuple[np.ndarray, dict]]]
     state: Callable[[Any], Any]  # carry -> the train state
     host_state: Callable[[Any], Callable[[], dict] | None]  # what a checkpoint keeps beside it
     close: Callable[[], None]
+    evaluates_aside: bool = False  # whether an evaluation runs while the next chunk trains

@@ -49,6 +49,11 @@ class EnvConfig:
     # process; None = one per sub-env up to the CPUs less 2, or 0 where that is fewer than 2;
     # cuer_jax.envs.env_pool)
     host_workers: int | None = None
+    # Gymnasium host loop: how many of those workers hold only the evaluation envs, so that an
+    # evaluation runs there while training goes on (its rows are written a chunk later; the
+    # same numbers either way). None: the workers the train envs leave idle (as many train
+    # envs per worker on fewer workers); 0: none, training waits for each evaluation
+    host_eval_workers: int | None = None
     # Gymnasium host loop: each step's env output and action pass through pinned host memory,
     # moved by the jitted step itself (for a GPU's copies); the same numbers either way.
     # None: on where the run's device is not the CPU
@@ -366,7 +371,7 @@ SEED_MAX = 2**32 - 1  # jax.random.PRNGKey keeps 32 bits of the seed
 # Integer keys of TrainConfig (and its sections) that may be 0; every other integer key is a
 # count or a size and must be >= 1 (a new key that may be 0 is added here).
 MAY_BE_ZERO = ("seed", "warmup_steps", "checkpoint_every", "distributed.process_id",
-               "env.host_workers")
+               "env.host_workers", "env.host_eval_workers")
 
 
 def fields_of(node: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
@@ -494,7 +499,7 @@ def validate(c: TrainConfig) -> None:
             check_env(c.env.name, c.env.backend)
         except ValueError as err:
             raise ConfigError(f"env: {err} (config keys env.name, env.backend)") from None
-        for key in ("host_overlap", "host_pinned"):
+        for key in ("host_overlap", "host_pinned", "host_eval_workers"):
             value = getattr(c.env, key)
             need(value == getattr(EnvConfig, key),
                  f"env.{key}={str(value).lower()} is a setting of the Gymnasium host loop; "

@@ -18,7 +18,8 @@ the action first, where that changes nothing or, ``lagged``, always; :func:`over
 Evaluation runs the deterministic policy on separate env instances (``EvalEnvs``), K episodes
 per seed, on the host's CPU: the actors' parameters are copied to the host once per
 evaluation and each env worker runs its episodes to the end with them (:func:`lane_policy`),
-so no step of an evaluation waits for the device.
+so no step of an evaluation waits for the device. On the pool's evaluation workers aside
+(``env.host_eval_workers``) it runs while the next chunk trains (``driver.run``).
 
 A checkpoint holds the train state as for the jitted loop plus :func:`host_state` (the train
 envs' generators, time-limit counts and simulator states, and the pending action), so a
@@ -542,13 +543,26 @@ def evaluate(agent: Agent, agent_state: Any, eval_envs: Any, plan: RunPlan,
     ``[L, K]``, policy steps of the longest episode). ``agent_state``: every lane's (lane
     groups' too). The lanes' policies (``Agent.policy``) are copied to the host once; the
     episodes run there."""
+    return start_evaluation(agent, agent_state, eval_envs, plan, env_steps)()
+
+
+def start_evaluation(agent: Agent, agent_state: Any, eval_envs: Any, plan: RunPlan,
+                     env_steps: int) -> Callable[[], tuple[np.ndarray, int]]:
+    """:func:`evaluate` started: the policies are on the host and the episodes under way
+    (beside the train steps, where ``eval_envs.aside``) when this returns the call that
+    waits for the result."""
     s, k = plan.local_lanes, plan.config.eval_episodes
     policy_of, _ = deterministic_policy(agent)
     policies = jax.device_get(jax.vmap(policy_of)(agent_state))
     lanes = [jax.tree_util.tree_map(lambda x, i=i: x[i], policies) for i in range(s)]
     seeds = lane_env_seeds(plan, k, EVAL_STREAM, env_steps)
-    returns, steps = eval_envs.run_lanes(lanes, seeds)
-    return returns.reshape(s, k).astype(np.float32), steps
+    started = eval_envs.start_lanes(lanes, seeds)
+
+    def result() -> tuple[np.ndarray, int]:
+        returns, steps = started()
+        return returns.reshape(s, k).astype(np.float32), steps
+
+    return result
 
 
 def overlapped(mode: str, update_period: int, grad_steps: int, first_grad_step: int,
@@ -618,7 +632,7 @@ def make_envs(plan: RunPlan, spec: gym_env.EnvSpec) -> tuple[Any, Any]:
                               plan.local_lanes * config.eval_episodes, config.env.episode_length,
                               config.env.host_workers,
                               functools.partial(lane_policy, plan.program),
-                              config.eval_episodes)
+                              config.eval_episodes, config.env.host_eval_workers)
 
 
 def start(plan: RunPlan, fns: CompiledHost, envs: Any, agent: Agent
@@ -681,7 +695,9 @@ def collector(plan: RunPlan):
 
     Each chunk's metrics also carry the host's wall time split, per lane:
     ``host/env_seconds`` (env steps + packing), ``host/device_seconds`` (the jitted calls,
-    including the wait for the action) and ``host/eval_seconds``."""
+    including the wait for the action) and ``host/eval_seconds`` (what the loop spent on the
+    chunk's evaluation: with evaluation workers aside, the copy of the policies and the wait
+    for the result after the next chunk)."""
     config = plan.config
     s, e = plan.local_lanes, config.env.num_envs
     groups = lane_groups(plan)  # swept keys: see cuer_jax.sweep
@@ -690,6 +706,8 @@ def collector(plan: RunPlan):
     pinned, overlap = transfer_modes(config)
     fns = compile_host(groups, template, pinned=pinned, overlap=overlap)
     opened: dict[str, Any] = {}  # the envs, once start made them
+    _, aside = env_pool.layout(s * e, s * config.eval_episodes, config.env.host_workers,
+                               config.env.host_eval_workers)
 
     def open_run(restored: Restored | None) -> HostCarry:
         if restored is not None and restored.host is None:
@@ -710,11 +728,19 @@ def collector(plan: RunPlan):
             metrics[key] = np.full((s,), value, np.float32)
         return HostCarry(state, action), metrics
 
-    def run_eval(carry: HostCarry, env_steps: int) -> tuple[np.ndarray, dict]:
+    def run_eval(carry: HostCarry, env_steps: int) -> Callable[[], tuple[np.ndarray, dict]]:
         t0 = time.perf_counter()
-        returns, _ = evaluate(trainer.agent, carry.state.agent, opened["eval"], plan, env_steps)
-        seconds = time.perf_counter() - t0
-        return returns, {"host/eval_seconds": np.full((s,), seconds, np.float32)}
+        started = start_evaluation(trainer.agent, carry.state.agent, opened["eval"], plan,
+                                   env_steps)
+        start_seconds = time.perf_counter() - t0
+
+        def result() -> tuple[np.ndarray, dict]:
+            t1 = time.perf_counter()
+            returns, _ = started()
+            seconds = start_seconds + time.perf_counter() - t1  # what the loop waited for
+            return returns, {"host/eval_seconds": np.full((s,), seconds, np.float32)}
+
+        return result
 
     def close() -> None:
         for key in ("envs", "eval"):
@@ -723,5 +749,5 @@ def collector(plan: RunPlan):
 
     return Collector(template, open_run, chunk, run_eval, lambda carry: carry.state,
                      lambda carry: functools.partial(host_state, opened["envs"], carry.action),
-                     close)
+                     close, aside > 0)
 

@@ -272,7 +272,8 @@ def collector(plan: RunPlan):
 
     def evaluate(state: TrainState, env_steps: int):
         keys = eval_keys(eval_root, seed_index, env_steps)
-        return jax.device_get(fns.evaluate(state.agent, keys)), {}
+        result = jax.device_get(fns.evaluate(state.agent, keys)), {}
+        return lambda: result
 
     return Collector(jax.eval_shape(jax.vmap(trainer.init), keys), start, chunk, evaluate,
                      lambda state: state, lambda state: None, lambda: None)

@@ -114,12 +114,21 @@ class RunWriter:
         return tensorboard_dir(self.run_dir, self.lane_seed[i],
                                None if self.lane_point is None else self.lane_point[i])
 
+    def keeps_state(self, steps: int) -> bool:
+        """Whether the chunk ending at ``steps`` needs its state: a checkpoint or a stop is
+        due there (``driver.run``'s ``keeps_state``)."""
+        return checkpoint_due(self.config, steps) or self.stop_signal() is not None
+
     def on_chunk(self, state: Any, metrics: dict, returns: Any,
-                 host_state: Callable[[], dict] | None = None) -> None:
+                 host_state: Callable[[], dict] | None = None,
+                 ended_at: float | None = None) -> None:
         """Check, log and (when due) checkpoint one chunk; raises :class:`TrainingError` on
         non-finite values and :class:`Stopped` once a signal's checkpoint is written.
-        ``host_state()`` (the host loop's) is the host envs' state a checkpoint keeps too."""
-        now = time.perf_counter()
+        ``host_state()`` (the host loop's) is the host envs' state a checkpoint keeps too;
+        ``ended_at``: when the chunk ended (``time.perf_counter()``; None: now). A chunk
+        reported without its ``state`` (its evaluation ran aside) is logged only: the next
+        one checkpoints or stops in its place."""
+        now = time.perf_counter() if ended_at is None else ended_at
         try:
             check_finite(metrics, self.seeds, self.first)
         except TrainingError as err:
@@ -128,7 +137,7 @@ class RunWriter:
         extra = self._timings(now, steps)
         self._write_rows(metrics, returns, extra, steps)
         self.progress = self.progress._replace(steps=steps, wall_seconds=now - self._start)
-        if checkpoint_due(self.config, steps) or self.stop_signal():
+        if state is not None and self.keeps_state(steps):
             self._save_checkpoint(state, steps, None if host_state is None else host_state())
         last_eval = (float(np.mean(self.progress.eval_returns[-1]))
                      if self.progress.eval_returns else None)
@@ -137,7 +146,8 @@ class RunWriter:
                                   refresh=False)  # drawn once, with the new count, by update
         self._bar.update(self.config.log_every)
         signal_name = self.stop_signal()
-        if signal_name and steps < self.config.total_steps:  # at the end: just finish
+        if signal_name and state is not None and steps < self.config.total_steps:  # at the
+            # end: just finish
             raise Stopped(signal_name, steps, self.run_dir)
 
     def _timings(self, now: float, steps: int) -> dict:

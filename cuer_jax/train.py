@@ -173,7 +173,8 @@ def _train(run_plan: RunPlan, run_dir: Path, resuming: bool) -> Path:
             if not resuming:
                 writer.open()
             restore = _restorer(config, run_dir, ckpts, writer) if resuming else None
-            final_state, _ = driver.run(run_plan, writer.on_chunk, restore)
+            final_state, _ = driver.run(run_plan, writer.on_chunk, restore,
+                                          writer.keeps_state)
         except KeyboardInterrupt:
             kept = ckpts.last_good()
             ckpts.close(raise_errors=False)

@@ -322,8 +322,9 @@ def test_resume_refuses_a_changed_config_naming_the_keys(
     assert err == (f"config error: cannot resume {run}: the config differs from its "
                    "config.yaml in algo.actor_lr (0.0003 -> 0.001), batch_size (32 -> 64); "
                    "only eval_every, checkpoint_every, keep_checkpoints, progress, tensorboard, "
-                   "wandb, wandb_project, wandb_entity, wandb_group, wandb_mode, wandb_tags "
-                   "may change on resume (start a new run to change the others)\n")
+                   "wandb, wandb_project, wandb_entity, wandb_group, wandb_mode, wandb_tags, "
+                   "env.host_eval_workers may change on resume (start a new run to change the "
+                   "others)\n")
     # PER: total_steps sets beta's schedule, so it may not change either.
     assert T.main([f"resume={run}", "total_steps=4000"]) == 2
     assert "total_steps (3000 -> 4000; PER anneals beta over total_steps)" in (

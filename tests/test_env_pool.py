@@ -10,8 +10,9 @@ import jax
 import numpy as np
 import pytest
 
+from cuer_jax import checkpoint, driver, host_loop, run_writer
 from cuer_jax import config as C
-from cuer_jax import driver, host_loop
+from cuer_jax import train as T
 from cuer_jax.build import build_agent
 from cuer_jax.envs import env_pool, gym_env
 
@@ -105,31 +106,60 @@ def test_worker_count_is_chosen_from_the_cpus(monkeypatch) -> None:
     assert env_pool.pool_workers(None, 18) == 0  # 3 CPUs: in process
 
 
-def test_host_loop_run_is_the_same_with_the_pool_pinned_transfers_and_exact_overlap() -> None:
-    """Worker processes (env.host_workers), pinned host memory for the step's inputs and
-    outputs (env.host_pinned) and TD3's critic-only steps overlapping the env step
-    (env.host_overlap=exact) change where and when things run, not the numbers; a lagged
-    overlap acts one update behind once learning starts."""
+def test_host_loop_run_is_the_same_with_the_pool_pinned_transfers_and_exact_overlap(
+        tmp_path, monkeypatch) -> None:
+    """Worker processes (env.host_workers) with an evaluation worker aside (the one the 4
+    train envs leave idle: env.host_eval_workers), pinned host memory for the step's inputs
+    and outputs (env.host_pinned) and TD3's critic-only steps overlapping the env step
+    (env.host_overlap=exact) change where and when things run, not the numbers: the CLI run
+    writes the in-process run's rows, its evaluation at 100 steps reported after the next
+    chunk (no state there); a lagged overlap acts one update behind once learning starts."""
     base = ["env=pendulum_v1", "seeds=2", "env.num_envs=2", "warmup_steps=100",
-            "log_every=50", "eval_every=100", "total_steps=150", "algo.hidden_sizes=[8,8]",
+            "log_every=50", "eval_every=50", "total_steps=150", "algo.hidden_sizes=[8,8]",
             "batch_size=16", "buffer_capacity=500", "eval_episodes=2", "progress=false",
             "tensorboard=false", "env.episode_length=40"]
-    runs = [driver.run(C.load([*base, f"env.host_workers={w}", f"env.host_pinned={p}",
-                               f"env.host_overlap={o}"]))
-            for w, p, o in ((0, "false", "off"), (3, "true", "exact"), (0, "false", "lagged"))]
-    (state_a, hist_a), (state_b, hist_b), (state_c, hist_c) = runs
+    state_a, hist_a = driver.run(C.load([*base, "env.host_workers=0", "env.host_pinned=false",
+                                         "env.host_overlap=off"]))
+    state_c, hist_c = driver.run(C.load([*base, "env.host_workers=0", "env.host_overlap=lagged",
+                                         "env.host_pinned=false"]))
     warmup, train = hist_c[:2], hist_c[2:]  # 100 warm-up steps in chunks of 50
     for (m_a, _), (m_c, _) in zip(hist_a[:2], warmup, strict=True):
         np.testing.assert_array_equal(m_a["reward_mean"], m_c["reward_mean"])
     assert not np.array_equal(hist_a[2][0]["reward_mean"], train[0][0]["reward_mean"])
-    for (m_a, r_a), (m_b, r_b) in zip(hist_a, hist_b, strict=True):
-        assert (r_a is None) == (r_b is None)
-        if r_a is not None:
-            np.testing.assert_array_equal(r_a, r_b)
-        for key in m_a:
-            if not key.startswith("host/"):
-                np.testing.assert_array_equal(m_a[key], m_b[key], err_msg=key)
-    jax.tree.map(np.testing.assert_array_equal, state_a, state_b)
+
+    assert env_pool.layout(4, 4, 3, None) == (3, 1)  # 2 workers step, 1 evaluates aside
+    reported = []
+    on_chunk = run_writer.RunWriter.on_chunk
+
+    def recording(self, state, metrics, *args):
+        reported.append((int(metrics["env_steps"][0]), state is not None))
+        return on_chunk(self, state, metrics, *args)
+
+    monkeypatch.setattr(run_writer.RunWriter, "on_chunk", recording)
+    assert T.main([*base, "env.host_workers=3", "env.host_pinned=true", "env.host_overlap=exact",
+                   f"run_root={tmp_path}", "run_name=pool", "checkpoint_every=0"]) == 0
+    assert reported == [(50, False), (100, False), (150, True)]  # 50: warm-up, aside too
+    for lane in range(2):
+        rows = [json.loads(x) for x in (tmp_path / "pool" / f"metrics_seed{lane}.jsonl")
+                .read_text().splitlines()]
+        for row, (m_a, r_a) in zip(rows, hist_a, strict=True):
+            assert row["eval_return_mean"] == float(np.nanmean(r_a[lane]))
+            for key in m_a:
+                if not key.startswith("host/"):
+                    assert row[key] == np.asarray(m_a[key])[lane].item(), key
+    _, state_b, _ = checkpoint.load_latest(tmp_path / "pool")
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(state_a), state_b)
+
+
+def test_evaluation_workers_aside_are_those_the_train_envs_leave_idle() -> None:
+    """env.host_eval_workers: None takes the workers beyond the fewest holding as many train
+    envs each as all of them; a number is capped to leave one worker stepping."""
+    assert env_pool.eval_workers(None, 14, 18) == 5  # 2 train envs on each of 9 workers
+    assert env_pool.eval_workers(None, 14, 14) == 0
+    assert env_pool.eval_workers(None, 14, 1) == 13
+    assert env_pool.eval_workers(3, 14, 18) == 3 and env_pool.eval_workers(20, 4, 2) == 3
+    assert env_pool.eval_workers(None, 1, 1) == env_pool.eval_workers(0, 14, 1) == 0
+    assert env_pool.layout(18, 90, None, 0)[1] == env_pool.layout(18, 0, 4, None)[1] == 0
 
 
 @pytest.mark.parametrize("algo", ["td3", "sac"])

@@ -325,6 +325,9 @@ def test_host_overlap_is_a_host_loop_setting_with_three_modes() -> None:
     with pytest.raises(C.ConfigError, match="env.host_pinned=true is a setting of the "
                                             "Gymnasium host loop; pendulum runs in the jitted"):
         C.load(["env=pendulum", "env.host_pinned=true"])
+    with pytest.raises(C.ConfigError, match="env.host_eval_workers=2 is a setting of the "
+                                            "Gymnasium host loop; pendulum runs in the jitted"):
+        C.load(["env=pendulum", "env.host_eval_workers=2"])
     # exact: iterations with no step at phase 0 of TD3's policy delay (2), G steps each
     assert host_loop.overlapped("exact", 2, 1, 0, 4) == [False, True, False, True]
     assert host_loop.overlapped("exact", 2, 1, 7, 2) == [True, False]  # from step 7

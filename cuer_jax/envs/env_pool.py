@@ -16,6 +16,11 @@ pipe per worker, and so does evaluation: each worker is sent its lanes' policies
 its evaluation episodes to the end on its own (the policy on its CPU core,
 :meth:`~cuer_jax.envs.gym_env.EvalEnvs.run_lanes`), with no exchange per step.
 
+Evaluation aside (:func:`eval_workers`): the pool's last workers may hold the evaluation envs
+alone, so that an evaluation runs there while the first workers go on stepping the train envs
+(the driver trains the next chunk meanwhile). By default those are the workers the train envs
+leave idle: as many train envs per worker as with every worker, on fewer workers.
+
 The flags rely on x86-64's store order (a worker's output rows become visible before its
 sequence number); elsewhere :func:`pool_workers` gives 0 (in process).
 """
@@ -51,6 +56,20 @@ def pool_workers(requested: int | None, num: int) -> int:
         return 0
     workers = min(num, (cpus or 1) - 2)
     return workers if workers >= 2 else 0
+
+
+def eval_workers(requested: int | None, workers: int, num: int) -> int:
+    """How many of a pool's ``workers`` hold only evaluation envs, running an evaluation
+    while the others step the ``num`` train envs (``env.host_eval_workers``): ``requested``
+    (at most ``workers - 1``; 0: every worker does both, and training waits for an
+    evaluation), or for None the workers beyond the fewest that hold as many train envs each
+    as all of them would. Never any for a pool of fewer than 2 workers (or none)."""
+    if workers < 2:
+        return 0
+    if requested is not None:
+        return max(0, min(int(requested), workers - 1))
+    per_worker = -(-max(num, 1) // workers)
+    return workers - -(-max(num, 1) // per_worker)
 
 
 def _slices(num: int, parts: int) -> list[tuple[int, int]]:
@@ -93,8 +112,9 @@ class _Shared:
 def _serve(conn: Any, shared: _Shared, index: int, spec: gym_env.EnvSpec,
            episode_length: int | None, train: tuple[int, int], evals: tuple[int, int],
            seeds: Sequence[int], lane_policy: Callable[[], gym_env.LanePolicy] | None,
-           per_lane: int) -> None:
-    """A worker's loop: its slice of train envs and of evaluation envs."""
+           per_lane: int, stepping: int) -> None:
+    """A worker's loop: its slice of train envs and of evaluation envs (workers ``stepping``
+    and up hold evaluation envs only)."""
     lo, hi = train
     elo, ehi = evals
     try:
@@ -108,6 +128,10 @@ def _serve(conn: Any, shared: _Shared, index: int, spec: gym_env.EnvSpec,
         conn.send(("error", traceback.format_exc()))
         return
     conn.send(("ready", None))
+    if index >= stepping:  # an evaluation worker aside: no train step to wait for
+        while _answer(conn, envs, eval_envs, conn.recv()):
+            pass
+        return
     sync, done_at = shared.sync, 2 + index
     last, idle_since, spins = 0, time.perf_counter(), 0
     while True:
@@ -126,20 +150,27 @@ def _serve(conn: Any, shared: _Shared, index: int, spec: gym_env.EnvSpec,
         spins += 1
         idle = time.perf_counter() - idle_since > SPIN_SECONDS
         if (idle or spins % 64 == 0) and conn.poll(POLL_SECONDS if idle else 0):
-            command, arg = conn.recv()
-            try:
-                if command == "close":
-                    for e in (envs, eval_envs):
-                        if e is not None:
-                            e.close()
-                    conn.send(("ok", None))
-                    return
-                conn.send(("ok", _command(envs, eval_envs, command, arg)))
-            except BaseException:  # noqa: BLE001
-                conn.send(("error", traceback.format_exc()))
+            if not _answer(conn, envs, eval_envs, conn.recv()):
+                return
             idle_since = time.perf_counter()
         elif not idle:
             os.sched_yield()
+
+
+def _answer(conn: Any, envs: Any, eval_envs: Any, message: tuple[str, Any]) -> bool:
+    """Carry out one pipe command and send its reply; False once the worker is to exit."""
+    command, arg = message
+    try:
+        if command == "close":
+            for e in (envs, eval_envs):
+                if e is not None:
+                    e.close()
+            conn.send(("ok", None))
+            return False
+        conn.send(("ok", _command(envs, eval_envs, command, arg)))
+    except BaseException:  # noqa: BLE001 - reported to the main process, which raises
+        conn.send(("error", traceback.format_exc()))
+    return True
 
 
 def _command(envs: Any, eval_envs: Any, command: str, arg: Any) -> Any:
@@ -156,22 +187,27 @@ def _command(envs: Any, eval_envs: Any, command: str, arg: Any) -> Any:
 
 class EnvPool:
     """``num`` train sub-envs and ``eval_num`` evaluation envs over ``workers`` processes,
-    with :class:`~cuer_jax.envs.gym_env.TrainEnvs`' and ``EvalEnvs``' interfaces
-    (``train``/``evals`` below give them separately)."""
+    with :class:`~cuer_jax.envs.gym_env.TrainEnvs`' and ``EvalEnvs``' interfaces; the last
+    ``aside`` of them (:func:`eval_workers`) hold the evaluation envs alone."""
 
     def __init__(self, spec: gym_env.EnvSpec, num: int, reset_seeds: Sequence[int],
                  episode_length: int | None, workers: int, eval_num: int = 0,
                  lane_policy: Callable[[], gym_env.LanePolicy] | None = None,
-                 per_lane: int = 1) -> None:
+                 per_lane: int = 1, aside: int = 0) -> None:
         if len(reset_seeds) != num:
             raise ValueError(f"need {num} reset seeds, got {len(reset_seeds)}")
         self.spec, self.num, self.eval_num = spec, num, eval_num
         ctx = mp.get_context("spawn")
         self.workers = max(1, min(workers, max(num, eval_num)))
-        self.train_slices = _slices(num, self.workers)
-        self.eval_slices = _slices(eval_num, self.workers)
+        self.aside = max(0, min(aside, self.workers - 1)) if eval_num else 0
+        stepping = self.workers - self.aside  # workers 0 .. stepping - 1 step the train envs
+        self.train_slices = _slices(num, stepping) + [(0, 0)] * self.aside
+        self.eval_slices = ([(0, 0)] * stepping + _slices(eval_num, self.aside)
+                            if self.aside else _slices(eval_num, self.workers))
+        self.stepping = list(range(stepping))
+        self.evaluating = [k for k, (lo, hi) in enumerate(self.eval_slices) if hi > lo]
         self.per_lane = per_lane
-        self.shared = _Shared(ctx, num, spec.obs_dim, spec.action_dim, self.workers)
+        self.shared = _Shared(ctx, num, spec.obs_dim, spec.action_dim, stepping)
         self.seq = 0
         self.conns, self.procs = [], []
         try:
@@ -180,7 +216,7 @@ class EnvPool:
                 ours, theirs = ctx.Pipe()
                 proc = ctx.Process(target=_serve, daemon=True, name=f"cuer_jax-env-{k}", args=(
                     theirs, self.shared, k, spec, episode_length, (lo, hi), ev,
-                    list(reset_seeds[lo:hi]), lane_policy, per_lane))
+                    list(reset_seeds[lo:hi]), lane_policy, per_lane, stepping))
                 proc.start()
                 theirs.close()
                 self.conns.append(ours)
@@ -204,9 +240,10 @@ class EnvPool:
         return value
 
     def _all(self, command: str, args: Sequence[Any] | None = None) -> list[Any]:
-        for k, conn in enumerate(self.conns):
-            conn.send((command, None if args is None else args[k]))
-        return [self._reply(k) for k in range(self.workers)]
+        """``command`` to each train-stepping worker (``args[k]`` for worker k)."""
+        for k in self.stepping:
+            self.conns[k].send((command, None if args is None else args[k]))
+        return [self._reply(k) for k in self.stepping]
 
     def _fast(self, op: int) -> None:
         sync = self.shared.sync
@@ -256,7 +293,7 @@ class EnvPool:
                              f"{snapshot.get('env_id')}, this run has {self.num} of "
                              f"{self.spec.env_id}")
         parts = []
-        for lo, hi in self.train_slices:
+        for lo, hi in self.train_slices[:len(self.stepping)]:
             part = dict(snapshot, num=hi - lo)
             for key in ("rng", "elapsed", "physics"):
                 part[key] = snapshot[key][lo:hi]
@@ -269,11 +306,23 @@ class EnvPool:
                   ) -> tuple[np.ndarray, int]:
         """:meth:`~cuer_jax.envs.gym_env.EvalEnvs.run_lanes` over all evaluation envs
         (``policies``: one per lane), each worker running its slice to the end."""
+        return self.start_lanes(policies, reset_seeds)()
+
+    def start_lanes(self, policies: Sequence[Any], reset_seeds: Sequence[int]
+                    ) -> Callable[[], tuple[np.ndarray, int]]:
+        """:meth:`run_lanes` started: returns the call that waits for its result. Only with
+        evaluation workers aside may train steps come in between."""
         k = self.per_lane
-        args = [(list(policies[lo // k:(hi - 1) // k + 1]) if hi > lo else [],
-                 list(reset_seeds[lo:hi])) for lo, hi in self.eval_slices]
-        parts = [p for p in self._all("eval_lanes", args) if p is not None]
-        return np.concatenate([r for r, _ in parts]), max(n for _, n in parts)
+        for w in self.evaluating:
+            lo, hi = self.eval_slices[w]
+            self.conns[w].send(("eval_lanes", (list(policies[lo // k:(hi - 1) // k + 1]),
+                                               list(reset_seeds[lo:hi]))))
+
+        def result() -> tuple[np.ndarray, int]:
+            parts = [self._reply(w) for w in self.evaluating]
+            return np.concatenate([r for r, _ in parts]), max(n for _, n in parts)
+
+        return result
 
     def close(self) -> None:
         for k, conn in enumerate(self.conns):
@@ -294,15 +343,20 @@ class EnvPool:
 
 
 class PooledEval:
-    """:class:`~cuer_jax.envs.gym_env.EvalEnvs`' ``run_lanes`` on an :class:`EnvPool`'s
-    evaluation envs."""
+    """:class:`~cuer_jax.envs.gym_env.EvalEnvs`' ``run_lanes`` / ``start_lanes`` on an
+    :class:`EnvPool`'s evaluation envs; ``aside``: whether they run beside the train steps."""
 
     def __init__(self, pool: EnvPool) -> None:
         self.pool, self.spec, self.num = pool, pool.spec, pool.eval_num
+        self.aside = pool.aside > 0
 
     def run_lanes(self, policies: Sequence[Any], reset_seeds: Sequence[int]
                   ) -> tuple[np.ndarray, int]:
         return self.pool.run_lanes(policies, reset_seeds)
+
+    def start_lanes(self, policies: Sequence[Any], reset_seeds: Sequence[int]
+                    ) -> Callable[[], tuple[np.ndarray, int]]:
+        return self.pool.start_lanes(policies, reset_seeds)
 
     def close(self) -> None:  # the pool closes its workers
         pass
@@ -310,15 +364,25 @@ class PooledEval:
 
 def make_envs(spec: gym_env.EnvSpec, num: int, reset_seeds: Sequence[int], eval_num: int,
               episode_length: int | None = None, workers: int | None = None,
-              lane_policy: Callable[[], gym_env.LanePolicy] | None = None, per_lane: int = 1
-              ) -> tuple[Any, Any]:
+              lane_policy: Callable[[], gym_env.LanePolicy] | None = None, per_lane: int = 1,
+              aside: int | None = 0) -> tuple[Any, Any]:
     """The train sub-envs (``TrainEnvs``' interface) and ``eval_num`` lane-major evaluation
-    envs, ``per_lane`` per lane (``EvalEnvs``' ``run_lanes`` with ``lane_policy``): in this
-    process, or over worker processes (:class:`EnvPool`) when ``workers`` (None: chosen
-    from the CPUs, see :func:`pool_workers`) is at least 1. Both give the same numbers."""
-    n = pool_workers(workers, max(num, eval_num))
+    envs, ``per_lane`` per lane (``EvalEnvs``' ``run_lanes`` / ``start_lanes`` with
+    ``lane_policy``): in this process, or over worker processes (:class:`EnvPool`) when
+    ``workers`` (None: chosen from the CPUs, see :func:`pool_workers`) is at least 1, of
+    which :func:`eval_workers` of ``aside`` evaluate beside the train steps. All give the
+    same numbers."""
+    n, n_aside = layout(num, eval_num, workers, aside)
     if n == 0:
         return (gym_env.TrainEnvs(spec, num, reset_seeds, episode_length),
                 gym_env.EvalEnvs(spec, eval_num, episode_length, lane_policy, per_lane))
-    pool = EnvPool(spec, num, reset_seeds, episode_length, n, eval_num, lane_policy, per_lane)
+    pool = EnvPool(spec, num, reset_seeds, episode_length, n, eval_num, lane_policy, per_lane,
+                   n_aside)
     return pool, PooledEval(pool)
+
+
+def layout(num: int, eval_num: int, workers: int | None, aside: int | None) -> tuple[int, int]:
+    """``(worker processes, of them evaluating aside)`` that :func:`make_envs` starts for
+    ``num`` train and ``eval_num`` evaluation envs (0 workers: all in this process)."""
+    n = min(pool_workers(workers, max(num, eval_num)), max(num, eval_num))
+    return n, (eval_workers(aside, n, num) if eval_num else 0)

@@ -392,7 +392,10 @@ class EvalEnvs:
 
     With ``lane_policy`` (a picklable ``() -> LanePolicy``, built on first use) these are envs
     ``first ..`` of lane-major evaluation envs, ``per_lane`` per lane, and :meth:`run_lanes`
-    runs each lane's deterministic policy on them."""
+    runs each lane's deterministic policy on them (:meth:`start_lanes`: the same, as a call
+    that gives the result; in this process it runs at once, so ``aside`` is False)."""
+
+    aside = False
 
     def __init__(self, spec: EnvSpec, num: int, episode_length: int | None = None,
                  lane_policy: Callable[[], LanePolicy] | None = None, per_lane: int = 1,
@@ -440,6 +443,12 @@ class EvalEnvs:
             return policy(obs)
 
         return self.run(counted, reset_seeds), len(calls)
+
+    def start_lanes(self, policies: Sequence[Any], reset_seeds: Sequence[int]
+                    ) -> Callable[[], tuple[np.ndarray, int]]:
+        """:meth:`run_lanes`, run now; returns the call that gives its result."""
+        result = self.run_lanes(policies, reset_seeds)
+        return lambda: result
 
     def close(self) -> None:
         for env in self.envs:
