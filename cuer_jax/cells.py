@@ -11,6 +11,7 @@ the same cell stops at once, naming the first.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import socket
@@ -106,10 +107,13 @@ def resume_overrides(stored: TrainConfig, config: TrainConfig) -> list[str]:
     """The ``key=value`` list that brings a stored run to ``config`` on resume (allowed keys)."""
     from cuer_jax.checkpoint import RESUME_ALLOWED
 
+    def value_of(c: TrainConfig, key: str) -> object:  # a dotted key: env.host_eval_workers
+        return functools.reduce(getattr, key.split("."), c)
+
     out = []
     for key in RESUME_ALLOWED:
-        new = getattr(config, key)
-        if getattr(stored, key) != new:
+        new = value_of(config, key)
+        if value_of(stored, key) != new:
             value = "null" if new is None else str(new).lower() if isinstance(new, bool) else new
             out.append(f"{key}={value}")
     return out
