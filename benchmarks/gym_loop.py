@@ -30,7 +30,10 @@ xla_flags.apply()  # the training command's XLA:CPU flags
 
 BASE = ["env=halfcheetah_v4", "algo=td3", "sampler=cuer", "batch_size=256",
         "buffer_capacity=100000", "total_steps=20000", "warmup_steps=10000",
-        "log_every=5000", "eval_every=5000", "eval_episodes=1", "progress=false"]
+        "log_every=5000", "eval_every=5000", "eval_episodes=1", "progress=false",
+        # every pool worker evaluates (training waits), as in the earlier tables; the train
+        # CLI's evaluation aside is measured on whole runs (benchmarks/run_speed.py)
+        "env.host_eval_workers=0"]
 
 
 
