@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import functools
 import json
+import os
+import signal
 
 import jax
 import numpy as np
@@ -82,10 +84,16 @@ def test_pool_matches_in_process_envs(env_id: str) -> None:
 
 
 def test_a_dead_worker_is_one_clear_error() -> None:
+    """Workers leave SIGINT and SIGTERM to the training process (Ctrl-C and `timeout` signal
+    the whole process group); one that dies is named."""
     spec = gym_env.env_spec("Pendulum-v1")
     pool = env_pool.EnvPool(spec, 2, [0, 1], None, 2)
     try:
         pool.reset()
+        for proc in pool.procs:
+            os.kill(proc.pid, signal.SIGINT)
+            os.kill(proc.pid, signal.SIGTERM)
+        assert pool.step_packed(np.zeros((2, 1), np.float32)).shape == (2, 2 * 3 + 3)
         pool.procs[1].kill()
         pool.procs[1].join()
         with pytest.raises(RuntimeError, match="env pool worker 1 exited"):

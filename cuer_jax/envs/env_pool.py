@@ -30,6 +30,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import platform
+import signal
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -117,6 +118,10 @@ def _serve(conn: Any, shared: _Shared, index: int, spec: gym_env.EnvSpec,
     and up hold evaluation envs only)."""
     lo, hi = train
     elo, ehi = evals
+    # Ctrl-C, `timeout -s INT` and a scheduler's SIGTERM reach the whole process group: the
+    # training process answers them (its chunk, a checkpoint, then close); so must not we.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         import jax  # the evaluation policy runs on this worker's CPU, never on an accelerator
 
