@@ -146,8 +146,8 @@ class RunWriter:
                                   refresh=False)  # drawn once, with the new count, by update
         self._bar.update(self.config.log_every)
         signal_name = self.stop_signal()
-        if signal_name and state is not None and steps < self.config.total_steps:  # at the
-            # end: just finish
+        # at the end, just finish; without the state, the next chunk stops in this one's place
+        if signal_name and state is not None and steps < self.config.total_steps:
             raise Stopped(signal_name, steps, self.run_dir)
 
     def _timings(self, now: float, steps: int) -> dict:
