@@ -36,8 +36,9 @@
 #                                             evaluation included, EVALS: evaluation workers
 #                                             aside or not; benchmarks/run_speed.py's table)
 #                                             study (issue 44: TASK's uniform/PER/CUER
-#                                             comparison, three processes or GROUPED=1 one
-#                                             run, STUDY_STEPS steps, resumable)
+#                                             comparison as one run of lane groups, or
+#                                             GROUPED=0 three processes; STUDY_STEPS steps,
+#                                             resumable)
 #                                             peers (issue 43 goal 4: SBX's TD3 and a JAX TD3 in
 #                                             CleanRL's style, PEER_PROCS processes at once)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
@@ -62,6 +63,11 @@ if [ -d .whl ]; then
   if ! python3 -c "import matplotlib" 2>/dev/null; then
     mkdir -p /tmp/site/matplotlib
     for m in __init__ pyplot colors animation; do : > /tmp/site/matplotlib/$m.py; done
+  fi
+  # gymnasium's box2d package imports pygame at module level (car_racing.py); LunarLander uses
+  # it only to render: an empty stand-in where the machine has none, as for matplotlib.
+  if ! python3 -c "import pygame" 2>/dev/null; then
+    mkdir -p /tmp/site/pygame && : > /tmp/site/pygame/__init__.py && : > /tmp/site/pygame/gfxdraw.py
   fi
   export PYTHONPATH=/tmp/site:$PWD:$PWD/benchmarks
 else
@@ -152,16 +158,16 @@ for stage in "$@"; do
               --workers null --iters ${ITERS:-100} --repeats 2 -- env=$env algo=$algo \
               buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-}
           done ;;
-    study)  # issue 44: one task's comparison (TASK): uniform, PER and CUER x 6 seeds as three
+    study)  # issue 44: one task's comparison (TASK): uniform, PER and CUER x 6 seeds as lane
+          # groups of one run (sweep.sampler.name; ALGO, SAMPLERS), or with GROUPED=0 as three
           # cells of experiment STUDY (paper_td3, paper_sac; CELLS: others, e.g. for
           # STUDY=paper_buffer_ablation CELLS='TASK__uniform_100k,TASK__uniform_250k') sharing
-          # the card, or with GROUPED=1 as lane groups of one run (sweep.sampler.name; ALGO,
-          # SAMPLERS); STUDY_STEPS env steps; stopped by SIGINT at LIMIT (it checkpoints;
+          # the card; STUDY_STEPS env steps; stopped by SIGINT at LIMIT (it checkpoints;
           # killed 40 s later if still writing); the same stage on the same machine resumes.
           # Metrics, summaries and configs to $OUT/study_<task>.tar.gz
           task=${TASK:-halfcheetah_v4}; t0=$SECONDS; echo "=== study $task"
           dir=/tmp/study/${ALGO:-td3}_$task
-          if [ -z "${GROUPED:-}" ]; then
+          if [ "${GROUPED:-1}" = 0 ]; then
             timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
               "only=${CELLS:-${task}__uniform,${task}__per,${task}__cuer}" \
               total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study launcher=local \

@@ -56,7 +56,8 @@ class EnvConfig:
     host_eval_workers: int | None = None
     # Gymnasium host loop: each step's env output and action pass through pinned host memory,
     # moved by the jitted step itself (for a GPU's copies); the same numbers either way.
-    # None: on where the run's device is not the CPU
+    # None (the default) or False: off, since jax 0.11.2 has aborted a long GPU run with it
+    # (docs/gymnasium.md)
     host_pinned: bool | None = None
     # Gymnasium host loop: whether an iteration's gradient steps run on the device while the
     # envs step the next action: off (the action waits for them, the jitted loop's order) |

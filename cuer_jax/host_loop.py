@@ -510,12 +510,12 @@ TRAIN_STREAM, EVAL_STREAM = 0, 1
 
 
 def transfer_modes(config: TrainConfig) -> tuple[bool, str]:
-    """``(env.host_pinned, env.host_overlap)`` as the run uses them: unset (None, ``auto``),
-    pinned transfers and ``exact`` overlap where the run's device is not the CPU, neither on
-    the CPU; the numbers are the same either way."""
+    """``(env.host_pinned, env.host_overlap)`` as the run uses them: pinned transfers only
+    where asked for (None is off), ``auto`` overlap ``exact`` where the run's device is not
+    the CPU, else off; the numbers are the same either way."""
     on_cpu = jax.default_backend() == "cpu"
     env = config.env
-    pinned = (not on_cpu) if env.host_pinned is None else env.host_pinned
+    pinned = bool(env.host_pinned)
     overlap = ("off" if on_cpu else "exact") if env.host_overlap == "auto" else env.host_overlap
     return pinned, overlap
 

@@ -737,7 +737,7 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
                     md.append(f"| {t} | {n} | {m:.1f} | {cv:.3f} | {g:.3f} |")
         md.append("")
     else:
-        md += ["(No `replay_counters.npz` in these runs: they predate the counters.)", ""]
+        md += ["(No `replay_counters.npz` in these runs: a run writes it when it finishes.)", ""]
 
     keys = plot_diagnostics(out / f"{algo}_replay_diagnostics.png", algo, tasks, order, cells)
     md += ["### Replay diagnostics over training", ""]

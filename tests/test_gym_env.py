@@ -315,7 +315,7 @@ def test_host_overlap_is_a_host_loop_setting_with_three_modes() -> None:
     with pytest.raises(C.ConfigError, match="env.host_overlap must be one of auto, off, "
                                             "exact, lagged, got 'always'"):
         C.load(["env=pendulum_v1", "env.host_overlap=always", *TINY])
-    # Unset: pinned transfers and exact overlap where the device is not the CPU.
+    # Unset: no pinned transfers; exact overlap where the device is not the CPU.
     assert host_loop.transfer_modes(C.load(["env=pendulum_v1", *TINY])) == (False, "off")
     assert host_loop.transfer_modes(C.load(["env=pendulum_v1", "env.host_pinned=true",
                                             "env.host_overlap=lagged", *TINY])) == (True, "lagged")
