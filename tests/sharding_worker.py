@@ -1,8 +1,9 @@
 """Run in a subprocess by test_sharding.py, under XLA_FLAGS that fake 4 CPU devices.
 
-Trains the same small config (4 seeds) with the seeds on 1, 2 and 4 devices; as two halves
-(the two processes of a multi-host run, 2 devices each); and as two pairs of seeds on one
-device. Saves every run's final parameters and metrics, stacked over the 4 seeds.
+Trains the same small config (4 seeds) with the seeds on 1, 2 and 4 devices, and as two
+halves (the two processes of a multi-host run, 2 devices each). Saves every run's final
+parameters and metrics, stacked over the 4 seeds. (Two pairs of seeds on one device each, the
+split without devices, is test_sharding's test of independent processes.)
 """
 
 from __future__ import annotations
@@ -41,10 +42,7 @@ def main(path: str) -> None:
         assert len(leaf.sharding.device_set) == devices
         results.update({f"d{devices}/{k}": v for k, v in flat(state, history).items()})
     cfg = C.load([*OVER, "devices=2"])
-    blocks = {
-        "halves": [sharding.placement(cfg.seeds, cfg.devices, p, 2) for p in (0, 1)],
-        "pairs": [sharding.SeedPlacement(first, 2, None) for first in (0, 2)],
-    }
+    blocks = {"halves": [sharding.placement(cfg.seeds, cfg.devices, p, 2) for p in (0, 1)]}
     for name, wheres in blocks.items():
         parts = [flat(*driver.run(plan.make(cfg)._replace(where=where))) for where in wheres]
         for k in parts[0]:

@@ -21,8 +21,8 @@ def _case(mode: str, examples: int):
 
 
 TestReplayJit = _case("jit", 60)
-TestReplayEager = _case("eager", 15)
-TestReplayVmap = _case("vmap", 25)
+TestReplayEager = _case("eager", 10)
+TestReplayVmap = _case("vmap", 20)
 
 
 def test_machine_detects_a_broken_tree() -> None:

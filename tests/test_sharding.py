@@ -28,10 +28,11 @@ trains_the_shared_config = pytest.mark.xdist_group("sharding_runs")
 def test_sharded_and_split_runs_equal_the_single_device_run(tmp_path: Path) -> None:
     """Where a seed runs does not change its numbers.
 
-    Bit for bit: 4 seeds on one device == 2 devices x 2 seeds == 2 + 2 seeds on one device
-    (cuer_jax.xla_flags turns off the XLA:CPU fusions whose summation order depends on the
-    number of seeds), and two processes x 2 devices == one process x 4 devices. One seed per
-    device is a batch of one, which XLA compiles differently: rounding-level agreement only.
+    Bit for bit: 4 seeds on one device == 2 devices x 2 seeds (cuer_jax.xla_flags turns off
+    the XLA:CPU fusions whose summation order depends on the number of seeds), and two
+    processes x 2 devices == one process x 4 devices. One seed per device is a batch of one,
+    which XLA compiles differently: rounding-level agreement only. (2 + 2 seeds on one device
+    == 4 seeds: the test of independent processes below.)
     """
     out = tmp_path / "runs.npz"
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
@@ -42,7 +43,7 @@ def test_sharded_and_split_runs_equal_the_single_device_run(tmp_path: Path) -> N
     runs = np.load(out)
     keys = [k.removeprefix("d1/") for k in runs.files if k.startswith("d1/")]
     assert any(k.startswith("param") for k in keys) and any(k.endswith("/eval") for k in keys)
-    for a, b in (("d2", "d1"), ("pairs", "d1"), ("halves", "d4")):
+    for a, b in (("d2", "d1"), ("halves", "d4")):
         for k in keys:
             np.testing.assert_array_equal(runs[f"{a}/{k}"], runs[f"{b}/{k}"],
                                           err_msg=f"{a} vs {b}: {k}")
