@@ -311,12 +311,15 @@ def test_reset_modes_are_refused_for_gymnasium_envs() -> None:
         C.load(["env=pendulum_v1", "env.resets=lazy", *TINY])
 
 
-def test_host_overlap_is_a_host_loop_setting_with_three_modes() -> None:
+def test_host_overlap_is_a_host_loop_setting_with_three_modes(monkeypatch) -> None:
     with pytest.raises(C.ConfigError, match="env.host_overlap must be one of auto, off, "
                                             "exact, lagged, got 'always'"):
         C.load(["env=pendulum_v1", "env.host_overlap=always", *TINY])
     # Unset: no pinned transfers; exact overlap where the device is not the CPU.
     assert host_loop.transfer_modes(C.load(["env=pendulum_v1", *TINY])) == (False, "off")
+    with monkeypatch.context() as m:
+        m.setattr(host_loop.jax, "default_backend", lambda: "gpu")
+        assert host_loop.transfer_modes(C.load(["env=pendulum_v1", *TINY])) == (False, "exact")
     assert host_loop.transfer_modes(C.load(["env=pendulum_v1", "env.host_pinned=true",
                                             "env.host_overlap=lagged", *TINY])) == (True, "lagged")
     with pytest.raises(C.ConfigError, match="env.host_overlap=exact is a setting of the "
