@@ -163,25 +163,37 @@ for stage in "$@"; do
           # cells of experiment STUDY (paper_td3, paper_sac; CELLS: others, e.g. for
           # STUDY=paper_buffer_ablation CELLS='TASK__uniform_100k,TASK__uniform_250k') sharing
           # the card; STUDY_STEPS env steps; stopped by SIGINT at LIMIT (it checkpoints;
-          # killed 40 s later if still writing); the same stage on the same machine resumes.
-          # Metrics, summaries and configs to $OUT/study_<task>.tar.gz
+          # killed 40 s later if still writing); the same stage on the same machine resumes,
+          # and a lane-group run whose process dies (an abort, a segfault) resumes from its
+          # last checkpoint while LIMIT leaves time. Metrics, summaries and configs to
+          # $OUT/study_<task>.tar.gz
           task=${TASK:-halfcheetah_v4}; t0=$SECONDS; echo "=== study $task"
-          dir=/tmp/study/${ALGO:-td3}_$task
+          dir=/tmp/study/${ALGO:-td3}_$task; : > "$OUT/study_$task.log"
           if [ "${GROUPED:-1}" = 0 ]; then
             timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
               "only=${CELLS:-${task}__uniform,${task}__per,${task}__cuer}" \
               total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study launcher=local \
               launcher.workers=3 "launcher.gpus=${GPUS:-[0,0,0]}" ${EXTRA:-} > "$OUT/study_$task.log" 2>&1
-          elif [ -f "$dir/config.yaml" ]; then
-            timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.train resume=$dir \
-              total_steps=${STUDY_STEPS:-200000} > "$OUT/study_$task.log" 2>&1
+            rc=$?
           else
-            timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.train paper=${ALGO:-td3}_$task \
-              seeds=${SEEDS:-6} "sweep.sampler.name=[${SAMPLERS:-uniform,per,cuer}]" \
-              total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study run_name=${ALGO:-td3}_$task \
-              progress=false ${EXTRA:-} > "$OUT/study_$task.log" 2>&1
+            end=$((SECONDS + ${LIMIT:-500}))
+            while :; do
+              if [ -f "$dir/config.yaml" ]; then
+                args=(resume=$dir total_steps=${STUDY_STEPS:-200000})
+              else
+                args=(paper=${ALGO:-td3}_$task seeds=${SEEDS:-6} "sweep.sampler.name=[${SAMPLERS:-uniform,per,cuer}]"
+                      total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study run_name=${ALGO:-td3}_$task
+                      progress=false ${EXTRA:-})
+              fi
+              timeout -s INT -k 40 $((end - SECONDS)) python3 -m cuer_jax.train "${args[@]}" \
+                >> "$OUT/study_$task.log" 2>&1
+              rc=$?  # 124: stopped at LIMIT (checkpointed), 137: killed 40 s after it
+              [ $rc -gt 128 ] && [ $rc -ne 137 ] && [ -d "$dir/checkpoints" ] \
+                && [ $((end - SECONDS)) -gt 150 ] || break
+              echo "=== study: the run died (exit $rc); resuming it from its last checkpoint"
+            done
           fi
-          echo "=== study rc=$? $((SECONDS - t0)) s"; tail -4 "$OUT/study_$task.log"
+          echo "=== study rc=$rc $((SECONDS - t0)) s"; tail -4 "$OUT/study_$task.log"
           tar czf "$OUT/study_$task.tar.gz" -C /tmp/study --exclude=checkpoints --exclude=tb . ;;
     gym_modes)  # the host loop at SEEDS (18) lanes, Hopper-v4, under each of MODES: pinned
           # transfers (env.host_pinned) and the gradient steps overlapping the env step
