@@ -39,6 +39,8 @@
 #                                             comparison as one run of lane groups, or
 #                                             GROUPED=0 three processes; STUDY_STEPS steps,
 #                                             resumable)
+#                                             pinned_abort (benchmarks/pinned_abort.py: which
+#                                             of the host loop's transfer patterns aborts JAX)
 #                                             peers (issue 43 goal 4: SBX's TD3 and a JAX TD3 in
 #                                             CleanRL's style, PEER_PROCS processes at once)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
@@ -148,6 +150,9 @@ for stage in "$@"; do
     host_call_cmdbuf) XLA_FLAGS="$CMDBUF" run host_call_cmdbuf ${LIMIT:-300} python3 \
           benchmarks/host_call.py --seeds ${SEEDS:-1 18} --samplers ${SAMPLERS:-uniform cuer} -- \
           env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;
+    pinned_abort) run pinned_abort ${LIMIT:-590} python3 benchmarks/pinned_abort.py \
+          --patterns ${PATTERNS:-pinned+async pinned pinned+copy device+async} \
+          --limit ${PATTERN_LIMIT:-140} -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;  # which transfers abort
     host_latency) run host_latency ${LIMIT:-400} python3 benchmarks/host_latency.py --seeds ${SEEDS:-1 18} \
           --groups ${LANE_GROUPS:-2} -- env=${GYM_ENV:-hopper_v4} algo=${ALGO:-td3} ${EXTRA:-} ;;  # the call's wait, taken apart
     gym_tasks)  # issue 43's per-task figure: 18 lanes, the pool, each paper task (TASKS), TD3
