@@ -41,9 +41,12 @@ def final_returns(config: C.TrainConfig) -> np.ndarray:
     return np.stack(evals[-3:])  # the last three evaluations
 
 
+# Every sampler with TD3, and SAC with CUER: a sampler hands the agent indices and weights the
+# same way for both agents (the weights' effect on each agent's loss is test_agents'), and the
+# host loop's learning tests (test_gym_env) run SAC too.
 @pytest.mark.slow
-@pytest.mark.parametrize("sampler", ["uniform", "per", "cuer"])
-@pytest.mark.parametrize("algo", ["td3", "sac"])
+@pytest.mark.parametrize("algo,sampler", [("td3", "uniform"), ("td3", "per"), ("td3", "cuer"),
+                                          ("sac", "cuer")])
 def test_learns_pendulum(algo: str, sampler: str) -> None:
     returns = final_returns(C.load([*ALGO[algo], f"sampler={sampler}", *FAST]))
     assert np.isfinite(returns).all()
