@@ -84,7 +84,7 @@ def main() -> None:
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.limit)
             out, code = proc.stdout, str(proc.returncode)
-            if proc.returncode not in (0,):
+            if proc.returncode != 0:
                 sys.stderr.write(proc.stderr[-2000:])
         except subprocess.TimeoutExpired as stopped:
             out = stopped.stdout.decode() if isinstance(stopped.stdout, bytes) else (
