@@ -35,7 +35,7 @@
 #                                             gym_train (the train CLI at 18 lanes,
 #                                             evaluation included, EVALS: evaluation workers
 #                                             aside or not; benchmarks/run_speed.py's table)
-#                                             study (issue 44: TASK's uniform/PER/CUER
+#                                             study (issue 44: TASK's (or each of TASKS, at once) uniform/PER/CUER
 #                                             comparison as one run of lane groups, or
 #                                             GROUPED=0 three processes; STUDY_STEPS steps,
 #                                             resumable)
@@ -83,6 +83,36 @@ run() {  # run NAME TIMEOUT CMD...: log to $OUT/NAME.log, show the tables
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1; local rc=$?
   grep -E '^(\||#)' "$OUT/$name.log"; [ $rc -ne 0 ] && tail -5 "$OUT/$name.log"
   echo "=== $name rc=$rc $((SECONDS - t0)) s"
+}
+study_one() {  # study_one TASK CPUS: the study stage's run of one task, on CPUS (taskset) if set
+  local task=$1 t0=$SECONDS rc end args pin=() dir=/tmp/study/${ALGO:-td3}_$1 log="$OUT/study_$1.log"
+  [ -n "$2" ] && pin=(taskset -c "$2")
+  echo "=== study $task ${2:+on CPUs $2}"; : > "$log"
+  if [ "${GROUPED:-1}" = 0 ]; then
+    "${pin[@]}" timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
+      "only=${CELLS:-${task}__uniform,${task}__per,${task}__cuer}" \
+      total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study launcher=local \
+      launcher.workers=3 "launcher.gpus=${GPUS:-[0,0,0]}" ${EXTRA:-} > "$log" 2>&1
+    rc=$?; dir=/tmp/study
+  else
+    end=$((SECONDS + ${LIMIT:-500}))
+    while :; do
+      if [ -f "$dir/config.yaml" ]; then
+        args=(resume=$dir total_steps=${STUDY_STEPS:-200000})
+      else
+        args=(paper=${ALGO:-td3}_$task seeds=${SEEDS:-6} "sweep.sampler.name=[${SAMPLERS:-uniform,per,cuer}]"
+              total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study run_name=${ALGO:-td3}_$task
+              progress=false ${EXTRA:-})
+      fi
+      "${pin[@]}" timeout -s INT -k 40 $((end - SECONDS)) python3 -m cuer_jax.train "${args[@]}" >> "$log" 2>&1
+      rc=$?  # 124: stopped at LIMIT (checkpointed), 137: killed 40 s after it
+      [ $rc -gt 128 ] && [ $rc -ne 137 ] && [ -d "$dir/checkpoints" ] \
+        && [ $((end - SECONDS)) -gt 150 ] || break
+      echo "=== study $task: the run died (exit $rc); resuming it from its last checkpoint"
+    done
+  fi
+  echo "=== study $task rc=$rc $((SECONDS - t0)) s"; tail -4 "$log"
+  tar czf "$OUT/study_$task.tar.gz" -C "$(dirname "$dir")" --exclude=checkpoints --exclude=tb "$(basename "$dir")"
 }
 CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 for stage in "$@"; do
@@ -163,43 +193,22 @@ for stage in "$@"; do
               --workers null --iters ${ITERS:-100} --repeats 2 -- env=$env algo=$algo \
               buffer_capacity=1000000 eval_episodes=5 ${EXTRA:-}
           done ;;
-    study)  # issue 44: one task's comparison (TASK): uniform, PER and CUER x 6 seeds as lane
-          # groups of one run (sweep.sampler.name; ALGO, SAMPLERS), or with GROUPED=0 as three
-          # cells of experiment STUDY (paper_td3, paper_sac; CELLS: others, e.g. for
-          # STUDY=paper_buffer_ablation CELLS='TASK__uniform_100k,TASK__uniform_250k') sharing
-          # the card; STUDY_STEPS env steps; stopped by SIGINT at LIMIT (it checkpoints;
-          # killed 40 s later if still writing); the same stage on the same machine resumes,
-          # and a lane-group run whose process dies (an abort, a segfault) resumes from its
-          # last checkpoint while LIMIT leaves time. Metrics, summaries and configs to
-          # $OUT/study_<task>.tar.gz
-          task=${TASK:-halfcheetah_v4}; t0=$SECONDS; echo "=== study $task"
-          dir=/tmp/study/${ALGO:-td3}_$task; : > "$OUT/study_$task.log"
-          if [ "${GROUPED:-1}" = 0 ]; then
-            timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
-              "only=${CELLS:-${task}__uniform,${task}__per,${task}__cuer}" \
-              total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study launcher=local \
-              launcher.workers=3 "launcher.gpus=${GPUS:-[0,0,0]}" ${EXTRA:-} > "$OUT/study_$task.log" 2>&1
-            rc=$?
-          else
-            end=$((SECONDS + ${LIMIT:-500}))
-            while :; do
-              if [ -f "$dir/config.yaml" ]; then
-                args=(resume=$dir total_steps=${STUDY_STEPS:-200000})
-              else
-                args=(paper=${ALGO:-td3}_$task seeds=${SEEDS:-6} "sweep.sampler.name=[${SAMPLERS:-uniform,per,cuer}]"
-                      total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study run_name=${ALGO:-td3}_$task
-                      progress=false ${EXTRA:-})
-              fi
-              timeout -s INT -k 40 $((end - SECONDS)) python3 -m cuer_jax.train "${args[@]}" \
-                >> "$OUT/study_$task.log" 2>&1
-              rc=$?  # 124: stopped at LIMIT (checkpointed), 137: killed 40 s after it
-              [ $rc -gt 128 ] && [ $rc -ne 137 ] && [ -d "$dir/checkpoints" ] \
-                && [ $((end - SECONDS)) -gt 150 ] || break
-              echo "=== study: the run died (exit $rc); resuming it from its last checkpoint"
-            done
-          fi
-          echo "=== study rc=$rc $((SECONDS - t0)) s"; tail -4 "$OUT/study_$task.log"
-          tar czf "$OUT/study_$task.tar.gz" -C /tmp/study --exclude=checkpoints --exclude=tb . ;;
+    study)  # issue 44: a task's comparison (TASK, or TASKS run at once, each on its share of
+          # the CPUs: the card's latency-bound calls overlap across processes): uniform, PER and
+          # CUER x 6 seeds as lane groups of one run (sweep.sampler.name; ALGO, SAMPLERS), or
+          # with GROUPED=0 as three cells of experiment STUDY (paper_td3, paper_sac; CELLS:
+          # others, e.g. for STUDY=paper_buffer_ablation CELLS='TASK__uniform_100k,TASK__uniform_250k')
+          # sharing the card; STUDY_STEPS env steps; stopped by SIGINT at LIMIT (it checkpoints;
+          # killed 40 s later if still writing); the same stage on the same machine resumes
+          # (compilations cached in /tmp/jax_cache), and a lane-group run whose process dies
+          # (an abort, a segfault) resumes from its last checkpoint while LIMIT leaves time.
+          # Metrics, summaries and configs to $OUT/study_<task>.tar.gz
+          export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+          tasks=(${TASKS:-${TASK:-halfcheetah_v4}}); share=$(( $(nproc) / ${#tasks[@]} ))
+          for i in "${!tasks[@]}"; do
+            cpus=""; [ ${#tasks[@]} -gt 1 ] && cpus=$((i * share))-$((i * share + share - 1))
+            study_one "${tasks[$i]}" "$cpus" &
+          done; wait ;;
     gym_modes)  # the host loop at SEEDS (18) lanes, Hopper-v4, under each of MODES: pinned
           # transfers (env.host_pinned) and the gradient steps overlapping the env step
           # (env.host_overlap), one process each, the first the default
