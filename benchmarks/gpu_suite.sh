@@ -202,12 +202,15 @@ for stage in "$@"; do
           # killed 40 s later if still writing); the same stage on the same machine resumes
           # (compilations cached in /tmp/jax_cache), and a lane-group run whose process dies
           # (an abort, a segfault) resumes from its last checkpoint while LIMIT leaves time.
-          # Metrics, summaries and configs to $OUT/study_<task>.tar.gz
+          # Metrics, summaries and configs to $OUT/study_<task>.tar.gz.
           export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-          tasks=(${TASKS:-${TASK:-halfcheetah_v4}}); share=$(( $(nproc) / ${#tasks[@]} ))
-          for i in "${!tasks[@]}"; do
-            cpus=""; [ ${#tasks[@]} -gt 1 ] && cpus=$((i * share))-$((i * share + share - 1))
-            study_one "${tasks[$i]}" "$cpus" &
+          # TASKS entries are TASK or TASK:CPUS (how many CPUs; the rest share what is left)
+          tasks=(${TASKS:-${TASK:-halfcheetah_v4}}); left=$(nproc); open=0; first=0
+          for t in "${tasks[@]}"; do case $t in *:*) left=$((left - ${t#*:})) ;; *) open=$((open + 1)) ;; esac; done
+          for t in "${tasks[@]}"; do
+            n=${t#*:}; [ "$n" = "$t" ] && n=$((left / (open > 0 ? open : 1)))
+            cpus=""; [ ${#tasks[@]} -gt 1 ] && cpus=$first-$((first + n - 1))
+            study_one "${t%%:*}" "$cpus" & first=$((first + n))
           done; wait ;;
     gym_modes)  # the host loop at SEEDS (18) lanes, Hopper-v4, under each of MODES: pinned
           # transfers (env.host_pinned) and the gradient steps overlapping the env step
