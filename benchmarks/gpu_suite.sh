@@ -85,7 +85,8 @@ run() {  # run NAME TIMEOUT CMD...: log to $OUT/NAME.log, show the tables
   echo "=== $name rc=$rc $((SECONDS - t0)) s"
 }
 study_one() {  # study_one TASK CPUS: the study stage's run of one task, on CPUS (taskset) if set
-  local task=$1 t0=$SECONDS rc end args pin=() dir=/tmp/study/${ALGO:-td3}_$1 log="$OUT/study_$1.log"
+  local task=$1 t0=$SECONDS rc end args pin=() name=${ALGO:-td3}_$1${SUFFIX:-}
+  local dir=/tmp/study/$name log="$OUT/study_$1${SUFFIX:-}.log"
   [ -n "$2" ] && pin=(taskset -c "$2")
   echo "=== study $task ${2:+on CPUs $2}"; : > "$log"
   if [ "${GROUPED:-1}" = 0 ]; then
@@ -101,7 +102,7 @@ study_one() {  # study_one TASK CPUS: the study stage's run of one task, on CPUS
         args=(resume=$dir total_steps=${STUDY_STEPS:-200000})
       else
         args=(paper=${ALGO:-td3}_$task seeds=${SEEDS:-6} "sweep.sampler.name=[${SAMPLERS:-uniform,per,cuer}]"
-              total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study run_name=${ALGO:-td3}_$task
+              total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study run_name=$name
               progress=false ${EXTRA:-})
       fi
       "${pin[@]}" timeout -s INT -k 40 $((end - SECONDS)) python3 -m cuer_jax.train "${args[@]}" >> "$log" 2>&1
@@ -112,7 +113,7 @@ study_one() {  # study_one TASK CPUS: the study stage's run of one task, on CPUS
     done
   fi
   echo "=== study $task rc=$rc $((SECONDS - t0)) s"; tail -4 "$log"
-  tar czf "$OUT/study_$task.tar.gz" -C "$(dirname "$dir")" --exclude=checkpoints --exclude=tb "$(basename "$dir")"
+  tar czf "$OUT/study_$task${SUFFIX:-}.tar.gz" -C "$(dirname "$dir")" --exclude=checkpoints --exclude=tb "$(basename "$dir")"
 }
 CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 for stage in "$@"; do
@@ -202,7 +203,9 @@ for stage in "$@"; do
           # killed 40 s later if still writing); the same stage on the same machine resumes
           # (compilations cached in /tmp/jax_cache), and a lane-group run whose process dies
           # (an abort, a segfault) resumes from its last checkpoint while LIMIT leaves time.
-          # Metrics, summaries and configs to $OUT/study_<task>.tar.gz.
+          # Metrics, summaries and configs to $OUT/study_<task>.tar.gz. The buffer ablation's
+          # uniform lanes as one run per task: SAMPLERS=uniform SUFFIX=_ablation
+          # EXTRA='sweep.buffer_capacity=[100000,250000]' (run dir td3_<task>_ablation).
           export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
           # TASKS entries are TASK or TASK:CPUS (how many CPUs; the rest share what is left)
           tasks=(${TASKS:-${TASK:-halfcheetah_v4}}); left=$(nproc); open=0; first=0
