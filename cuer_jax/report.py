@@ -418,6 +418,20 @@ def load_runs(run_dir: Path) -> list[Run]:
     return out
 
 
+def cut_at(run: Run, steps: int) -> Run:
+    """``run`` as it stood at env step ``steps`` (``--until``): its evaluations and metrics rows
+    up to it; its replay counters, a run's final state, dropped where that cuts it short."""
+    keep, rows = run.eval_steps <= steps, run.chunk_steps <= steps
+    if not keep.any():
+        raise ReportError(f"{run.path}: no evaluation at or before env step {steps} (its first "
+                          f"is at {int(run.eval_steps[0])}): pass a larger --until")
+    if keep.all() and rows.all():
+        return run
+    return run._replace(eval_steps=run.eval_steps[keep], returns=run.returns[:, keep],
+                        chunk_steps=run.chunk_steps[rows], counters=None,
+                        diagnostics={k: v[:, rows] for k, v in run.diagnostics.items()})
+
+
 def load_counters(run_dir: Path) -> dict[str, np.ndarray] | None:
     """``replay_counters*.npz`` of every process, stacked in seed order; None if absent."""
     parts = [dict(np.load(p)) for p in counters_files(run_dir)]
@@ -737,7 +751,8 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
                     md.append(f"| {t} | {n} | {m:.1f} | {cv:.3f} | {g:.3f} |")
         md.append("")
     else:
-        md += ["(No `replay_counters.npz` in these runs: a run writes it when it finishes.)", ""]
+        md += ["(No `replay_counters.npz` in these runs: a run writes it when it finishes"
+               " (`--until` leaves it out of runs it cuts short).)", ""]
 
     keys = plot_diagnostics(out / f"{algo}_replay_diagnostics.png", algo, tasks, order, cells)
     md += ["### Replay diagnostics over training", ""]
@@ -850,9 +865,12 @@ def settings_line(runs: Sequence[Run]) -> str:
     return line + (f" Differing between runs: {'; '.join(differ)}." if differ else "")
 
 
-def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, last: int = 1
-                 ) -> Path:
-    """Write ``out/report.md``, ``out/final_scores.csv`` and the PNGs; returns report.md."""
+def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, last: int = 1,
+                 until: int | None = None) -> Path:
+    """Write ``out/report.md``, ``out/final_scores.csv`` and the PNGs; returns report.md.
+    ``until``: every run cut at that env step (:func:`cut_at`)."""
+    if until is not None:
+        runs = [cut_at(r, until) for r in runs]
     names = labels(runs)
     out.mkdir(parents=True, exist_ok=True)
     md = ["# cuer_jax report", "",
@@ -865,6 +883,10 @@ def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, la
                   f"| {int(r.eval_steps[-1])} / {r.total_steps} | {'yes' if r.finished else 'no'}"
                   f" | `{r.path}` |")
     md += [settings_line(runs), ""]
+    if until is not None:
+        md += [f"Every run cut at env step {until} (`--until`): its evaluations and metrics "
+               "rows up to that step; the replay counters, written when a run finishes, are "
+               "left out of the runs this cuts short.", ""]
     csv_rows: list[list] = []
     for algo in sorted({r.algo for r in runs}):
         picked = [(r, n) for r, n in zip(runs, names, strict=True) if r.algo == algo]
@@ -890,13 +912,16 @@ def main(argv: list[str] | None = None,
     parser.add_argument("--seed", type=int, default=0, help="bootstrap random seed")
     parser.add_argument("--last", type=int, default=1,
                         help="evaluations averaged into a seed's final score (default 1)")
+    parser.add_argument("--until", type=int, default=None, metavar="STEPS",
+                        help="cut every run at this env step, e.g. to compare runs of "
+                             "different lengths at a common budget")
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
         print_stdout(parser.format_help())
         return 0
     args = parser.parse_args(argv)
-    if args.reps < 1 or args.last < 1:
-        bad = "--reps" if args.reps < 1 else "--last"
+    if args.reps < 1 or args.last < 1 or (args.until is not None and args.until < 1):
+        bad = "--reps" if args.reps < 1 else "--last" if args.last < 1 else "--until"
         print(f"report error: {bad} must be >= 1, got {getattr(args, bad[2:])}",
               file=sys.stderr)
         return 2
@@ -920,7 +945,7 @@ def main(argv: list[str] | None = None,
     created = not out.exists()
     try:
         runs = [run for d in run_dirs(args.run_dirs) for run in load(d)]
-        path = build_report(runs, out, args.reps, args.seed, args.last)
+        path = build_report(runs, out, args.reps, args.seed, args.last, args.until)
     except ConfigError as err:
         print(f"report error: {err}", file=sys.stderr)
         if created:  # leave no report directory behind (build_report may have made it)

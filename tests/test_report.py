@@ -293,6 +293,28 @@ def test_load_run_reads_a_run_directory(tmp_path: Path) -> None:
     assert R.load_run(tmp_path).thesis_says.startswith("figure 3.4: CUER's gains are less")
 
 
+def test_until_cuts_every_run_at_a_common_step(tmp_path: Path, capsys) -> None:
+    counters = {"use_count": np.ones((2, 10), np.int32)}
+    run = make_run("ant", "cuer", [10.0, 20.0], counters=counters)  # evaluations at 1k, 2k, 3k
+    cut = R.cut_at(run, 2500)
+    assert cut.eval_steps.tolist() == [1000, 2000] and cut.chunk_steps.tolist() == [1000, 2000]
+    np.testing.assert_allclose(R.final_scores(cut.returns), [6.0, 12.0])  # 0.6 x the finals
+    assert cut.counters is None and cut.diagnostics["replay/mean_sample_age"].shape == (2, 2)
+    assert R.cut_at(run, 3000) is run  # nothing cut: counters and all kept
+    with pytest.raises(R.ReportError, match=r"no evaluation at or before env step 500 \(its "
+                       r"first is at 1000\): pass a larger --until"):
+        R.cut_at(run, 500)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "config.yaml").write_text("")
+    out = tmp_path / "out"
+    assert R.main([str(tmp_path / "a"), "--until", "500", "--out", str(out)],
+                  load=lambda d: [run]) == 2
+    assert capsys.readouterr().err.startswith(f"report error: {run.path}: no evaluation at or ")
+    assert not out.exists()
+    assert R.main([str(tmp_path / "a"), "--until", "0"]) == 2
+    assert capsys.readouterr().err == "report error: --until must be >= 1, got 0\n"
+
+
 def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
     assert R.main([]) == 2
     assert "no run directories given" in capsys.readouterr().err
