@@ -209,6 +209,9 @@ for stage in "$@"; do
           export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
           # TASKS entries are TASK or TASK:CPUS (how many CPUs; the rest share what is left)
           tasks=(${TASKS:-${TASK:-halfcheetah_v4}}); left=$(nproc); open=0; first=0
+          if [ "${GROUPED:-1}" = 0 ] && [ ${#tasks[@]} -gt 1 ]; then
+            echo "study: GROUPED=0 runs one TASK (its cells share one experiment directory)"; continue
+          fi
           for t in "${tasks[@]}"; do case $t in *:*) left=$((left - ${t#*:})) ;; *) open=$((open + 1)) ;; esac; done
           for t in "${tasks[@]}"; do
             n=${t#*:}; [ "$n" = "$t" ] && n=$((left / (open > 0 ? open : 1)))
