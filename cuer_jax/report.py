@@ -675,6 +675,13 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
             p, ci = per_task[t]
             row.append(fmt(p[n][0], ci[n][0, 0], ci[n][1, 0], 1))
         md.append("| " + " | ".join(row) + " |")
+    md += ["", "Spread of the final scores over seeds (sample standard deviation):", "",
+           "| sampler | " + " | ".join(f"{t} s.d." for t in tasks) + " |",
+           "|---|" + "---|" * len(tasks)]
+    for n in order:
+        spread = [np.std(scores[n][:, k], ddof=1) if scores[n].shape[0] > 1 else math.nan
+                  for k in range(len(tasks))]
+        md.append(f"| {n} | " + " | ".join(f"{v:.1f}" for v in spread) + " |")
     md.append("")
 
     aucs = {n: np.stack([area_under_curve(cells[(t, n)].returns, cells[(t, n)].eval_steps)

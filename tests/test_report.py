@@ -206,6 +206,9 @@ def test_build_report_writes_markdown_csv_and_figures(tmp_path: Path,
     assert "| uniform | 1.00 [1.00, 1.00] |" in text and "| per | 1.00 [1.00, 1.00] |" in text
     # Per-task IQM of cuer on ant: mean of the middle two of 10..13.
     assert "| cuer | 4 | 11.5 [" in text
+    # The spread over seeds: s.d. of 10..13 (and of 0, 0.5, 1, 1.5) with ddof 1.
+    assert "| sampler | ant s.d. | hopper s.d. |" in text
+    assert "| cuer | 1.3 | 1.3 |" in text and "| per | 0.6 | 0.6 |" in text
     assert ("Normalisation per task: ant: random 0.0, best 11.5, hopper: lowest final score "
             "100.0 (no warm-up episode ended), best 111.5") in text
     assert "No lifetime fairness" in text  # no lifetime rows in the synthetic diagnostics
