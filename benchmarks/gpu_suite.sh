@@ -113,7 +113,11 @@ study_one() {  # study_one TASK CPUS: the study stage's run of one task, on CPUS
     done
   fi
   echo "=== study $task rc=$rc $((SECONDS - t0)) s"; tail -4 "$log"
-  tar czf "$OUT/study_$task${SUFFIX:-}.tar.gz" -C "$(dirname "$dir")" --exclude=checkpoints --exclude=tb "$(basename "$dir")"
+  # metrics, configs, summaries; the replay counters of COUNTER_SEEDS seeds per sampler
+  python3 benchmarks/pack_runs.py "$dir" "$OUT/study_$task${SUFFIX:-}.tar.gz" \
+      --counter-seeds ${COUNTER_SEEDS:-1} \
+    || tar czf "$OUT/study_$task${SUFFIX:-}.tar.gz" -C "$(dirname "$dir")" --exclude=checkpoints \
+      --exclude=tb --exclude='replay_counters*' "$(basename "$dir")"
 }
 CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 for stage in "$@"; do

@@ -408,8 +408,11 @@ def load_runs(run_dir: Path) -> list[Run]:
         own = sampler_label(sweep.point_config(config, point)) if (
             sweep.SAMPLER_NAME in point) else run.sampler
         name = own + (f" {sweep.label(shown)}" if shown else "")
-        counters = None if run.counters is None else {
-            k: v[lanes] for k, v in run.counters.items()}
+        counters = None
+        if run.counters is not None:  # by lane index: a packed file keeps some lanes only
+            rows = np.isin(run.counters["seed"], np.arange(lanes.start, lanes.stop))
+            counters = ({k: v[rows] for k, v in run.counters.items()} if rows.any()
+                        else None)
         out.append(run._replace(
             path=f"{run.path} [{sweep.label(point)}]", sampler=name,
             capacity=int(point.get("buffer_capacity", run.capacity)),
@@ -420,16 +423,27 @@ def load_runs(run_dir: Path) -> list[Run]:
 
 def cut_at(run: Run, steps: int) -> Run:
     """``run`` as it stood at env step ``steps`` (``--until``): its evaluations and metrics rows
-    up to it; its replay counters, a run's final state, dropped where that cuts it short."""
+    up to it; its replay counters dropped where they were taken after ``steps``."""
     keep, rows = run.eval_steps <= steps, run.chunk_steps <= steps
     if not keep.any():
         raise ReportError(f"{run.path}: no evaluation at or before env step {steps} (its first "
                           f"is at {int(run.eval_steps[0])}): pass a larger --until")
     if keep.all() and rows.all():
         return run
+    counters = run.counters
+    if counters is not None and counters_step(run) > steps:
+        counters = None
     return run._replace(eval_steps=run.eval_steps[keep], returns=run.returns[:, keep],
-                        chunk_steps=run.chunk_steps[rows], counters=None,
+                        chunk_steps=run.chunk_steps[rows], counters=counters,
                         diagnostics={k: v[:, rows] for k, v in run.diagnostics.items()})
+
+
+def counters_step(run: Run) -> int:
+    """The env step at which ``run``'s replay counters were taken (its end, or where it was
+    stopped; files without ``env_steps`` were written at the run's last chunk)."""
+    if "env_steps" in run.counters:
+        return int(run.counters["env_steps"].max())
+    return int(run.chunk_steps[-1])
 
 
 def load_counters(run_dir: Path) -> dict[str, np.ndarray] | None:
@@ -572,7 +586,7 @@ def plot_counts(path: Path, algo: str, tasks: Sequence[str], order: Sequence[str
                 ax.fill_between(x, low, high, color=c, alpha=0.2)
         ax.set_title(f"{algo.upper()} / {task}: draws per transition")
         ax.set_xlabel("insertion time (transitions added before it)")
-        ax.set_ylabel("use count at the end of training")
+        ax.set_ylabel("use count when the counters were taken")
         ax.grid(alpha=0.3)
     legend_below(fig, axes)
     save(fig, path)
@@ -742,24 +756,27 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
     md += ["### Sample counts (thesis figures 3.1 and 3.14)", ""]
     if drawn:
         md += [f"![{algo} sample counts]({algo}_sample_counts.png)", "",
-               "How often each transition still in the buffer at the end was drawn, against "
+               "How often each transition in the buffer when the counters were taken (the "
+               "run's end, or where it was stopped: the table's step) was drawn, against "
                "when it was inserted (binned mean over seeds, band as in the learning "
                "curves). Uniform "
                "replay draws old transitions more (figure 3.1); CUER gives every transition "
                "the same quota, so old ones level off at it (figure 3.14) and the newest have "
                "used only part of theirs.", "",
                "Use counts of the older half of each buffer (mean over seeds):", "",
-               "| task | sampler | mean uses | CV | Gini |", "|---|---|---|---|---|"]
+               "| task | sampler | at env step | seeds | mean uses | CV | Gini |",
+               "|---|---|---|---|---|---|---|"]
         for t in drawn:
             for n in order:
                 ctr = cells[(t, n)].counters
                 if ctr is not None:
                     m, cv, g = count_fairness(ctr["use_count"], ctr["insert_step"], ctr["size"])
-                    md.append(f"| {t} | {n} | {m:.1f} | {cv:.3f} | {g:.3f} |")
+                    md.append(f"| {t} | {n} | {counters_step(cells[(t, n)])} | "
+                              f"{len(ctr['use_count'])} | {m:.1f} | {cv:.3f} | {g:.3f} |")
         md.append("")
     else:
-        md += ["(No `replay_counters.npz` in these runs: a run writes it when it finishes"
-               " (`--until` leaves it out of runs it cuts short).)", ""]
+        md += ["(No `replay_counters.npz` in these runs: a run writes it when it finishes "
+               "or is stopped (`--until` leaves it out where it was taken later).)", ""]
 
     keys = plot_diagnostics(out / f"{algo}_replay_diagnostics.png", algo, tasks, order, cells)
     md += ["### Replay diagnostics over training", ""]
@@ -892,8 +909,7 @@ def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, la
     md += [settings_line(runs), ""]
     if until is not None:
         md += [f"Every run cut at env step {until} (`--until`): its evaluations and metrics "
-               "rows up to that step; the replay counters, written when a run finishes, are "
-               "left out of the runs this cuts short.", ""]
+               "rows up to that step; replay counters taken after it are left out.", ""]
     csv_rows: list[list] = []
     for algo in sorted({r.algo for r in runs}):
         picked = [(r, n) for r, n in zip(runs, names, strict=True) if r.algo == algo]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import secrets
 import sys
 import time
@@ -148,6 +149,9 @@ class RunWriter:
         signal_name = self.stop_signal()
         # at the end, just finish; without the state, the next chunk stops in this one's place
         if signal_name and state is not None and steps < self.config.total_steps:
+            # the sample counts so far, for a run that stops here for good; uncompressed, as
+            # the stop is timed (a resumed run rewrites them)
+            self._write_counters(state, steps, compress=False)
             raise Stopped(signal_name, steps, self.run_dir)
 
     def _timings(self, now: float, steps: int) -> dict:
@@ -216,6 +220,11 @@ class RunWriter:
             if self._wandb is not None:
                 self._wandb.finish(failed)
 
+    def _write_counters(self, state: Any, steps: int, compress: bool = True) -> None:
+        write_replay_counters(counters_path(self.run_dir, process_of(self.config)),
+                              [g.sampler for g in self.plan.group_states(state)],
+                              self.first, steps, compress)
+
     def finish(self, final_state: Any) -> str:
         """Write the replay counters, the learning curve and the summary; returns the
         summary's text."""
@@ -224,9 +233,7 @@ class RunWriter:
         returns = np.asarray(progress.eval_returns)  # [evals, seeds]
         # Each process of a multi-process run summarises its own seeds (the report merges them).
         process = process_of(config)
-        write_replay_counters(counters_path(run_dir, process),
-                              [g.sampler for g in self.plan.group_states(final_state)],
-                              self.first)
+        self._write_counters(final_state, progress.steps)
         groups = [(sweep.label(p), lanes) for p, lanes in self.plan.point_lanes] if (
             self.plan.swept and returns.shape[1] == self.plan.lanes) else ()
         plot_curve(curve_path(run_dir, process), progress.eval_steps, returns, self.title,
@@ -463,14 +470,17 @@ def check_finite(metrics: dict, seeds: int, first: int = 0) -> None:
                             f"{int(steps[s])}: the critic diverged; lower the learning rates")
 
 
-def write_replay_counters(path: Path, sampler_state: Any, first_seed: int) -> None:
-    """The sampler's final per-slot counters (for the thesis's sample-count figures 3.1/3.14).
+def write_replay_counters(path: Path, sampler_state: Any, first_seed: int, env_steps: int,
+                          compress: bool = True) -> None:
+    """The sampler's per-slot counters at env step ``env_steps`` (for the thesis's
+    sample-count figures 3.1/3.14), written to a temporary file and renamed into ``path``.
 
     ``sampler_state.stats`` is a :class:`~cuer_jax.replay.stats.SlotStats` with a leading seed
     axis S (a list of sampler states: lane groups, their lanes in order). Writes
     ``use_count`` int32 [S, M], ``insert_step`` int32 [S, M] (-1: never written),
     ``num_added`` int32 [S], ``size`` int32 [S] (filled slots of each lane's own buffer),
-    ``lifetime_hist`` int32 [S, H] and ``seed`` int32 [S] (global seed indices).
+    ``lifetime_hist`` int32 [S, H], ``seed`` int32 [S] (global seed indices) and
+    ``env_steps`` int32 [S].
     """
     import jax
 
@@ -481,11 +491,16 @@ def write_replay_counters(path: Path, sampler_state: Any, first_seed: int) -> No
     num_added = np.asarray(stats.num_added, np.int32)
     # A lane's own ring length: in a buffer_capacity sweep, M is only the largest lane's.
     size = np.minimum(num_added, np.asarray(stats.capacity, np.int32))
-    np.savez_compressed(
-        path, use_count=use_count, insert_step=np.asarray(stats.insert_step, np.int32),
-        num_added=num_added, size=size.astype(np.int32),
-        lifetime_hist=np.asarray(stats.lifetime_hist, np.int32),
-        seed=np.arange(first_seed, first_seed + use_count.shape[0], dtype=np.int32))
+    lanes = use_count.shape[0]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:  # a kill mid-write leaves the previous file whole
+        (np.savez_compressed if compress else np.savez)(
+            f, use_count=use_count, insert_step=np.asarray(stats.insert_step, np.int32),
+            num_added=num_added, size=size.astype(np.int32),
+            lifetime_hist=np.asarray(stats.lifetime_hist, np.int32),
+            seed=np.arange(first_seed, first_seed + lanes, dtype=np.int32),
+            env_steps=np.full(lanes, env_steps, np.int32))
+    os.replace(tmp, path)
 
 
 def plot_curve(path: Path, steps: list[int], returns: np.ndarray, title: str,

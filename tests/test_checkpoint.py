@@ -213,10 +213,18 @@ def test_sigint_finishes_the_chunk_checkpoints_and_resumes(
     assert "Traceback" not in out
     assert (run / "checkpoints" / str(stopped)).is_dir() and stopped < 3000
     assert untimed(run)[0] == untimed(reference)[0][:stopped // 250]
+    with np.load(run / "replay_counters.npz") as stop:  # the sample counts where it stopped
+        assert stop["env_steps"].tolist() == [stopped] * len(stop["seed"])
+        np.testing.assert_array_equal(stop["insert_step"].max(axis=1) + 1, stop["num_added"])
     code, out = finish(cli([f"resume={run}"], tmp_path))
     assert code == 0, out[-3000:]
     assert f"from env step {stopped}" in out
     assert_same_run(run, reference)
+    with np.load(run / "replay_counters.npz") as end, \
+            np.load(reference / "replay_counters.npz") as ref:  # rewritten at the end
+        assert end.files == ref.files and end["env_steps"].tolist() == [3000] * len(ref["seed"])
+        for key in ref.files:
+            np.testing.assert_array_equal(end[key], ref[key], err_msg=key)
 
 
 def test_nan_stops_naming_seed_step_and_quantity_keeping_checkpoints(

@@ -171,7 +171,7 @@ def test_replay_counters_give_each_lane_its_own_buffer_size(tmp_path: Path) -> N
                               insert_step=jnp.pad(alone.insert_step, (0, 4), constant_values=-1))
     swept = jax.tree.map(lambda *x: jnp.stack(x), *lanes)
     run_writer.write_replay_counters(tmp_path / "replay_counters.npz",
-                                     SimpleNamespace(stats=swept), first_seed=0)
+                                     SimpleNamespace(stats=swept), first_seed=0, env_steps=15)
     counters = report.load_counters(tmp_path)
     np.testing.assert_array_equal(counters["size"], [6, 10])
     swept_lane = report.count_fairness(counters["use_count"][:1], counters["insert_step"][:1],
