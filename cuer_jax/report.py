@@ -442,7 +442,7 @@ def counters_step(run: Run) -> int:
     """The env step at which ``run``'s replay counters were taken (its end, or where it was
     stopped; files without ``env_steps`` were written at the run's last chunk)."""
     if "env_steps" in run.counters:
-        return int(run.counters["env_steps"].max())
+        return int(np.max(run.counters["env_steps"]))
     return int(run.chunk_steps[-1])
 
 

@@ -304,7 +304,8 @@ def test_until_cuts_every_run_at_a_common_step(tmp_path: Path, capsys) -> None:
     np.testing.assert_allclose(R.final_scores(cut.returns), [6.0, 12.0])  # 0.6 x the finals
     assert cut.counters is None and cut.diagnostics["replay/mean_sample_age"].shape == (2, 2)
     assert R.cut_at(run, 3000) is run  # nothing cut: counters and all kept
-    stopped = make_run("ant", "cuer", [10.0, 20.0], counters={**counters, "env_steps": [2000] * 2})
+    stopped = make_run("ant", "cuer", [10.0, 20.0],
+                       counters={**counters, "env_steps": np.full(2, 2000)})
     assert R.cut_at(stopped, 2500).counters is stopped.counters  # taken before the cut
     with pytest.raises(R.ReportError, match=r"no evaluation at or before env step 500 \(its "
                        r"first is at 1000\): pass a larger --until"):
