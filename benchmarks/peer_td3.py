@@ -10,7 +10,11 @@ clipped at 0.5, exploration noise 0.1.
 
 Prints (and with --json writes) env-steps/s of the warm-up (random actions, no updates) and of
 the training phase, timed after its first ``--compile-steps`` steps (they compile the update
-and the policy).
+and the policy). With ``--eval-every N`` it is also a reference for learning: every N env steps
+``--eval-episodes`` deterministic episodes on an env of its own, a JSON line each (then the
+timings include them):
+
+    python benchmarks/peer_td3.py --env Walker2d-v4 --steps 300000 --eval-every 25000
 """
 
 from __future__ import annotations
@@ -51,7 +55,22 @@ def parse_args(argv=None):
     p.add_argument("--target-noise", type=float, default=0.2)
     p.add_argument("--noise-clip", type=float, default=0.5)
     p.add_argument("--exploration-noise", type=float, default=0.1)
+    p.add_argument("--eval-every", type=int, default=0, help="env steps; 0: no evaluations")
+    p.add_argument("--eval-episodes", type=int, default=5)
     return p.parse_args(argv)
+
+
+def evaluate(env, policy, params, episodes: int) -> float:
+    """Mean return of ``episodes`` deterministic episodes (the actor's action, no noise)."""
+    total = 0.0
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        done = False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(np.asarray(policy(params, obs)))
+            total += float(reward)
+            done = terminated or truncated
+    return total / episodes
 
 
 
@@ -169,6 +188,10 @@ def main(argv=None) -> dict:
 
     update = make_update(args, actor, critic, low, high)
 
+    eval_env = gym.make(args.env) if args.eval_every else None
+    if eval_env is not None:
+        eval_env.reset(seed=args.seed + 10_000)
+    evals: list[list[float]] = []
     wait_for_peers(args.barrier)
     returns, episode_return = [], 0.0
     losses = {"critic": float("nan"), "actor": float("nan")}
@@ -201,6 +224,11 @@ def main(argv=None) -> dict:
                 losses["critic"] = float(q_loss)
                 if delayed:
                     losses["actor"] = float(a_loss)
+        if eval_env is not None and (step + 1) % args.eval_every == 0:
+            evals.append([step + 1, evaluate(eval_env, policy, actor_state.params,
+                                             args.eval_episodes)])
+            print(json.dumps({"env_steps": evals[-1][0], "eval_return_mean": evals[-1][1]}),
+                  flush=True)
     jax.block_until_ready(actor_state.params)
     t_end = time.perf_counter()
 
@@ -216,6 +244,7 @@ def main(argv=None) -> dict:
         "wall_s": t_end - t_start, "critic_loss": losses["critic"], "actor_loss": losses["actor"],
         "episodes": len(returns),
         "return_last10": float(np.mean(returns[-10:])) if returns else None,
+        "evals": evals,
     }
     print(json.dumps(out))
     if args.json:
