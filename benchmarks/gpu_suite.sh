@@ -84,11 +84,11 @@ run() {  # run NAME TIMEOUT CMD...: log to $OUT/NAME.log, show the tables
   grep -E '^(\||#)' "$OUT/$name.log"; [ $rc -ne 0 ] && tail -5 "$OUT/$name.log"
   echo "=== $name rc=$rc $((SECONDS - t0)) s"
 }
-study_one() {  # study_one TASK CPUS: the study stage's run of one task, on CPUS (taskset) if set
-  local task=$1 t0=$SECONDS rc end args pin=() name=${ALGO:-td3}_$1${SUFFIX:-}
-  local dir=/tmp/study/$name log="$OUT/study_$1${SUFFIX:-}.log"
+study_one() {  # study_one TASK CPUS ALGO: the study stage's run of one task, on CPUS (taskset) if set
+  local task=$1 algo=${3:-td3} t0=$SECONDS rc end args pin=() name=${3:-td3}_$1${SUFFIX:-}
+  local dir=/tmp/study/$name log="$OUT/study_$name.log"
   [ -n "$2" ] && pin=(taskset -c "$2")
-  echo "=== study $task ${2:+on CPUs $2}"; : > "$log"
+  echo "=== study $algo $task ${2:+on CPUs $2}"; : > "$log"
   if [ "${GROUPED:-1}" = 0 ]; then
     "${pin[@]}" timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
       "only=${CELLS:-${task}__uniform,${task}__per,${task}__cuer}" \
@@ -101,7 +101,7 @@ study_one() {  # study_one TASK CPUS: the study stage's run of one task, on CPUS
       if [ -f "$dir/config.yaml" ]; then
         args=(resume=$dir total_steps=${STUDY_STEPS:-200000})
       else
-        args=(paper=${ALGO:-td3}_$task seeds=${SEEDS:-6} "sweep.sampler.name=[${SAMPLERS:-uniform,per,cuer}]"
+        args=(paper=${algo}_$task seeds=${SEEDS:-6} "sweep.sampler.name=[${SAMPLERS:-uniform,per,cuer}]"
               total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study run_name=$name
               progress=false ${EXTRA:-})
       fi
@@ -112,11 +112,11 @@ study_one() {  # study_one TASK CPUS: the study stage's run of one task, on CPUS
       echo "=== study $task: the run died (exit $rc); resuming it from its last checkpoint"
     done
   fi
-  echo "=== study $task rc=$rc $((SECONDS - t0)) s"; tail -4 "$log"
+  echo "=== study $algo $task rc=$rc $((SECONDS - t0)) s"; tail -4 "$log"
   # metrics, configs, summaries; the replay counters of COUNTER_SEEDS seeds per sampler
-  python3 benchmarks/pack_runs.py "$dir" "$OUT/study_$task${SUFFIX:-}.tar.gz" \
+  python3 benchmarks/pack_runs.py "$dir" "$OUT/study_$name.tar.gz" \
       --counter-seeds ${COUNTER_SEEDS:-1} \
-    || tar czf "$OUT/study_$task${SUFFIX:-}.tar.gz" -C "$(dirname "$dir")" --exclude=checkpoints \
+    || tar czf "$OUT/study_$name.tar.gz" -C "$(dirname "$dir")" --exclude=checkpoints \
       --exclude=tb --exclude='replay_counters*' "$(basename "$dir")"
 }
 CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
@@ -207,11 +207,12 @@ for stage in "$@"; do
           # killed 40 s later if still writing); the same stage on the same machine resumes
           # (compilations cached in /tmp/jax_cache), and a lane-group run whose process dies
           # (an abort, a segfault) resumes from its last checkpoint while LIMIT leaves time.
-          # Metrics, summaries and configs to $OUT/study_<task>.tar.gz. The buffer ablation's
+          # Metrics, summaries and configs to $OUT/study_<algo>_<task>.tar.gz. The buffer ablation's
           # uniform lanes as one run per task: SAMPLERS=uniform SUFFIX=_ablation
           # EXTRA='sweep.buffer_capacity=[100000,250000]' (run dir td3_<task>_ablation).
           export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-          # TASKS entries are TASK or TASK:CPUS (how many CPUs; the rest share what is left)
+          # TASKS entries are TASK[@ALGO][:CPUS] (ALGO: td3, sac; default ALGO or td3. CPUS: how
+          # many; the rest share what is left), e.g. "humanoid_v4:10 halfcheetah_v4@sac:6"
           tasks=(${TASKS:-${TASK:-halfcheetah_v4}}); left=$(nproc); open=0; first=0
           if [ "${GROUPED:-1}" = 0 ] && [ ${#tasks[@]} -gt 1 ]; then
             echo "study: GROUPED=0 runs one TASK (its cells share one experiment directory)"; continue
@@ -220,7 +221,8 @@ for stage in "$@"; do
           for t in "${tasks[@]}"; do
             n=${t#*:}; [ "$n" = "$t" ] && n=$((left / (open > 0 ? open : 1)))
             cpus=""; [ ${#tasks[@]} -gt 1 ] && cpus=$first-$((first + n - 1))
-            study_one "${t%%:*}" "$cpus" & first=$((first + n))
+            t=${t%%:*}; a=${ALGO:-td3}; [ "${t#*@}" != "$t" ] && a=${t#*@}
+            study_one "${t%@*}" "$cpus" "$a" & first=$((first + n))
           done; wait ;;
     gym_modes)  # the host loop at SEEDS (18) lanes, Hopper-v4, under each of MODES: pinned
           # transfers (env.host_pinned) and the gradient steps overlapping the env step
