@@ -149,6 +149,13 @@ def test_cli_sweep_labels_lanes_and_report_groups_them(tmp_path: Path, quota_buf
     assert runs[1].counters["use_count"].shape == (2, 1000)
     # Each lane's filled size is its own buffer's, not the allocated 1000 slots.
     assert [r.counters["size"].tolist() for r in runs] == [[600, 600], [1000, 1000]] * 2
+    with np.load(run / "replay_counters.npz") as full:  # each point's first seed only, as
+        kept = {k: full[k][::2] for k in full.files}   # benchmarks/pack_runs.py keeps them
+    assert kept["env_steps"].tolist() == [1500] * 4
+    np.savez(run / "replay_counters.npz", **kept)
+    for point, small in zip(runs, report.load_runs(run), strict=True):
+        assert small.counters["seed"].tolist() == point.counters["seed"][:1].tolist()
+        np.testing.assert_array_equal(small.counters["use_count"], point.counters["use_count"][:1])
     code = report.main([str(run), "--out", str(tmp_path / "report"), "--reps", "50"])
     assert code == 0, capsys.readouterr().err
     assert "cuer initial_quota=128 600" in (tmp_path / "report" / "report.md").read_text()
