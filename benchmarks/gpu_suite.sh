@@ -35,7 +35,8 @@
 #                                             gym_train (the train CLI at 18 lanes,
 #                                             evaluation included, EVALS: evaluation workers
 #                                             aside or not; benchmarks/run_speed.py's table)
-#                                             study (issue 44: TASK's (or each of TASKS, at once) uniform/PER/CUER
+#                                             study (issue 44: TASK's (or each of TASKS, at once;
+#                                             entries TASK[@ALGO][:CPUS]) uniform/PER/CUER
 #                                             comparison as one run of lane groups, or
 #                                             GROUPED=0 three processes; STUDY_STEPS steps,
 #                                             resumable)
