@@ -86,7 +86,8 @@ run() {  # run NAME TIMEOUT CMD...: log to $OUT/NAME.log, show the tables
   echo "=== $name rc=$rc $((SECONDS - t0)) s"
 }
 study_one() {  # study_one TASK CPUS ALGO: the study stage's run of one task, on CPUS (taskset) if set
-  local task=$1 algo=${3:-td3} t0=$SECONDS rc end args pin=() name=${3:-td3}_$1${SUFFIX:-}
+  local task=$1 algo=${3:-td3} t0=$SECONDS rc end args pin=()
+  local name=${algo}_$1${SUFFIX:-}
   local dir=/tmp/study/$name log="$OUT/study_$name.log"
   [ -n "$2" ] && pin=(taskset -c "$2")
   echo "=== study $algo $task ${2:+on CPUs $2}"; : > "$log"
@@ -110,7 +111,7 @@ study_one() {  # study_one TASK CPUS ALGO: the study stage's run of one task, on
       rc=$?  # 124: stopped at LIMIT (checkpointed), 137: killed 40 s after it
       [ $rc -gt 128 ] && [ $rc -ne 137 ] && [ -d "$dir/checkpoints" ] \
         && [ $((end - SECONDS)) -gt 150 ] || break
-      echo "=== study $task: the run died (exit $rc); resuming it from its last checkpoint"
+      echo "=== study $algo $task: the run died (exit $rc); resuming it from its last checkpoint"
     done
   fi
   echo "=== study $algo $task rc=$rc $((SECONDS - t0)) s"; tail -4 "$log"
