@@ -81,3 +81,16 @@ def test_relative_links_resolve() -> None:
             if not (page.parent / target.split("#")[0]).exists():
                 broken.append(f"{page.relative_to(ROOT)}: {target}")
     assert not broken, broken
+
+
+def test_named_repository_files_exist() -> None:
+    """Every ``reports/...`` path a page names (a glob matches something; a command's ``--out``
+    aside) is in the checkout: a report's data the text points to must be committed, not left
+    ignored."""
+    missing = []
+    for page in PAGES:
+        for name in set(re.findall(r"(?<![\w/<])(?<!--out )reports/[\w.*/-]+", page.read_text())):
+            name = name.rstrip(".,")
+            if not (list(ROOT.glob(name)) if "*" in name else (ROOT / name).exists()):
+                missing.append(f"{page.relative_to(ROOT)}: {name}")
+    assert not missing, missing
