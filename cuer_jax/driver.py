@@ -20,8 +20,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import jax
 import numpy as np
 
+from cuer_jax import memory
 from cuer_jax import plan as run_plan
 from cuer_jax.build import Restored
 from cuer_jax.collector import Collector
@@ -71,6 +73,10 @@ def run(run: TrainConfig | run_plan.RunPlan, on_chunk: OnChunk | None = None,
             on_chunk(state, metrics, returns, host_state, ended)
 
     try:
+        where = plan.where.sharding
+        memory.check_fits(col.template, jax.local_devices()[:1] if where is None else
+                          list(where.mesh.devices.flat), plan.local_lanes,
+                          plan.program.buffer_capacity)
         restored = None if resume_from is None else resume_from(col.template)
         carry = col.start(restored)
         steps = 0 if restored is None else restored.steps

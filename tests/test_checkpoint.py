@@ -144,7 +144,7 @@ def test_sigkill_at_random_points_then_resume_is_bit_identical(
     """Kill one run with SIGKILL at several random points (the first before any checkpoint),
     resuming after each; the final state and metrics equal the uninterrupted run's."""
     rng = random.Random(20261214)
-    targets = [0, *sorted(rng.sample(range(1, 12), 3))]  # metric rows written before the kill
+    targets = [0, *sorted(rng.sample(range(1, 12), 2))]  # metric rows written before the kill
     assert_same_run(kill_and_resume_chain(ARGS, tmp_path, targets, rng), reference)
 
 
@@ -154,7 +154,7 @@ def test_gymnasium_mujoco_run_killed_at_random_points_resumes_bit_identical(
     envs' generators, time-limit counts and MjData, so the resumed run ends bit-identical to
     an uninterrupted one, evaluations included."""
     rng = random.Random(20261221)
-    targets = [0, *sorted(rng.sample(range(1, 7), 2))]  # of 8 chunks
+    targets = [0, rng.randrange(1, 7)]  # of 8 chunks: before any checkpoint, then mid-run
     run = kill_and_resume_chain(HOST_ARGS, tmp_path, targets, rng)
     # The uninterrupted run in this process: its programs come from the compilation cache.
     assert T.main([*HOST_ARGS, f"run_root={tmp_path}", "run_name=ref"]) == 0

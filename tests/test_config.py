@@ -196,6 +196,25 @@ def test_refused_before_a_run_directory_exists(tmp_path: Path, capsys, overrides
     assert not any(tmp_path.iterdir())  # no run directory was made
 
 
+def test_a_state_larger_than_the_device_is_refused_naming_its_sizes(tmp_path: Path,
+                                                                   capsys) -> None:
+    """Replay buffers past the machine's memory (here 1.5 TB, 16 lanes x 2e9 slots): one line
+    with the sizes and the keys to change, before anything is allocated or written."""
+    from cuer_jax import train as T
+
+    assert T.main(["sampler=uniform", "seeds=16", "buffer_capacity=2000000000",
+                   f"run_root={tmp_path}", "progress=false"]) == 2
+    err = capsys.readouterr().err
+    found = re.fullmatch(r"config error: the train state needs ([\d.]+) GB per device but "
+                         r"cpu:0 has ([\d.]+) GB: its replay buffers are ([\d.]+) GB \(16 "
+                         r"lanes x 2,000,000,000 slots x (\d+) bytes\)\. Lower "
+                         r"buffer_capacity .*\(devices\)\n", err)
+    assert found, err
+    need, have, buffers, slot = map(float, found.groups())
+    assert need > have and need >= buffers == round(16 * 2e9 * slot / 1e9, 1)
+    assert not any(tmp_path.iterdir())
+
+
 # --- every key of the schema: non-finite floats and sizes that are not positive ---------------
 
 def _schema_keys(kind: str) -> list[tuple[str, str]]:

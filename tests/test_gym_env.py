@@ -449,14 +449,16 @@ FAST = ["total_steps=9000", "warmup_steps=1000", "log_every=1000", "eval_every=1
         "eval_episodes=5", "buffer_capacity=20000", "batch_size=128", "seeds=2",
         "progress=false", "tensorboard=false"]
 # SAC's temperature learns at the networks' rate (a key only SAC's config has).
-ALGO = {"td3": ["algo=td3"], "sac": ["algo=sac", "algo.alpha_lr=1e-3"]}
+SAC = ["algo=sac", "algo.alpha_lr=1e-3"]
 PENDULUM_THRESHOLD = -600.0
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ["td3", "sac"])
-def test_host_loop_learns_gymnasium_pendulum(algo: str) -> None:
-    _, history = driver.run(C.load(["env=pendulum_v1", *ALGO[algo], "sampler=cuer", *FAST]))
+def test_host_loop_learns_gymnasium_pendulum() -> None:
+    """SAC through the host loop: its acting samples the policy with each lane's key. (The
+    loop shares the learner with the jitted one, test_backends_share_the_learner_code; TD3's
+    and SAC's learning with each sampler: tests/test_train.py.)"""
+    _, history = driver.run(C.load(["env=pendulum_v1", *SAC, "sampler=cuer", *FAST]))
     evals = np.stack([np.nanmean(r, axis=1) for _, r in history if r is not None])
     assert np.isfinite(evals).all()
     assert evals[0].mean() < -900  # starts like a random policy
