@@ -1,11 +1,12 @@
-"""Checkpoint size and write/restore time for full 1M-capacity buffers.
+"""Checkpoint size and write/restore time for 1M-capacity buffers, full or part-filled.
 
 Builds the training state of a paper config (``--paper``, default ``td3_ant``: brax ant, obs
 27, action 8; 2x256 networks; 1M transitions per lane; ``td3_hopper_v4`` etc. are the
 Gymnasium host loop's) for each sampler at ``seeds=`` lanes, fills every storage and sampler
 leaf with random bits (full buffers after 1M steps; random floats barely compress, so the
 sizes are close to an upper bound), then writes it with :class:`cuer_jax.checkpoint.Checkpoints`
-as the trainer does. Columns:
+as the trainer does. ``--filled F``: the buffers filled to a fraction F (what a run has at F of
+its 1M steps; a checkpoint holds the filled slots only), the rest zeros. Columns:
 
 * state: bytes of all leaves in memory; on disk: ``du`` of the checkpoint directory;
 * blocking: time the training loop waits (host copy, CRC-32s, orbax's synchronous part);
@@ -18,6 +19,7 @@ Median of ``--repeats`` (default 3) writes per sampler.
     python benchmarks/checkpoint.py
     python benchmarks/checkpoint.py --repeats 5 algo=sac seeds=2
     python benchmarks/checkpoint.py --paper td3_hopper_v4 --samplers cuer --repeats 1 seeds=6
+    python benchmarks/checkpoint.py --paper td3_hopper_v4 --samplers cuer --filled 0.3 seeds=18
 """
 
 from __future__ import annotations
@@ -40,8 +42,9 @@ from cuer_jax import driver, loop, plan, xla_flags
 xla_flags.apply()  # the training command's XLA:CPU flags
 
 
-def scrambled(state: loop.TrainState, seed: int = 0) -> loop.TrainState:
-    """``state`` with random bits in every storage and sampler leaf (a full buffer)."""
+def scrambled(state: loop.TrainState, filled: float = 1.0, seed: int = 0) -> loop.TrainState:
+    """``state`` with random bits in every sampler leaf and in the storage's first ``filled``
+    of its slots (zeros past them, as training leaves them; ``size`` says how many)."""
     rng = np.random.default_rng(seed)
 
     def fill(x):
@@ -50,8 +53,17 @@ def scrambled(state: loop.TrainState, seed: int = 0) -> loop.TrainState:
             return rng.standard_normal(x.shape, np.float32).astype(x.dtype)
         return rng.integers(0, 2**20, x.shape).astype(x.dtype)
 
-    return state._replace(storage=jax.tree.map(fill, state.storage),
-                          sampler=jax.tree.map(fill, state.sampler))
+    storage = state.storage
+    used = int(jax.tree.leaves(storage.data)[0].shape[1] * filled)
+
+    def fill_slots(x):
+        x = fill(x)
+        x[:, used:] = 0
+        return x
+
+    storage = storage._replace(data=jax.tree.map(fill_slots, storage.data),
+                               size=np.full_like(np.asarray(storage.size), used))
+    return state._replace(storage=storage, sampler=jax.tree.map(fill, state.sampler))
 
 
 def du_bytes(path: Path) -> int:
@@ -70,15 +82,17 @@ def initial_state(cfg: C.TrainConfig) -> tuple[loop.TrainState, loop.TrainState]
     return jax.device_get(jax.jit(jax.vmap(trainer.init))(run_plan.keys())), template
 
 
-def measure(paper: str, overrides: list[str], repeats: int, root: Path) -> dict[str, float]:
+def measure(paper: str, overrides: list[str], repeats: int, root: Path,
+            filled: float = 1.0) -> dict[str, float]:
     cfg = C.load([f"paper={paper}", *overrides])
     state, template = initial_state(cfg)
-    state = scrambled(state)
+    state = scrambled(state, filled)
     state_bytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(state))
     blocking, write, restore, disk, copy_crc = [], [], [], [], []
     for r in range(repeats):
         t0 = time.perf_counter()
-        named = {n: np.array(x, copy=True) for n, x in ck.named_leaves(state).items()}
+        slots = ck.filled_slots(state)
+        named = {n: ck.host_copy(x, slots.get(n)) for n, x in ck.named_leaves(state).items()}
         _ = [ck.checksum(x) for x in named.values()]
         copy_crc.append(time.perf_counter() - t0)
         del named
@@ -112,19 +126,22 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--paper", default="td3_ant", help="a paper config, e.g. td3_hopper_v4")
     parser.add_argument("--samplers", nargs="+", default=["uniform", "per", "cuer"])
+    parser.add_argument("--filled", type=float, default=1.0,
+                        help="the fraction of each buffer's slots filled (1: full)")
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. algo=sac seeds=2")
     args = parser.parse_args()
     ck.quiet_orbax_logging()
     device = jax.devices()[0]
-    print(f"# checkpoint of full buffers, {device.platform}, jax {jax.__version__}, "
-          f"{time.strftime('%Y-%m-%d')}; paper={args.paper} {' '.join(args.overrides)}\n")
+    print(f"# checkpoint of buffers {args.filled:.0%} filled, {device.platform}, jax "
+          f"{jax.__version__}, {time.strftime('%Y-%m-%d')}; paper={args.paper} "
+          f"{' '.join(args.overrides)}\n")
     print("| sampler | state MB | on disk MB | blocking s | copy+crc s | write s | write MB/s "
           "| restore s |")
     print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory(dir=".") as tmp:
         for sampler in args.samplers:
             m = measure(args.paper, [f"sampler={sampler}", *args.overrides], args.repeats,
-                        Path(tmp))
+                        Path(tmp), args.filled)
             print(f"| {sampler} | {m['state'] / 1e6:.0f} | {m['disk'] / 1e6:.0f} | "
                   f"{m['blocking']:.2f} | {m['copy_crc']:.2f} | {m['write']:.2f} | "
                   f"{m['state'] / 1e6 / m['write']:.0f} | {m['restore']:.2f} |", flush=True)

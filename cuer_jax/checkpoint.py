@@ -5,7 +5,11 @@ A checkpoint is one orbax step directory ``RUN_DIR/checkpoints/<env_step>/`` wit
 * ``state``: every leaf of the vmapped :class:`~cuer_jax.build.TrainState` (networks, targets,
   optimiser states, SAC's temperature, the replay storage, the sum-tree and the sampler's
   counters, the env state, the RNG keys and the step counters), saved under names built from
-  its pytree path (``agent/critic_params/params/...``, ``storage/data/obs``, ``key``);
+  its pytree path (``agent/critic_params/params/...``, ``storage/data/obs``, ``key``). Of the
+  replay storage's transitions only the filled slots are saved (``[lanes, filled, ...]``, the
+  most any lane has filled): slots past a lane's ``size`` were never written and hold zeros,
+  which a restore puts back, so a run that has filled a tenth of its buffer writes and reads a
+  tenth of it;
 * ``meta``: JSON with a format tag, the results-relevant config and its fingerprint, each leaf's
   shape, dtype and CRC-32, and the host-side progress (every metrics row written so far and the
   evaluation history), so that a resumed run rewrites its files exactly as they were;
@@ -55,7 +59,8 @@ from cuer_jax.run_dir import (
 )
 
 FORMAT = "cuer_jax.train_state"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the storage's filled slots only (meta "filled_slots"); 1: all slots
+READS_VERSIONS = (1, 2)
 
 # Keys that may differ on resume because they cannot change the training trajectory:
 # evaluation reads the agent with its own key stream (fold_in(seed, step)) and never writes
@@ -160,6 +165,34 @@ def flatten_nested(tree: dict, prefix: str = "") -> dict[str, Any]:
 def checksum(x: np.ndarray) -> int:
     """CRC-32 of the array's bytes (C order)."""
     return zlib.crc32(np.ascontiguousarray(x).view(np.uint8) if x.ndim else x.tobytes())
+
+
+def filled_slots(state: Any) -> dict[str, int]:
+    """``{leaf name: slots}`` for every transition leaf of ``state``'s replay storage (one, or
+    one per lane group): the most slots any lane has filled (its ``size``; at least one),
+    where that is fewer than the leaf's ``[lanes, capacity, ...]`` capacity. Slots past a
+    lane's size have never been written (``replay.storage.add`` fills ``[0, size)``; a lane's
+    ring wraps at its ``limit``), so they hold the zeros ``storage.init`` gave them."""
+    stores = state.storage.items() if isinstance(state.storage, dict) else [("", state.storage)]
+    out = {}
+    for group, storage in stores:
+        prefix = "/".join(p for p in ("storage", group, "data") if p)
+        capacity = np.shape(next(iter(named_leaves(storage.data).values())))[1]
+        used = int(np.clip(np.max(np.asarray(storage.size)), 1, capacity))  # orbax: no 0
+        if used < capacity:
+            out.update({f"{prefix}/{name}": used for name in leaf_names(storage.data)})
+    return out
+
+
+def host_copy(x: Any, slots: int | None = None) -> np.ndarray:
+    """A NumPy copy of ``x`` (leaves ``[lanes, ...]``); with ``slots``, of ``x[:, :slots]``
+    only, copied a lane at a time (a device never holds a second copy of a buffer)."""
+    if slots is None:
+        return np.array(x, copy=True)
+    out = np.empty((x.shape[0], slots, *x.shape[2:]), np.dtype(x.dtype))
+    for lane in range(x.shape[0]):
+        out[lane] = np.asarray(x[lane, :slots])
+    return out
 
 
 def first_nonfinite(named: dict[str, Any]) -> tuple[int, str] | None:
@@ -396,10 +429,12 @@ class Checkpoints:
 
         Waits for the previous write first, so that its failure names its own step."""
         self.wait()
-        named = {n: np.array(x, copy=True) for n, x in named_leaves(state).items()}
+        filled = filled_slots(state)
+        full = named_leaves(state)
+        named = {n: host_copy(x, filled.get(n)) for n, x in full.items()}
         meta = {"format": FORMAT, "version": FORMAT_VERSION, "step": progress.steps,
                 "fingerprint": fingerprint(config), "config": relevant_config(config),
-                "layout": layout(named),
+                "layout": layout(full), "filled_slots": filled,
                 "checksums": {n: checksum(x) for n, x in named.items()},
                 # a copy: the write is asynchronous and the caller keeps appending rows
                 "progress": copy.deepcopy(progress._asdict())}
@@ -463,8 +498,10 @@ class Checkpoints:
             raise self._corrupted(step, f"its metadata cannot be read: {_reason(err)}") from None
         self._check_meta(step, meta, template, config)
         expected = layout(named_leaves(template))
-        abstract = {n: jax.ShapeDtypeStruct(tuple(s), np.dtype(d))
-                    for n, (s, d) in expected.items()}
+        filled = meta.get("filled_slots", {})  # version 1: every slot was saved
+        saved = {n: [s[:1] + [filled[n]] + s[2:] if n in filled else s, d]
+                 for n, (s, d) in expected.items()}
+        abstract = {n: jax.ShapeDtypeStruct(tuple(s), np.dtype(d)) for n, (s, d) in saved.items()}
         try:
             stored = self._manager.restore(step, args=args.Composite(
                 state=args.StandardRestore(nest(abstract)))).state
@@ -472,9 +509,13 @@ class Checkpoints:
         except Exception as err:
             raise self._corrupted(step, f"reading its arrays failed: {_reason(err)}") from None
         for name, x in named.items():
-            if (layout({name: x})[name] != expected[name]
+            if (layout({name: x})[name] != saved[name]
                     or checksum(x) != meta["checksums"].get(name)):
                 raise self._corrupted(step, f"checksum mismatch in {name}")
+            if name in filled:  # the never-written slots: zeros, as storage.init made them
+                whole = np.zeros(expected[name][0], x.dtype)
+                whole[:, :filled[name]] = x
+                named[name] = whole
         return rebuild(template, named), Progress(**meta["progress"])
 
     def restore_host(self, step: int) -> dict | None:
@@ -498,11 +539,13 @@ class Checkpoints:
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise CheckpointError(f"{where} is not a cuer_jax checkpoint (no '{FORMAT}' tag): "
                                   f"remove it from {self.directory}")
-        if meta.get("version") != FORMAT_VERSION:
+        if meta.get("version") not in READS_VERSIONS:
             raise CheckpointError(f"{where} has checkpoint format version "
-                                  f"{meta.get('version')}, this cuer_jax reads version "
-                                  f"{FORMAT_VERSION}: resume it with the cuer_jax that wrote it")
-        missing = {"fingerprint", "config", "layout", "checksums", "progress"} - set(meta)
+                                  f"{meta.get('version')}, this cuer_jax reads versions "
+                                  f"{', '.join(map(str, READS_VERSIONS))}: resume it with the "
+                                  "cuer_jax that wrote it")
+        missing = ({"fingerprint", "config", "layout", "checksums", "progress"}
+                   | ({"filled_slots"} if meta["version"] >= 2 else set())) - set(meta)
         if missing:
             raise self._corrupted(step, f"its metadata lacks {', '.join(sorted(missing))}")
         stored = results_keys(upgraded_record(meta["config"]))  # older ones held paper.*
@@ -521,6 +564,11 @@ class Checkpoints:
                 f"difference: {first}: saved {meta['layout'].get(first)}, expected "
                 f"{expected.get(first)}); it was written by another cuer_jax version: resume "
                 "it with that version")
+        filled = meta.get("filled_slots", {})
+        if not isinstance(filled, dict) or any(
+                n not in expected or not isinstance(k, int) or not 0 <= k <= expected[n][0][1]
+                for n, k in filled.items()):
+            raise self._corrupted(step, "its filled_slots do not fit the storage's leaves")
 
 
 def _json_checksum(data: Any) -> int:

@@ -154,7 +154,9 @@ def test_gymnasium_mujoco_run_killed_at_random_points_resumes_bit_identical(
     envs' generators, time-limit counts and MjData, so the resumed run ends bit-identical to
     an uninterrupted one, evaluations included."""
     rng = random.Random(20261221)
-    targets = [0, rng.randrange(1, 7)]  # of 8 chunks: before any checkpoint, then mid-run
+    # Of 8 chunks (2 of warm-up): before any checkpoint, then while it learns, leaving
+    # chunks after the kill (a kill the run outlives would leave nothing resumed).
+    targets = [0, rng.randrange(3, 7)]
     run = kill_and_resume_chain(HOST_ARGS, tmp_path, targets, rng)
     # The uninterrupted run in this process: its programs come from the compilation cache.
     assert T.main([*HOST_ARGS, f"run_root={tmp_path}", "run_name=ref"]) == 0
@@ -416,9 +418,10 @@ def test_foreign_checkpoints_are_refused(tmp_path: Path, reference: Path,
         f"has no 'meta' item): remove it from {other / 'checkpoints'}\n")
 
 
-def test_state_round_trips_exactly_through_orbax(tmp_path: Path) -> None:
+def test_state_round_trips_exactly_through_orbax(tmp_path: Path, monkeypatch) -> None:
     """Every leaf (uint32 keys, int32 counters and trees, float32 nets) comes back with its
-    dtype and bits; the layout check rejects a state of another shape."""
+    dtype and bits, from the storage's filled slots and from a checkpoint of every slot (format
+    version 1); the layout check rejects a state of another shape."""
     cfg = C.load(ARGS + ["sampler=cuer", "algo=td3"])
     fns = loop.compile_trainer(loop.make_train(cfg))
     rng = np.random.default_rng(0)
@@ -430,12 +433,22 @@ def test_state_round_trips_exactly_through_orbax(tmp_path: Path) -> None:
         return rng.integers(0, 1000, x.shape).astype(x.dtype)
 
     state = jax.tree.map(scramble, fns.init(loop.seed_keys(0, 2)))
+    # The storage as training leaves it: lane l filled up to its size, zeros past it.
+    size = np.int32([975, 2040])
+    data = jax.tree.map(lambda x: np.where(np.arange(x.shape[1]).reshape(
+        1, -1, *[1] * (x.ndim - 2)) < size.reshape(-1, *[1] * (x.ndim - 1)), x, 0).astype(
+        x.dtype), state.storage.data)
+    state = state._replace(storage=state.storage._replace(data=data, size=size))
     named = {n: np.asarray(x) for n, x in ck.named_leaves(state).items()}
     assert named["key"].dtype == np.uint32 and named["sampler/tree/levels/0"].dtype == np.int32
     ckpts = ck.Checkpoints(tmp_path, keep=2)
     progress = ck.Progress(250, [[{"a": 1.0}], [{"a": float("nan")}]], [250], [[1.0, 2.0]], 3.0)
     ckpts.save(state, progress, cfg)
     ckpts.wait()
+    # Only the 2,040 filled slots of the 5,000 are written.
+    meta = json.loads((tmp_path / "checkpoints" / "250" / "meta" / "metadata").read_text())
+    assert meta["filled_slots"] == {f"storage/data/{f}": 2040 for f in
+                                    ck.leaf_names(state.storage.data)}
     template = jax.eval_shape(fns.init, loop.seed_keys(0, 2))
     restored, back = ckpts.restore(250, template, cfg)
     assert jax.tree_util.tree_structure(restored) == jax.tree_util.tree_structure(state)
@@ -443,6 +456,14 @@ def test_state_round_trips_exactly_through_orbax(tmp_path: Path) -> None:
         assert x.dtype == named[name].dtype, name
         np.testing.assert_array_equal(x, named[name], err_msg=name)
     assert back.steps == 250 and back.rows[0] == [{"a": 1.0}] and np.isnan(back.rows[1][0]["a"])
+    with monkeypatch.context() as m:  # what cuer_jax wrote before version 2: every slot
+        m.setattr(ck, "FORMAT_VERSION", 1)
+        m.setattr(ck, "filled_slots", lambda state: {})
+        ckpts.save(state, progress._replace(steps=500), cfg)
+        ckpts.wait()
+    restored, _ = ckpts.restore(500, template, cfg)
+    for name, x in ck.named_leaves(restored).items():
+        np.testing.assert_array_equal(x, named[name], err_msg=name)
     bigger = C.load(ARGS + ["sampler=cuer", "algo=td3", "algo.hidden_sizes=[32,32]"])
     other = jax.eval_shape(jax.vmap(loop.make_train(bigger).init), loop.seed_keys(0, 2))
     with pytest.raises(ck.CheckpointError, match="was written by a different run"):
