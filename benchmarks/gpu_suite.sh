@@ -92,7 +92,7 @@ study_one() {  # study_one TASK CPUS ALGO: the study stage's run of one task, on
   [ -n "$2" ] && pin=(taskset -c "$2")
   echo "=== study $algo $task ${2:+on CPUs $2}"; : > "$log"
   if [ "${GROUPED:-1}" = 0 ]; then
-    "${pin[@]}" timeout -s INT -k 40 ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
+    "${pin[@]}" timeout -s INT -k ${GRACE:-40} ${LIMIT:-500} python3 -m cuer_jax.experiment experiment=${STUDY:-paper_td3} \
       "only=${CELLS:-${task}__uniform,${task}__per,${task}__cuer}" \
       total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study launcher=local \
       launcher.workers=3 "launcher.gpus=${GPUS:-[0,0,0]}" ${EXTRA:-} > "$log" 2>&1
@@ -107,8 +107,8 @@ study_one() {  # study_one TASK CPUS ALGO: the study stage's run of one task, on
               total_steps=${STUDY_STEPS:-200000} run_root=/tmp/study run_name=$name
               progress=false ${EXTRA:-})
       fi
-      "${pin[@]}" timeout -s INT -k 40 $((end - SECONDS)) python3 -m cuer_jax.train "${args[@]}" >> "$log" 2>&1
-      rc=$?  # 124: stopped at LIMIT (checkpointed), 137: killed 40 s after it
+      "${pin[@]}" timeout -s INT -k ${GRACE:-40} $((end - SECONDS)) python3 -m cuer_jax.train "${args[@]}" >> "$log" 2>&1
+      rc=$?  # 124: stopped at LIMIT (checkpointed), 137: killed GRACE s after it
       [ $rc -gt 128 ] && [ $rc -ne 137 ] && [ -d "$dir/checkpoints" ] \
         && [ $((end - SECONDS)) -gt 150 ] || break
       echo "=== study $algo $task: the run died (exit $rc); resuming it from its last checkpoint"
@@ -206,7 +206,7 @@ for stage in "$@"; do
           # with GROUPED=0 as three cells of experiment STUDY (paper_td3, paper_sac; CELLS:
           # others, e.g. for STUDY=paper_buffer_ablation CELLS='TASK__uniform_100k,TASK__uniform_250k')
           # sharing the card; STUDY_STEPS env steps; stopped by SIGINT at LIMIT (it checkpoints;
-          # killed 40 s later if still writing); the same stage on the same machine resumes
+          # killed GRACE (40) s later if still writing); the same stage on the same machine resumes
           # (compilations cached in /tmp/jax_cache), and a lane-group run whose process dies
           # (an abort, a segfault) resumes from its last checkpoint while LIMIT leaves time.
           # Metrics, summaries and configs to $OUT/study_<algo>_<task>.tar.gz. The buffer ablation's
