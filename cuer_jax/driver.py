@@ -56,7 +56,8 @@ def run(run: TrainConfig | run_plan.RunPlan, on_chunk: OnChunk | None = None,
     aside, see above; ``keeps_state(env_steps)`` True: never at that chunk).
     ``resume_from(abstract_state) -> Restored | None`` replaces the fresh start (a checkpoint
     restore; None: start fresh). Returns the final state and the per-chunk ``(metrics,
-    returns)`` of this call.
+    returns)`` of this call. A train state larger than its device's memory is a ConfigError
+    before anything is allocated (``cuer_jax.memory``).
     """
     plan = run if isinstance(run, run_plan.RunPlan) else run_plan.make(run)
     config = plan.config
