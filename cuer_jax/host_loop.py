@@ -406,7 +406,8 @@ def compile_host(groups: LaneGroups | HostTrainer, template: Any, small_leaf: in
     if isinstance(groups, HostTrainer):
         groups = LaneGroups((groups,), (slice(None),), ("",))
     packer = StatePacker(template, small_leaf)
-    on_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    # This process's device (under jax.distributed, jax.devices()[0] is process 0's).
+    on_device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     on_host = on_device.with_memory_kind("pinned_host")
 
     def donated(fn: Callable) -> Callable:
