@@ -37,7 +37,7 @@ import numpy as np
 
 from cuer_jax import checkpoint as ck
 from cuer_jax import config as C
-from cuer_jax import driver, loop, plan, xla_flags
+from cuer_jax import driver, loop, memory, plan, xla_flags
 
 xla_flags.apply()  # the training command's XLA:CPU flags
 
@@ -87,7 +87,7 @@ def measure(paper: str, overrides: list[str], repeats: int, root: Path,
     cfg = C.load([f"paper={paper}", *overrides])
     state, template = initial_state(cfg)
     state = scrambled(state, filled)
-    state_bytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(state))
+    state_bytes = memory.tree_bytes(state)
     blocking, write, restore, disk, copy_crc = [], [], [], [], []
     for r in range(repeats):
         t0 = time.perf_counter()

@@ -177,10 +177,11 @@ def filled_slots(state: Any) -> dict[str, int]:
     out = {}
     for group, storage in stores:
         prefix = "/".join(p for p in ("storage", group, "data") if p)
-        capacity = np.shape(next(iter(named_leaves(storage.data).values())))[1]
+        data = named_leaves(storage.data)
+        capacity = np.shape(next(iter(data.values())))[1]
         used = int(np.clip(np.max(np.asarray(storage.size)), 1, capacity))  # orbax: no 0
         if used < capacity:
-            out.update({f"{prefix}/{name}": used for name in leaf_names(storage.data)})
+            out.update({f"{prefix}/{name}": used for name in data})
     return out
 
 
