@@ -456,8 +456,8 @@ PENDULUM_THRESHOLD = -600.0
 @pytest.mark.slow
 def test_host_loop_learns_gymnasium_pendulum() -> None:
     """SAC through the host loop: its acting samples the policy with each lane's key. (The
-    loop shares the learner with the jitted one, test_backends_share_the_learner_code; TD3's
-    and SAC's learning with each sampler: tests/test_train.py.)"""
+    loop shares the learner with the jitted one, test_backends_share_the_learner_code; TD3
+    learning with each sampler, and SAC with CUER, on JAX Pendulum: tests/test_train.py.)"""
     _, history = driver.run(C.load(["env=pendulum_v1", *SAC, "sampler=cuer", *FAST]))
     evals = np.stack([np.nanmean(r, axis=1) for _, r in history if r is not None])
     assert np.isfinite(evals).all()
