@@ -33,6 +33,7 @@ from cuer_jax.cli import exit_with, print_stdout
 from cuer_jax.config import ConfigError, TrainConfig, load, to_yaml
 from cuer_jax.run_dir import config_path, create, has_training, process_of
 from cuer_jax.run_writer import RunWriter, Stopped, TrainingError
+from cuer_jax.stop_signals import RequestTally
 
 if TYPE_CHECKING:
     from cuer_jax.build import Restored
@@ -50,11 +51,14 @@ class ForcedStop(Exception):
 
 
 class StopRequest:
-    """SIGINT/SIGTERM handler: the first signal asks the loop to stop after the current chunk,
-    a second one stops at once (KeyboardInterrupt; the last complete checkpoint is kept)."""
+    """SIGINT/SIGTERM handler: the first request asks the loop to stop after the current
+    chunk, a second one stops at once (KeyboardInterrupt; the last complete checkpoint is
+    kept). One request delivered twice (directly and to the process group, as ``timeout``
+    does) counts once (``cuer_jax.stop_signals``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, tally: RequestTally | None = None) -> None:
         self.signal_name: str | None = None
+        self._tally = tally or RequestTally()
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> StopRequest:
@@ -67,6 +71,8 @@ class StopRequest:
             signal.signal(sig, handler)
 
     def _handle(self, signum: int, _frame: object) -> None:
+        if not self._tally.arrive():
+            return
         if self.signal_name is not None:
             raise KeyboardInterrupt
         self.signal_name = signal.Signals(signum).name

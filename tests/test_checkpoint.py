@@ -30,6 +30,7 @@ from cuer_jax import config as C
 from cuer_jax import loop
 from cuer_jax import train as T
 from cuer_jax.results import TIMING_KEYS
+from cuer_jax.stop_signals import REPEAT_WINDOW_S, RequestTally
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -479,12 +480,21 @@ def test_first_nonfinite_names_seed_and_leaf() -> None:
     assert ck.first_nonfinite(named) is None
 
 
-def test_stop_request_first_signal_asks_second_forces() -> None:
+def test_stop_request_first_signal_asks_second_forces_a_repeat_counts_once() -> None:
+    """The first SIGTERM asks for a stop; the same signal again at once (one request that
+    reached the process directly and through its process group, as `timeout` sends it) is
+    that request, not a second; a second request (later than REPEAT_WINDOW_S) forces."""
+    now = [100.0]
     before = signal.getsignal(signal.SIGTERM)
-    with T.StopRequest() as stop:
+    with T.StopRequest(RequestTally(clock=lambda: now[0])) as stop:
         os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)  # the handler ran between the two
         time.sleep(0.05)
         assert stop.signal_name == "SIGTERM"
+        now[0] += REPEAT_WINDOW_S * 0.9
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        now[0] += REPEAT_WINDOW_S
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.05)

@@ -411,3 +411,27 @@ def test_launcher_numbers_are_checked_over_the_schema(name: str, override: str,
     with pytest.raises(C.ConfigError) as err:
         L.load(name, [override])
     assert str(err.value) == message
+
+
+def test_experiment_stop_signals_count_a_request_delivered_twice_once(
+        monkeypatch, capsys) -> None:
+    """The experiment command's handler: one SIGINT that arrives twice at once (directly and
+    through the process group, as `timeout -s INT` sends it) is one request; a second
+    request, later than the repeat window, is the one that stops the cells at once."""
+    from cuer_jax import stop_signals
+
+    monkeypatch.setattr(stop_signals, "REPEAT_WINDOW_S", 0.2)
+    before = signal.getsignal(signal.SIGINT)
+    with LD._StopSignals() as signals:
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        assert signals.count == 1
+        time.sleep(0.25)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        assert signals.count == 2
+    assert signal.getsignal(signal.SIGINT) is before
+    err = capsys.readouterr().err
+    assert err.count("SIGINT received: the running cells finish their chunk") == 1
+    assert err.count("SIGINT received again: stopping the running cells at once") == 1

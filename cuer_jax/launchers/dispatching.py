@@ -36,15 +36,20 @@ from cuer_jax.launchers.job import CellJob, _NoResult
 from cuer_jax.launchers.local import _LocalProcesses
 from cuer_jax.launchers.submitit_jobs import _Submitit
 from cuer_jax.run_dir import cell_dir, experiment_dir, jobs_root, lock_path
+from cuer_jax.stop_signals import RequestTally
 
 
 class _StopSignals:
     """SIGINT/SIGTERM while cells run in jobs: counted here, acted on by :func:`_schedule`."""
 
     def __init__(self) -> None:
-        self.count = 0
+        self._tally = RequestTally()  # one request delivered twice counts once
         self._previous: dict[int, Any] = {}
         self._mask: set[int] | None = None
+
+    @property
+    def count(self) -> int:
+        return self._tally.count
 
     def __enter__(self) -> _StopSignals:
         if threading.current_thread() is threading.main_thread():
@@ -65,7 +70,8 @@ class _StopSignals:
             signal.signal(sig, handler)
 
     def _handle(self, signum: int, _frame: object) -> None:
-        self.count += 1
+        if not self._tally.arrive():
+            return
         name = signal.Signals(signum).name
         if self.count == 1:
             print(f"\n{name} received: the running cells finish their chunk and write a "
