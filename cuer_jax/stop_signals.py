@@ -25,6 +25,7 @@ class RequestTally:
     def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self.count = 0
         self._clock = clock
+        self._first: float | None = None
         self._last: float | None = None
 
     def arrive(self) -> bool:
@@ -33,6 +34,11 @@ class RequestTally:
         now = self._clock()
         if self._last is not None and now - self._last < REPEAT_WINDOW_S:
             return False
+        self._first = now if self._first is None else self._first
         self._last = now
         self.count += 1
         return True
+
+    def since_first(self) -> float:
+        """Seconds from the first request counted to the last."""
+        return 0.0 if self._first is None else self._last - self._first

@@ -58,6 +58,7 @@ class StopRequest:
 
     def __init__(self, tally: RequestTally | None = None) -> None:
         self.signal_name: str | None = None
+        self.forced_by: str | None = None  # what stopped the run at once, for its message
         self._tally = tally or RequestTally()
         self._previous: dict[int, Any] = {}
 
@@ -74,6 +75,8 @@ class StopRequest:
         if not self._tally.arrive():
             return
         if self.signal_name is not None:
+            self.forced_by = (f"a second {signal.Signals(signum).name}, "
+                              f"{self._tally.since_first():.1f} s after the first")
             raise KeyboardInterrupt
         self.signal_name = signal.Signals(signum).name
         print(f"\n{self.signal_name} received: finishing the current chunk, then writing a "
@@ -184,8 +187,9 @@ def _train(run_plan: RunPlan, run_dir: Path, resuming: bool) -> Path:
         except KeyboardInterrupt:
             kept = ckpts.last_good()
             ckpts.close(raise_errors=False)
-            raise ForcedStop(f"interrupted: the metrics so far are kept and {kept}; continue "
-                             f"with python -m cuer_jax.train resume={run_dir}") from None
+            why = stop.forced_by or "a KeyboardInterrupt, not from a second stop signal"
+            raise ForcedStop(f"interrupted ({why}): the metrics so far are kept and {kept}; "
+                             f"continue with python -m cuer_jax.train resume={run_dir}") from None
         except OSError as err:  # a metrics or TensorBoard write (checkpoints raise their own)
             kept = ckpts.last_good()
             ckpts.close(raise_errors=False)

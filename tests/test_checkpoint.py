@@ -498,6 +498,7 @@ def test_stop_request_first_signal_asks_second_forces_a_repeat_counts_once() -> 
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.05)
+        assert stop.forced_by == f"a second SIGTERM, {REPEAT_WINDOW_S * 1.9:.1f} s after the first"
     assert signal.getsignal(signal.SIGTERM) is before
 
 
