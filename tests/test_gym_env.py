@@ -197,7 +197,10 @@ def test_evaluation_is_deterministic_on_separate_envs() -> None:
     np.testing.assert_allclose(first, manual, rtol=1e-6)
 
 
-def test_every_listed_env_builds_steps_and_rescales() -> None:
+def test_every_listed_env_builds_steps_and_rescales(tmp_path, monkeypatch, capfd) -> None:
+    """Every task builds and steps, quietly: MuJoCo's known load warnings (HalfCheetah's
+    deprecated `settotalmass`) reach neither stderr nor a MUJOCO_LOG.TXT in the working dir."""
+    monkeypatch.chdir(tmp_path)
     for env_id in gym_env.GYM_ENV_IDS:
         spec = gym_env.env_spec(env_id)
         envs = gym_env.TrainEnvs(spec, 2, [0, 1])
@@ -210,6 +213,20 @@ def test_every_listed_env_builds_steps_and_rescales() -> None:
         envs.close()
     assert gym_env.env_spec("Humanoid-v4").bounds.high.max() == pytest.approx(0.4)
     assert gym_env.env_spec("Pendulum-v1").bounds.low.min() == pytest.approx(-2.0)
+    assert "WARNING" not in capfd.readouterr().err
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_other_mujoco_warnings_become_python_warnings() -> None:
+    import mujoco
+
+    before = mujoco.get_mju_user_warning()
+    with gym_env.mujoco_warnings_as_python():
+        handler = mujoco.get_mju_user_warning()
+        with pytest.warns(RuntimeWarning, match="MuJoCo: something else"):
+            handler("something else")
+        handler(gym_env.KNOWN_MUJOCO_WARNINGS[0] + " and will be removed")  # dropped
+    assert mujoco.get_mju_user_warning() is before
 
 
 @pytest.mark.parametrize("env_id", ["Ant-v4", "Humanoid-v5", "Pendulum-v1",

@@ -40,6 +40,7 @@ gymnasium, mujoco and Box2D are imported only here, only when such an env is bui
 from __future__ import annotations
 
 import base64
+import contextlib
 import importlib
 import io
 import json
@@ -59,6 +60,9 @@ GYM_ENVS: dict[str, str] = {
     "Pendulum-v1": "gymnasium",
 }
 GYM_ENV_IDS: tuple[str, ...] = tuple(GYM_ENVS)
+# MuJoCo warnings that loading the thesis's models is known to raise, and that change nothing:
+# Gymnasium's HalfCheetah XML sets `settotalmass`, deprecated in MuJoCo 3.x but still applied.
+KNOWN_MUJOCO_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
 GYM_BACKEND = "gymnasium"
 INSTALL_HINT = "pip install -e '.[gym]' (gymnasium[mujoco,box2d])"
 
@@ -79,11 +83,33 @@ def check_env_id(env_id: str) -> None:
                               f"installed: {INSTALL_HINT}") from None
 
 
+@contextlib.contextmanager
+def mujoco_warnings_as_python():
+    """MuJoCo's warnings as Python ``RuntimeWarning``s while inside, the known ones
+    (:data:`KNOWN_MUJOCO_WARNINGS`) dropped. MuJoCo's own handler prints each to stderr and
+    appends it to ``MUJOCO_LOG.TXT`` in the working directory, once per env made."""
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
+
+    def forward(message: str) -> None:
+        if not message.startswith(KNOWN_MUJOCO_WARNINGS):
+            warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+    mujoco.set_mju_user_warning(forward)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def _make_one(env_id: str, episode_length: int | None) -> Any:
     import gymnasium as gym
 
     kwargs = {} if episode_length is None else {"max_episode_steps": episode_length}
-    with warnings.catch_warnings():
+    mujoco_task = GYM_ENVS.get(env_id) == "mujoco"
+    with warnings.catch_warnings(), (mujoco_warnings_as_python() if mujoco_task
+                                     else contextlib.nullcontext()):
         # The v4 tasks are the thesis's on purpose; Gymnasium warns on every make.
         warnings.filterwarnings("ignore", message=".*is out of date.*")
         return gym.make(env_id, **kwargs)
