@@ -2,8 +2,8 @@
 
 GNU ``timeout``, a shell's Ctrl-C and batch schedulers signal a whole process group, and
 ``timeout`` also signals its command directly: one request can reach a process twice, a few
-microseconds apart, and when the process's handler runs between the two (the main thread was
-woken from a wait on an idle core) the second looks like "send it again to stop at once".
+microseconds apart (``timeout`` makes a system call between them), and when the process's
+handler runs in between, the second looks like "send it again to stop at once".
 Arrivals of a signal closer together than :data:`REPEAT_WINDOW_S` therefore count as one; a
 person who means the second request sends it later than that.
 """

@@ -47,7 +47,7 @@ import json
 import pickle
 import warnings
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -84,7 +84,7 @@ def check_env_id(env_id: str) -> None:
 
 
 @contextlib.contextmanager
-def mujoco_warnings_as_python():
+def mujoco_warnings_as_python() -> Iterator[None]:
     """MuJoCo's warnings as Python ``RuntimeWarning``s while inside, the known ones
     (:data:`KNOWN_MUJOCO_WARNINGS`) dropped. MuJoCo's own handler prints each to stderr and
     appends it to ``MUJOCO_LOG.TXT`` in the working directory, once per env made."""
