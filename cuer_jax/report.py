@@ -498,6 +498,21 @@ def legend_below(fig, axes: Sequence) -> None:
                    ncols=min(len(entries), 4), fontsize=8)
 
 
+def steps_label(x: float, _pos: Any = None) -> str:
+    """An axis tick of env steps, short enough not to run into its neighbours: 250k, 1.5M."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:g}{suffix}"
+    return f"{x:g}"
+
+
+def steps_axis(ax) -> None:
+    """Label ``ax``'s x axis (env steps or insertion times) with :func:`steps_label`."""
+    from matplotlib.ticker import FuncFormatter
+
+    ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
+
+
 def save(fig, path: Path) -> None:
     """Write ``fig`` (laid out already: constrained layout, or rliable's own) and close it."""
     import matplotlib.pyplot as plt
@@ -522,6 +537,7 @@ def plot_curves(path: Path, algo: str, tasks: Sequence[str], order: Sequence[str
                 ax.fill_between(run.eval_steps, low, high, color=c, alpha=0.2)
         ax.set_title(f"{algo.upper()} / {task}")
         ax.set_xlabel("env steps")
+        steps_axis(ax)
         ax.set_ylabel("evaluation return")
         ax.grid(alpha=0.3)
     legend_below(fig, axes)
@@ -586,6 +602,7 @@ def plot_counts(path: Path, algo: str, tasks: Sequence[str], order: Sequence[str
                 ax.fill_between(x, low, high, color=c, alpha=0.2)
         ax.set_title(f"{algo.upper()} / {task}: draws per transition")
         ax.set_xlabel("insertion time (transitions added before it)")
+        steps_axis(ax)
         ax.set_ylabel("use count when the counters were taken")
         ax.grid(alpha=0.3)
     legend_below(fig, axes)
@@ -625,6 +642,7 @@ def plot_diagnostics(path: Path, algo: str, tasks: Sequence[str], order: Sequenc
                     ax.fill_between(run.chunk_steps[keep], low, high, color=col, alpha=0.2)
             ax.set_title(f"{algo.upper()} / {task}", fontsize=9)
             ax.set_xlabel("env steps")
+            steps_axis(ax)
             ax.set_ylabel(DIAGNOSTICS[key][0])
             ax.grid(alpha=0.3)
     legend_below(fig, list(axes.flat))

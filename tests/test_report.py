@@ -148,6 +148,11 @@ def test_count_profile_bins_counts_by_insertion_time() -> None:
 
 # ----------------------------------------------------------------------------- grouping
 
+def test_step_ticks_are_short() -> None:
+    assert [R.steps_label(x) for x in (0, 500, 5e4, 1.5e5, 1e6, 1.25e6)] == [
+        "0", "500", "50k", "150k", "1M", "1.25M"]
+
+
 def test_labels_add_the_buffer_size_only_where_needed() -> None:
     runs = [make_run("hopper", "uniform", [1.0], capacity=100_000),
             make_run("hopper", "uniform", [1.0], capacity=250_000),
