@@ -211,7 +211,9 @@ for stage in "$@"; do
           # (an abort, a segfault) resumes from its last checkpoint while LIMIT leaves time.
           # Metrics, summaries and configs to $OUT/study_<algo>_<task>.tar.gz. The buffer ablation's
           # uniform lanes as one run per task: SAMPLERS=uniform SUFFIX=_ablation
-          # EXTRA='sweep.buffer_capacity=[100000,250000]' (run dir td3_<task>_ablation).
+          # EXTRA='sweep.buffer_capacity=[100000,250000]' (run dir td3_<task>_ablation); with
+          # 50000 too, a FIFO whose mean sample age (half its size, once full) is CUER's (the
+          # warm-up's 25k): the control for CUER acting as a recency kernel (RESULTS.md).
           export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
           # TASKS entries are TASK[@ALGO][:CPUS] (ALGO: td3, sac; default ALGO or td3. CPUS: how
           # many; the rest share what is left), e.g. "humanoid_v4:10 halfcheetah_v4@sac:6"
