@@ -217,14 +217,17 @@ for stage in "$@"; do
           export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
           # TASKS entries are TASK[@ALGO][:CPUS] (ALGO: td3, sac; default ALGO or td3. CPUS: how
           # many; the rest share what is left), e.g. "humanoid_v4:10 halfcheetah_v4@sac:6"
-          tasks=(${TASKS:-${TASK:-halfcheetah_v4}}); left=$(nproc); open=0; first=0
+          # FIRST_CPU: pin from that CPU on (even one task), so that a second study stage
+          # with other SAMPLERS / EXTRA can run beside this one on the CPUs before it.
+          tasks=(${TASKS:-${TASK:-halfcheetah_v4}}); first=${FIRST_CPU:-0}
+          left=$(($(nproc) - first)); open=0
           if [ "${GROUPED:-1}" = 0 ] && [ ${#tasks[@]} -gt 1 ]; then
             echo "study: GROUPED=0 runs one TASK (its cells share one experiment directory)"; continue
           fi
           for t in "${tasks[@]}"; do case $t in *:*) left=$((left - ${t#*:})) ;; *) open=$((open + 1)) ;; esac; done
           for t in "${tasks[@]}"; do
             n=${t#*:}; [ "$n" = "$t" ] && n=$((left / (open > 0 ? open : 1)))
-            cpus=""; [ ${#tasks[@]} -gt 1 ] && cpus=$first-$((first + n - 1))
+            cpus=""; [ ${#tasks[@]} -gt 1 ] || [ -n "${FIRST_CPU:-}" ] && cpus=$first-$((first + n - 1))
             t=${t%%:*}; a=${ALGO:-td3}; [ "${t#*@}" != "$t" ] && a=${t#*@}
             study_one "${t%@*}" "$cpus" "$a" & first=$((first + n))
           done; wait ;;
