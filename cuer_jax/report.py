@@ -119,10 +119,12 @@ def area_under_curve(returns: np.ndarray, steps: np.ndarray) -> np.ndarray:
     return out
 
 
-def steps_to_threshold(returns: np.ndarray, steps: np.ndarray, threshold: float) -> np.ndarray:
-    """Per seed [S]: the first evaluation step at which its return reaches ``threshold``
-    (NaN: never)."""
-    hit = np.asarray(returns) >= threshold  # NaN compares False
+def steps_to_threshold(returns: np.ndarray, steps: np.ndarray, threshold: float,
+                       after: int = 0) -> np.ndarray:
+    """Per seed [S]: the first evaluation step past ``after`` (the warm-up: until it ends no
+    sampler has drawn, and every sampler's policy is the same untrained one) at which its
+    return reaches ``threshold`` (NaN: never)."""
+    hit = (np.asarray(returns) >= threshold) & (np.asarray(steps) > after)  # NaN: False
     first = np.argmax(hit, axis=1)
     return np.where(hit.any(axis=1), np.asarray(steps, np.float64)[first], np.nan)
 
@@ -826,7 +828,8 @@ def efficiency_lines(tasks: Sequence[str], order: Sequence[str], cells: dict,
     md = ["### Sample efficiency", "",
           "Area under the curve: a seed's evaluation returns averaged over the training span "
           "(trapezoids between evaluations), IQM over seeds with its 95% stratified-bootstrap "
-          "interval. Steps to threshold: the first evaluation at which a seed's return reaches "
+          "interval. Steps to threshold: the first evaluation after the warm-up (before it every "
+          "sampler's policy is the same untrained one) at which a seed's return reaches "
           "the task's threshold, the lowest sampler mean final score ("
           + ", ".join(f"{t}: {thresholds[t]:.1f}" for t in tasks)
           + "); median over the seeds that reach it, and how many do.", "",
@@ -837,8 +840,9 @@ def efficiency_lines(tasks: Sequence[str], order: Sequence[str], cells: dict,
         for t in tasks:
             p, ci = per_task[t]
             row.append(fmt(p[n][0], ci[n][0, 0], ci[n][1, 0], 1))
-            hit = steps_to_threshold(cells[(t, n)].returns, cells[(t, n)].eval_steps,
-                                     thresholds[t])
+            run = cells[(t, n)]
+            hit = steps_to_threshold(run.returns, run.eval_steps, thresholds[t],
+                                     int(run.settings.get("warmup_steps") or 0))
             reached = hit[~np.isnan(hit)]
             row.append((f"{round(float(np.median(reached)) / 1000, 1):g}k " if reached.size
                         else "never ")

@@ -112,6 +112,9 @@ def test_area_under_curve_and_steps_to_threshold() -> None:
                                   [2000, 4000, 1000])
     np.testing.assert_array_equal(R.steps_to_threshold(returns, steps, 6.0),
                                   [np.nan, np.nan, np.nan])
+    # evaluations during the warm-up (steps <= after) do not count
+    np.testing.assert_array_equal(R.steps_to_threshold(returns, steps, 2.0, after=2000),
+                                  [4000, 4000, 4000])
 
 
 def test_performance_profile_known_answer() -> None:
