@@ -508,7 +508,7 @@ def steps_label(x: float, _pos: Any = None) -> str:
     return f"{x:g}"
 
 
-def steps_axis(ax) -> None:
+def steps_axis(ax: Any) -> None:
     """Label ``ax``'s x axis (env steps or insertion times) with :func:`steps_label`."""
     from matplotlib.ticker import FuncFormatter
 
