@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import itertools
 import math
 import re
 import shutil
@@ -52,6 +53,8 @@ from cuer_jax.run_dir import (
 
 REFERENCE = "cuer"  # the sampler whose probability of improvement over the others is reported
 KNOWN_COLOURS = {"uniform": "#4c72b0", "per": "#dd8452", "cuer": "#55a868", "cuer+cer": "#c44e52"}
+# seaborn's "deep" palette's other six, for the lines no sampler colour is left for.
+OTHER_COLOURS = ("#8172b3", "#937860", "#da8bc3", "#8c8c8c", "#ccb974", "#64b5cd")
 DIAGNOSTICS = {  # metrics-row key -> (axis label, needs completed lifetimes)
     "replay/mean_sample_age": ("mean sample age (transitions)", False),
     "replay/lifetime_cv": ("lifetime use-count CV", True),
@@ -325,11 +328,23 @@ def sort_key(label: str) -> tuple:
 
 
 def colour(label: str, order: Sequence[str]) -> str:
-    if label in KNOWN_COLOURS:
-        return KNOWN_COLOURS[label]
-    import matplotlib
-
-    return matplotlib.colormaps["tab10"](order.index(label) % 10)
+    """``label``'s line colour among the labels ``order``: a sampler's own colour, else the
+    first variant of a sampler ("uniform 1M" beside "uniform 50k") takes it, else the next of
+    ``OTHER_COLOURS``, so that no two lines of a figure share one."""
+    taken = {KNOWN_COLOURS[name] for name in order if name in KNOWN_COLOURS}
+    others = itertools.cycle(OTHER_COLOURS)
+    for name in order:
+        base = name.split(" ")[0]
+        if name in KNOWN_COLOURS:
+            c = KNOWN_COLOURS[name]
+        elif base in KNOWN_COLOURS and KNOWN_COLOURS[base] not in taken:
+            c = KNOWN_COLOURS[base]
+            taken.add(c)
+        else:
+            c = next(others)
+        if name == label:
+            return c
+    raise ValueError(f"{label!r} is not one of {list(order)}")
 
 
 # ----------------------------------------------------------------------------- reading

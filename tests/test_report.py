@@ -156,6 +156,19 @@ def test_step_ticks_are_short() -> None:
         "0", "500", "50k", "150k", "1M", "1.25M"]
 
 
+def test_every_line_of_a_figure_has_its_own_colour() -> None:
+    # The buffer ablation beside the study: no "uniform", so "uniform 1M" keeps uniform's
+    # colour; the other sizes must not take one close to per's or cuer's.
+    order = ["uniform 1M", "uniform 50k", "uniform 100k", "uniform 250k", "per", "cuer"]
+    colours = [R.colour(name, order) for name in order]
+    assert len(set(colours)) == len(order)
+    assert colours[0] == R.KNOWN_COLOURS["uniform"] and colours[-1] == R.KNOWN_COLOURS["cuer"]
+    assert not set(colours[1:4]) & set(R.KNOWN_COLOURS.values())
+    sweep = ["uniform", "cuer initial_quota=8", "cuer initial_quota=16"]
+    assert [R.colour(n, sweep) for n in sweep][:2] == [R.KNOWN_COLOURS["uniform"],
+                                                         R.KNOWN_COLOURS["cuer"]]
+
+
 def test_labels_add_the_buffer_size_only_where_needed() -> None:
     runs = [make_run("hopper", "uniform", [1.0], capacity=100_000),
             make_run("hopper", "uniform", [1.0], capacity=250_000),
