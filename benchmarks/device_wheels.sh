@@ -1,16 +1,22 @@
 #!/usr/bin/env bash
-# Fetch into .whl/ the wheels that gpu_suite.sh installs on a GPU machine without internet
-# access whose Python has jax 0.11.2 with CUDA, numpy, scipy, pillow, packaging, matplotlib and
-# PyTorch, but not brax, mujoco, rejax, gymnax or hydra (flax/optax/chex come too, at the
-# versions the CPU tests use). About 49 MB: only what the benchmarks import (orbax-checkpoint
-# and tensorboardX for the training CLI, SBX and Stable-Baselines3 for the peers of issue 43,
-# Box2D for LunarLander, but not tensorstore, matplotlib, PyTorch or jax, which that machine has; gpu_suite.sh stubs
-# gymnax's seaborn import, and matplotlib's where it is missing). Run once per checkout, from
-# the repo root, on a machine with internet access:
+# Fetch the wheels that gpu_suite.sh installs on a GPU machine without internet access whose
+# Python has jax 0.11.2 with CUDA, numpy, scipy, pillow, packaging, matplotlib and PyTorch, but
+# not brax, mujoco, rejax, gymnax or hydra (flax/optax/chex come too, at the versions the CPU
+# tests use); only what the benchmarks import (orbax-checkpoint and tensorboardX for the
+# training CLI, Box2D for LunarLander, but not tensorstore, matplotlib, PyTorch or jax, which
+# that machine has; gpu_suite.sh stubs gymnax's seaborn import, and matplotlib's where it is
+# missing). Two folders, both ignored by git:
+#   .whl/        ~41 MB: this package, brax, MuJoCo, Gymnasium, Hydra, orbax... (every stage)
+#   .whl-peers/  ~9 MB: rejax, gymnax, distrax, tfp-nightly, SBX, Stable-Baselines3, for the
+#                stages that run the peers (e2e*, fidelity_rejax*, peers) only
+# A device whose working-tree limit is tight takes .whl/ alone for the other stages. Run once per
+# checkout, from the repo root, on a machine with internet access:
 #   bash benchmarks/device_wheels.sh
-# then copy the checkout with .whl/ to the GPU machine and run benchmarks/gpu_suite.sh there.
+# then copy the checkout with .whl/ (and .whl-peers/ where a peer runs) to the GPU machine and
+# run benchmarks/gpu_suite.sh there.
 set -euo pipefail
-grep -qx "/.whl/" .git/info/exclude 2>/dev/null || { mkdir -p .git/info; echo /.whl/ >> .git/info/exclude; }
+mkdir -p .git/info
+for d in /.whl/ /.whl-peers/; do grep -qx "$d" .git/info/exclude 2>/dev/null || echo "$d" >> .git/info/exclude; done
 tmp=$(mktemp -d)
 plat=()
 for p in manylinux_2_35_x86_64 manylinux_2_34_x86_64 manylinux_2_31_x86_64 manylinux_2_28_x86_64 \
@@ -34,13 +40,15 @@ python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 -
 # Box2D for LunarLanderContinuous-v3 (gymnasium[box2d]; the gym_tasks stage).
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   "${plat[@]}" -d "$tmp" box2d==2.3.10
-mkdir -p .whl
-for name in brax mujoco-3 mujoco_mjx flax optax chex flashbax rejax gymnax distrax tfp_nightly \
-            dm_tree gast decorator six hydra_core omegaconf antlr4 etils jaxopt trimesh msgpack \
-            glfw rich pygments markdown_it_py mdurl toolz treescope ml_collections absl_py \
-            gymnasium cloudpickle farama_notifications pyyaml typing_extensions orbax_checkpoint \
-            tensorboardx sbx_rl stable_baselines3 Box2D; do
+mkdir -p .whl .whl-peers
+for name in brax mujoco-3 mujoco_mjx flax optax chex flashbax dm_tree gast decorator six \
+            hydra_core omegaconf antlr4 etils jaxopt trimesh msgpack glfw rich pygments \
+            markdown_it_py mdurl toolz treescope ml_collections absl_py gymnasium cloudpickle \
+            farama_notifications pyyaml typing_extensions orbax_checkpoint tensorboardx Box2D; do
   cp "$tmp"/"$name"*.whl .whl/
 done
+for name in rejax gymnax distrax tfp_nightly sbx_rl stable_baselines3; do
+  cp "$tmp"/"$name"*.whl .whl-peers/
+done
 rm -rf "$tmp"
-du -sh .whl
+du -sh .whl .whl-peers
