@@ -6,8 +6,8 @@
 # training CLI, Box2D for LunarLander, but not tensorstore, matplotlib, PyTorch or jax, which
 # that machine has; gpu_suite.sh stubs gymnax's seaborn import, and matplotlib's where it is
 # missing). Two folders, both ignored by git:
-#   .whl/        ~41 MB: this package, brax, MuJoCo, Gymnasium, Hydra, orbax... (every stage)
-#   .whl-peers/  ~9 MB: rejax, gymnax, distrax, tfp-nightly, SBX, Stable-Baselines3, for the
+#   .whl/        ~46 MB: brax, MuJoCo, MJX, Gymnasium, Hydra, orbax, ... (every stage)
+#   .whl-peers/  ~8 MB: rejax, gymnax, distrax, tfp-nightly, SBX, Stable-Baselines3, for the
 #                stages that run the peers (e2e*, fidelity_rejax*, peers) only
 # A device whose working-tree limit is tight takes .whl/ alone for the other stages. Run once per
 # checkout, from the repo root, on a machine with internet access:
