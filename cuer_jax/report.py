@@ -2,6 +2,7 @@
 
     python -m cuer_jax.report runs/pendulum_cpu --out reports/pendulum_cpu   # an experiment dir
     python -m cuer_jax.report runs/a runs/b runs/c                            # or run dirs
+    python -m cuer_jax.report runs/* --until Ant-v4=254000 --until 517000     # cut the runs
 
 A directory without ``config.yaml`` stands for the run directories inside it (an experiment's
 ``{run_root}/{experiment}/``). Runs are grouped by algorithm (a section each), task (a panel
@@ -31,7 +32,7 @@ import re
 import shutil
 import sys
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -453,6 +454,37 @@ def cut_at(run: Run, steps: int) -> Run:
     return run._replace(eval_steps=run.eval_steps[keep], returns=run.returns[:, keep],
                         chunk_steps=run.chunk_steps[rows], counters=counters,
                         diagnostics={k: v[:, rows] for k, v in run.diagnostics.items()})
+
+
+def parse_until(values: Sequence[str]) -> dict[str | None, int]:
+    """``--until`` values: ``STEPS`` (every run) or ``TASK=STEPS`` (that task's runs, taking
+    precedence over a plain ``STEPS``), as {task or None: steps}."""
+    cuts: dict[str | None, int] = {}
+    for value in values:
+        task, _, steps = value.rpartition("=")
+        key = task or None
+        if not steps.isdigit() or int(steps) < 1:
+            raise ReportError(f"--until {value}: STEPS must be a whole number >= 1 (--until "
+                              "250000, or per task --until Ant-v4=250000)")
+        if key in cuts:
+            raise ReportError(f"--until {value}: {'task ' + task if task else 'every run'} "
+                              "is cut twice: pass one --until per task")
+        cuts[key] = int(steps)
+    return cuts
+
+
+def cut_runs(runs: list[Run], until: Mapping[str | None, int]) -> list[Run]:
+    """Every run cut at its task's step in ``until`` ({task or None: steps},
+    :func:`parse_until`; None: every task not named), or left whole."""
+    unknown = sorted({t for t in until if t is not None} - {r.task for r in runs})
+    if unknown:
+        raise ReportError(f"--until names task(s) {', '.join(unknown)} that no run holds "
+                          f"(tasks: {', '.join(sorted({r.task for r in runs}))})")
+    out = []
+    for run in runs:
+        steps = until.get(run.task, until.get(None))
+        out.append(run if steps is None else cut_at(run, steps))
+    return out
 
 
 def counters_step(run: Run) -> int:
@@ -927,11 +959,13 @@ def settings_line(runs: Sequence[Run]) -> str:
 
 
 def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, last: int = 1,
-                 until: int | None = None) -> Path:
+                 until: int | Mapping[str | None, int] | None = None) -> Path:
     """Write ``out/report.md``, ``out/final_scores.csv`` and the PNGs; returns report.md.
-    ``until``: every run cut at that env step (:func:`cut_at`)."""
-    if until is not None:
-        runs = [cut_at(r, until) for r in runs]
+    ``until``: every run cut at that env step, or {task or None: steps} (:func:`cut_runs`)."""
+    if isinstance(until, int):
+        until = {None: until}
+    if until:
+        runs = cut_runs(runs, until)
     names = labels(runs)
     out.mkdir(parents=True, exist_ok=True)
     md = ["# cuer_jax report", "",
@@ -944,9 +978,14 @@ def build_report(runs: list[Run], out: Path, reps: int = 2000, seed: int = 0, la
                   f"| {int(r.eval_steps[-1])} / {r.total_steps} | {'yes' if r.finished else 'no'}"
                   f" | `{r.path}` |")
     md += [settings_line(runs), ""]
-    if until is not None:
-        md += [f"Every run cut at env step {until} (`--until`): its evaluations and metrics "
-               "rows up to that step; replay counters taken after it are left out.", ""]
+    if until:
+        where = [f"{task}'s at {steps}" for task, steps in sorted(
+            ((t, v) for t, v in until.items() if t is not None))]
+        if None in until:
+            where.append(f"{'every other' if where else 'every'} run at {until[None]}")
+        md += [f"Runs cut (`--until`): {', '.join(where)} (env steps); a cut run keeps its "
+               "evaluations and metrics rows up to that step, and replay counters taken after "
+               "it are left out.", ""]
     csv_rows: list[list] = []
     for algo in sorted({r.algo for r in runs}):
         picked = [(r, n) for r, n in zip(runs, names, strict=True) if r.algo == algo]
@@ -972,18 +1011,24 @@ def main(argv: list[str] | None = None,
     parser.add_argument("--seed", type=int, default=0, help="bootstrap random seed")
     parser.add_argument("--last", type=int, default=1,
                         help="evaluations averaged into a seed's final score (default 1)")
-    parser.add_argument("--until", type=int, default=None, metavar="STEPS",
-                        help="cut every run at this env step, e.g. to compare runs of "
-                             "different lengths at a common budget")
+    parser.add_argument("--until", action="append", default=[], metavar="[TASK=]STEPS",
+                        help="cut every run (or TASK's runs: Ant-v4=250000; repeatable) at "
+                             "this env step, e.g. to compare runs of different lengths at a "
+                             "common budget")
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
         print_stdout(parser.format_help())
         return 0
     args = parser.parse_args(argv)
-    if args.reps < 1 or args.last < 1 or (args.until is not None and args.until < 1):
-        bad = "--reps" if args.reps < 1 else "--last" if args.last < 1 else "--until"
+    if args.reps < 1 or args.last < 1:
+        bad = "--reps" if args.reps < 1 else "--last"
         print(f"report error: {bad} must be >= 1, got {getattr(args, bad[2:])}",
               file=sys.stderr)
+        return 2
+    try:
+        until = parse_until(args.until)
+    except ReportError as err:
+        print(f"report error: {err}", file=sys.stderr)
         return 2
     if not 0 <= args.seed < 2**32:  # NumPy's legacy seeding, which rliable draws from
         print(f"report error: --seed must be in [0, {2**32 - 1}], got {args.seed}",
@@ -1005,7 +1050,7 @@ def main(argv: list[str] | None = None,
     created = not out.exists()
     try:
         runs = [run for d in run_dirs(args.run_dirs) for run in load(d)]
-        path = build_report(runs, out, args.reps, args.seed, args.last, args.until)
+        path = build_report(runs, out, args.reps, args.seed, args.last, until)
     except ConfigError as err:
         print(f"report error: {err}", file=sys.stderr)
         if created:  # leave no report directory behind (build_report may have made it)

@@ -339,7 +339,35 @@ def test_until_cuts_every_run_at_a_common_step(tmp_path: Path, capsys) -> None:
     assert capsys.readouterr().err.startswith(f"report error: {run.path}: no evaluation at or ")
     assert not out.exists()
     assert R.main([str(tmp_path / "a"), "--until", "0"]) == 2
-    assert capsys.readouterr().err == "report error: --until must be >= 1, got 0\n"
+    assert capsys.readouterr().err == ("report error: --until 0: STEPS must be a whole number "
+                                       ">= 1 (--until 250000, or per task --until "
+                                       "Ant-v4=250000)\n")
+
+
+def test_until_cuts_each_task_at_its_own_step(tmp_path: Path, capsys) -> None:
+    runs = [make_run(task, sampler, [10.0, 20.0]) for task in ("ant", "hopper")
+            for sampler in ("uniform", "cuer")]
+    assert R.parse_until(["ant=2000", "1000"]) == {"ant": 2000, None: 1000}
+    ant, _, hopper, _ = R.cut_runs(runs, {"ant": 2000, None: 1000})
+    assert ant.eval_steps.tolist() == [1000, 2000] and hopper.eval_steps.tolist() == [1000]
+    assert R.cut_runs(runs, {"hopper": 2000})[0] is runs[0]  # a task not named stays whole
+    with pytest.raises(R.ReportError, match=r"names task\(s\) walker that no run holds "
+                       r"\(tasks: ant, hopper\)"):
+        R.cut_runs(runs, {"walker": 2000})
+    with pytest.raises(R.ReportError, match="task ant is cut twice: pass one --until per task"):
+        R.parse_until(["ant=2000", "ant=1000"])
+    with pytest.raises(R.ReportError, match="--until ant=2.5e5: STEPS must be a whole number"):
+        R.parse_until(["ant=2.5e5"])
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "config.yaml").write_text("")
+    out = tmp_path / "out"
+    assert R.main([str(tmp_path / "a"), "--until", "ant=2000", "--until", "1000", "--out",
+                   str(out), "--reps", "20"], load=lambda d: runs) == 0
+    capsys.readouterr()
+    text = (out / "report.md").read_text()
+    assert "Runs cut (`--until`): ant's at 2000, every other run at 1000 (env steps)" in text
+    assert "| td3 | hopper | cuer | 1k | 2 | 1000 / 3000 |" in text
+    assert "| td3 | ant | cuer | 1k | 2 | 2000 / 3000 |" in text
 
 
 def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
