@@ -5,18 +5,22 @@
 # tests use); only what the benchmarks import (orbax-checkpoint and tensorboardX for the
 # training CLI, Box2D for LunarLander, but not tensorstore, matplotlib, PyTorch or jax, which
 # that machine has; gpu_suite.sh stubs gymnax's seaborn import, and matplotlib's where it is
-# missing). Two folders, both ignored by git:
-#   .whl/        ~46 MB: brax, MuJoCo, MJX, Gymnasium, Hydra, orbax, ... (every stage)
+# missing). Three folders, all ignored by git:
+#   .whl/        ~38 MB: MuJoCo, Gymnasium, Box2D, flax, Hydra, orbax, ... (every stage; alone
+#                it serves the Gymnasium stages: gym_*, study, host_call*, host_latency,
+#                mujoco_step, pinned_abort, and the tree kernels')
+#   .whl-brax/   ~8 MB: brax, MuJoCo MJX, trimesh, for the stages on brax's envs (trainstep,
+#                profile, phase_loop, env, e2e*, fidelity*, sweep, paper_feasibility)
 #   .whl-peers/  ~8 MB: rejax, gymnax, distrax, tfp-nightly, SBX, Stable-Baselines3, for the
-#                stages that run the peers (e2e*, fidelity_rejax*, peers) only
-# A device whose working-tree limit is tight takes .whl/ alone for the other stages. Run once per
+#                stages that run the peers (e2e*, fidelity_rejax*, peers)
+# A device whose working-tree limit is tight takes only the folders its stages need. Run once per
 # checkout, from the repo root, on a machine with internet access:
 #   bash benchmarks/device_wheels.sh
-# then copy the checkout with .whl/ (and .whl-peers/ where a peer runs) to the GPU machine and
-# run benchmarks/gpu_suite.sh there.
+# then copy the checkout with those folders to the GPU machine and run benchmarks/gpu_suite.sh
+# there.
 set -euo pipefail
 mkdir -p .git/info
-for d in /.whl/ /.whl-peers/; do grep -qx "$d" .git/info/exclude 2>/dev/null || echo "$d" >> .git/info/exclude; done
+for d in /.whl/ /.whl-brax/ /.whl-peers/; do grep -qx "$d" .git/info/exclude 2>/dev/null || echo "$d" >> .git/info/exclude; done
 tmp=$(mktemp -d)
 plat=()
 for p in manylinux_2_35_x86_64 manylinux_2_34_x86_64 manylinux_2_31_x86_64 manylinux_2_28_x86_64 \
@@ -40,15 +44,18 @@ python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 -
 # Box2D for LunarLanderContinuous-v3 (gymnasium[box2d]; the gym_tasks stage).
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   "${plat[@]}" -d "$tmp" box2d==2.3.10
-mkdir -p .whl .whl-peers
-for name in brax mujoco-3 mujoco_mjx flax optax chex flashbax dm_tree gast decorator six \
-            hydra_core omegaconf antlr4 etils jaxopt trimesh msgpack glfw rich pygments \
-            markdown_it_py mdurl toolz treescope ml_collections absl_py gymnasium cloudpickle \
-            farama_notifications pyyaml typing_extensions orbax_checkpoint tensorboardx Box2D; do
+mkdir -p .whl .whl-brax .whl-peers
+for name in mujoco-3 flax optax chex flashbax dm_tree gast decorator six hydra_core omegaconf \
+            antlr4 etils jaxopt msgpack glfw rich pygments markdown_it_py mdurl toolz \
+            treescope ml_collections absl_py gymnasium cloudpickle farama_notifications pyyaml \
+            typing_extensions orbax_checkpoint tensorboardx Box2D; do
   cp "$tmp"/"$name"*.whl .whl/
+done
+for name in brax mujoco_mjx trimesh; do
+  cp "$tmp"/"$name"*.whl .whl-brax/
 done
 for name in rejax gymnax distrax tfp_nightly sbx_rl stable_baselines3; do
   cp "$tmp"/"$name"*.whl .whl-peers/
 done
 rm -rf "$tmp"
-du -sh .whl .whl-peers
+du -sh .whl .whl-brax .whl-peers

@@ -45,16 +45,17 @@
 #                                             peers (issue 43 goal 4: SBX's TD3 and a JAX TD3 in
 #                                             CleanRL's style, PEER_PROCS processes at once)
 # For a GPU machine without internet access whose Python has jax with CUDA but not this
-# project's other packages: wheels in .whl/ and, where present, .whl-peers/ (the peers'
-# packages: rejax, SBX; benchmarks/device_wheels.sh fetches both on a machine with internet
-# access; copy them there with the checkout) are installed into /tmp/site first. Without .whl/
-# the installed packages are used as they are.
+# project's other packages: wheels in .whl/ and, where present, .whl-brax/ (brax, MJX) and
+# .whl-peers/ (rejax, SBX) are installed into /tmp/site first (benchmarks/device_wheels.sh
+# fetches them on a machine with internet access and says which stages need which folder; copy
+# them there with the checkout). Without .whl/ the installed packages are used as they are.
 # Logs go to $OUT/<stage>.log (and JSON where a script writes it).
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 if [ -d .whl ]; then
   # A machine that is still warm from an earlier call keeps /tmp/site: install once per wheel set.
-  wheels=(.whl/*.whl); [ -d .whl-peers ] && wheels+=(.whl-peers/*.whl)
+  wheels=(.whl/*.whl)
+  for extra in .whl-brax .whl-peers; do [ -d $extra ] && wheels+=($extra/*.whl); done
   stamp=$(printf '%s\n' "${wheels[@]}" | md5sum | cut -c1-32)
   if [ "$(cat /tmp/site/.wheels 2>/dev/null)" != "$stamp" ]; then
     python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site \
@@ -128,7 +129,8 @@ for stage in "$@"; do
   case $stage in
     info) nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.mem --format=csv
           python3 -c "import jax; print(jax.__version__, jax.devices())"
-          python3 -c "import brax, mujoco, flax, gymnasium; print('brax', brax.__version__, 'mujoco', mujoco.__version__, 'flax', flax.__version__, 'gymnasium', gymnasium.__version__)" 2>&1 | tail -1
+          python3 -c "import mujoco, flax, gymnasium; print('mujoco', mujoco.__version__, 'flax', flax.__version__, 'gymnasium', gymnasium.__version__)" 2>&1 | tail -1
+          python3 -c "import brax; print('brax', brax.__version__)" 2>/dev/null || echo "brax not installed (.whl-brax/)"
           python3 -c "import rejax, sbx; print('peers: rejax, sbx')" 2>/dev/null || echo "peers: rejax/sbx not installed (.whl-peers/)" ;;
     gputree) run gputree 300 python3 benchmarks/gpu_tree_check.py ;;  # 30 cases, ~7 s each on an H100
     drawcheck) run drawcheck 300 python3 benchmarks/gpu_tree_check.py --draw ${ARITY:-8 16 32} ;;  # CUER, PER kernels; CUER iteration draw
