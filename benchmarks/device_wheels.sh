@@ -8,7 +8,7 @@
 # missing). Three folders, all ignored by git:
 #   .whl/        ~38 MB: MuJoCo, Gymnasium, Box2D, flax, Hydra, orbax, ... (every stage; alone
 #                it serves the Gymnasium stages: gym_*, study, host_call*, host_latency,
-#                mujoco_step, pinned_abort, and the tree kernels')
+#                mujoco_step, pinned_abort; and the tree kernels': gputree, drawcheck, sumtree*)
 #   .whl-brax/   ~8 MB: brax, MuJoCo MJX, trimesh, for the stages on brax's envs (trainstep,
 #                profile, phase_loop, env, e2e*, fidelity*, sweep, paper_feasibility)
 #   .whl-peers/  ~8 MB: rejax, gymnax, distrax, tfp-nightly, SBX, Stable-Baselines3, for the
