@@ -756,13 +756,15 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
             p, ci = per_task[t]
             row.append(fmt(p[n][0], ci[n][0, 0], ci[n][1, 0], 1))
         md.append("| " + " | ".join(row) + " |")
-    md += ["", "Spread of the final scores over seeds (sample standard deviation):", "",
+    md += ["", "Spread of the final scores over seeds (sample standard deviation; "
+           "none for one seed):", "",
            "| sampler | " + " | ".join(f"{t} s.d." for t in tasks) + " |",
            "|---|" + "---|" * len(tasks)]
     for n in order:
-        spread = [np.std(scores[n][:, k], ddof=1) if scores[n].shape[0] > 1 else math.nan
+        one_seed = scores[n].shape[0] < 2
+        spread = ["-" if one_seed else f"{np.std(scores[n][:, k], ddof=1):.1f}"
                   for k in range(len(tasks))]
-        md.append(f"| {n} | " + " | ".join(f"{v:.1f}" for v in spread) + " |")
+        md.append(f"| {n} | " + " | ".join(spread) + " |")
     md.append("")
 
     aucs = {n: np.stack([area_under_curve(cells[(t, n)].returns, cells[(t, n)].eval_steps)

@@ -345,8 +345,8 @@ def test_until_cuts_every_run_at_a_common_step(tmp_path: Path, capsys) -> None:
 
 
 def test_until_cuts_each_task_at_its_own_step(tmp_path: Path, capsys) -> None:
-    runs = [make_run(task, sampler, [10.0, 20.0]) for task in ("ant", "hopper")
-            for sampler in ("uniform", "cuer")]
+    runs = [make_run(task, sampler, [10.0, 20.0] if sampler == "uniform" else [15.0])
+            for task in ("ant", "hopper") for sampler in ("uniform", "cuer")]
     assert R.parse_until(["ant=2000", "1000"]) == {"ant": 2000, None: 1000}
     ant, _, hopper, _ = R.cut_runs(runs, {"ant": 2000, None: 1000})
     assert ant.eval_steps.tolist() == [1000, 2000] and hopper.eval_steps.tolist() == [1000]
@@ -366,8 +366,11 @@ def test_until_cuts_each_task_at_its_own_step(tmp_path: Path, capsys) -> None:
     capsys.readouterr()
     text = (out / "report.md").read_text()
     assert "Runs cut (`--until`): ant's at 2000, every other run at 1000 (env steps)" in text
-    assert "| td3 | hopper | cuer | 1k | 2 | 1000 / 3000 |" in text
-    assert "| td3 | ant | cuer | 1k | 2 | 2000 / 3000 |" in text
+    assert "| td3 | hopper | cuer | 1k | 1 | 1000 / 3000 |" in text
+    assert "| td3 | ant | cuer | 1k | 1 | 2000 / 3000 |" in text
+    # one seed has no spread: a dash, not nan (uniform's two seeds: 0.2 x and 0.6 x 10, 20)
+    assert "| uniform | 4.2 | 1.4 |" in text and "| cuer | - | - |" in text
+    assert "nan" not in text
 
 
 def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
