@@ -368,7 +368,8 @@ def test_until_cuts_each_task_at_its_own_step(tmp_path: Path, capsys) -> None:
     assert "Runs cut (`--until`): ant's at 2000, every other run at 1000 (env steps)" in text
     assert "| td3 | hopper | cuer | 1k | 1 | 1000 / 3000 |" in text
     assert "| td3 | ant | cuer | 1k | 1 | 2000 / 3000 |" in text
-    # one seed has no spread: a dash, not nan (uniform's two seeds: 0.2 x and 0.6 x 10, 20)
+    # one seed has no spread: a dash, not nan (uniform at the cuts: 0.6 x (10, 20) on ant,
+    # 0.2 x on hopper)
     assert "| uniform | 4.2 | 1.4 |" in text and "| cuer | - | - |" in text
     assert "nan" not in text
 
