@@ -33,6 +33,7 @@ import base64
 import functools
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import chex
@@ -615,6 +616,38 @@ def iterate(fns: CompiledHost, learn: bool, state: TrainState, action: np.ndarra
     return fns.unpack(packed_state), action, env_seconds, device_seconds
 
 
+def compile_ahead(fns: CompiledHost, state: TrainState, width: int) -> Callable[[], None]:
+    """Traces the training iterations' step programs for states shaped like ``state`` (leaves
+    ``[S, ...]``) and env outputs ``[S, E, width]``, and compiles them on background threads;
+    returns the call that waits for them (raising what they raised). Started with the
+    warm-up, whose steps need none of them, it hides their compilation behind the warm-up's
+    env steps: the first training chunk finds the executables it would have compiled itself
+    (same numbers)."""
+    packed = jax.eval_shape(fns.pack, state)
+    seeds, num_envs = state.env.obs.shape[:2]
+    host = np.zeros((seeds, num_envs, width), np.float32)
+    # the programs iterate calls: one step, or for its overlapped iterations two
+    split = overlapped(fns.overlap, fns.update_period, fns.grad_steps, 0, fns.update_period)
+    jobs = []
+    if not all(split):
+        jobs.append(lambda: fns.train_step.lower(packed, host))
+    if any(split):
+        put = fns.put(host)
+        action = jax.eval_shape(fns.train_act, packed, put)[0]
+        jobs += [lambda: fns.train_act.lower(packed, put),
+                 lambda: fns.train_step_given.lower(packed, put, action)]
+    lowered = [job() for job in jobs]  # tracing holds the GIL: here, before the warm-up
+    pool = ThreadPoolExecutor(len(lowered), thread_name_prefix="cuer_jax-compile")
+    futures = [pool.submit(program.compile) for program in lowered]
+    pool.shutdown(wait=False)
+
+    def wait() -> None:
+        for future in futures:
+            future.result()
+
+    return wait
+
+
 def lane_env_seeds(plan: RunPlan, per_lane: int, stream: int, step: int = 0) -> list[int]:
     """Reset seeds of this process's ``lanes x per_lane`` envs (lane-major): each lane's are
     its seed's (lane i runs seed i % seeds), as in a run without the sweep."""
@@ -690,9 +723,13 @@ class HostCarry(NamedTuple):
     action: np.ndarray  # float32 [L*E, A], in the env's bounds
 
 
-def collector(plan: RunPlan):
+def collector(plan: RunPlan, ahead: bool | None = None):
     """The host loop's part of a run (``driver.Collector``): Gymnasium envs stepped on the
     host (over ``env.host_workers`` processes), everything else one jitted call per step.
+    ``ahead``: the training programs compiled during the warm-up (:func:`compile_ahead`);
+    None: where the device is
+    not the CPU (there it would take the cores the warm-up steps on, and XLA:CPU compiles
+    these programs in seconds).
 
     Each chunk's metrics also carry the host's wall time split, per lane:
     ``host/env_seconds`` (env steps + packing), ``host/device_seconds`` (the jitted calls,
@@ -707,6 +744,9 @@ def collector(plan: RunPlan):
     pinned, overlap = transfer_modes(config)
     fns = compile_host(groups, template, pinned=pinned, overlap=overlap)
     opened: dict[str, Any] = {}  # the envs, once start made them
+    if ahead is None:
+        ahead = jax.default_backend() != "cpu"
+    compiling: list[Callable[[], None]] = []  # compile_ahead's wait, during the warm-up
     _, aside = env_pool.layout(s * e, s * config.eval_episodes, config.env.host_workers,
                                config.env.host_eval_workers)
 
@@ -716,10 +756,16 @@ def collector(plan: RunPlan):
                               "could not resume host-loop runs wrote it): start a new run")
         opened["envs"], opened["eval"] = make_envs(plan, trainer.spec)
         if restored is None:
-            return HostCarry(*start(plan, fns, opened["envs"], trainer.agent))
-        return HostCarry(*resume(plan, fns, opened["envs"], restored.state, restored.host))
+            carry = HostCarry(*start(plan, fns, opened["envs"], trainer.agent))
+        else:
+            carry = HostCarry(*resume(plan, fns, opened["envs"], restored.state, restored.host))
+        if ahead and (0 if restored is None else restored.steps) < config.warmup_steps:
+            compiling.append(compile_ahead(fns, carry.state, 2 * trainer.spec.obs_dim + 3))
+        return carry
 
     def chunk(carry: HostCarry, learn: bool) -> tuple[HostCarry, dict]:
+        if learn and compiling:
+            compiling.pop()()
         state, action, env_seconds, device_seconds = iterate(
             fns, learn, carry.state, carry.action, opened["envs"], trainer.iters_per_chunk, s, e)
         state, metrics = (fns.summarise_train if learn else fns.summarise_warmup)(state)

@@ -7,6 +7,7 @@ import functools
 import json
 import os
 import signal
+import threading
 
 import jax
 import numpy as np
@@ -19,6 +20,35 @@ from cuer_jax.build import build_agent
 from cuer_jax.envs import env_pool, gym_env
 
 EPISODE = 25  # short episodes: several resets inside the test's steps
+# per XLA compilation from here on: (the program's name, whether the main thread ran it)
+COMPILES: list[tuple[str, bool]] = []
+STEPS = ("jit(run)", "jit(moved)", "jit(train_act)", "jit(train_step_given)")  # compile_host's
+
+
+def _count_compiles(event: str, seconds: float, **kwargs) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        COMPILES.append((kwargs.get("fun_name"), threading.current_thread() is
+                         threading.main_thread()))
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_compiles)
+
+
+def _steps_compiled_on_main(start: int) -> list[str]:
+    """The host loop's step programs the main thread compiled since ``COMPILES[start]``."""
+    return [name for name, main in COMPILES[start:] if main and name in STEPS]
+
+
+def _run_compiling_ahead(config: C.TrainConfig) -> tuple:
+    """``driver.run(config)``, asserting that the main thread compiled no training step
+    once the warm-up's last chunk was reported: they were compiled beside the warm-up
+    (host_loop.compile_ahead), and the warm-up's own step was compiled before."""
+    start, marks = len(COMPILES), []
+    out = driver.run(config, on_chunk=lambda *args: marks.append(len(COMPILES)))
+    warmup_chunks = config.warmup_steps // config.log_every
+    assert _steps_compiled_on_main(marks[warmup_chunks - 1]) == []
+    assert any(name in STEPS and not main for name, main in COMPILES[start:])
+    return out
 
 
 def _actions(spec: gym_env.EnvSpec, num: int, steps: int) -> list[np.ndarray]:
@@ -121,15 +151,19 @@ def test_host_loop_run_is_the_same_with_the_pool_pinned_transfers_and_exact_over
     and outputs (env.host_pinned) and TD3's critic-only steps overlapping the env step
     (env.host_overlap=exact) change where and when things run, not the numbers: the CLI run
     writes the in-process run's rows, its evaluation at 100 steps reported after the next
-    chunk (no state there); a lagged overlap acts one update behind once learning starts."""
+    chunk (no state there); a lagged overlap acts one update behind once learning starts.
+    The training programs, one step or (overlapped) two, compiled during the warm-up (on a
+    GPU by default: host_loop.compile_ahead) change neither: runs c and pool do so."""
     base = ["env=pendulum_v1", "seeds=2", "env.num_envs=2", "warmup_steps=100",
             "log_every=50", "eval_every=50", "total_steps=150", "algo.hidden_sizes=[8,8]",
             "batch_size=16", "buffer_capacity=500", "eval_episodes=2", "progress=false",
             "tensorboard=false", "env.episode_length=40"]
     state_a, hist_a = driver.run(C.load([*base, "env.host_workers=0", "env.host_pinned=false",
                                          "env.host_overlap=off"]))
-    state_c, hist_c = driver.run(C.load([*base, "env.host_workers=0", "env.host_overlap=lagged",
-                                         "env.host_pinned=false"]))
+    monkeypatch.setattr(host_loop, "collector",
+                        functools.partial(host_loop.collector, ahead=True))
+    state_c, hist_c = _run_compiling_ahead(C.load([
+        *base, "env.host_workers=0", "env.host_overlap=lagged", "env.host_pinned=false"]))
     warmup, train = hist_c[:2], hist_c[2:]  # 100 warm-up steps in chunks of 50
     for (m_a, _), (m_c, _) in zip(hist_a[:2], warmup, strict=True):
         np.testing.assert_array_equal(m_a["reward_mean"], m_c["reward_mean"])
@@ -139,14 +173,18 @@ def test_host_loop_run_is_the_same_with_the_pool_pinned_transfers_and_exact_over
     reported = []
     on_chunk = run_writer.RunWriter.on_chunk
 
+    compiled: list[int] = []
+
     def recording(self, state, metrics, *args):
         reported.append((int(metrics["env_steps"][0]), state is not None))
+        compiled.append(len(COMPILES))
         return on_chunk(self, state, metrics, *args)
 
     monkeypatch.setattr(run_writer.RunWriter, "on_chunk", recording)
     assert T.main([*base, "env.host_workers=3", "env.host_pinned=true", "env.host_overlap=exact",
                    f"run_root={tmp_path}", "run_name=pool", "checkpoint_every=0"]) == 0
     assert reported == [(50, False), (100, False), (150, True)]  # 50: warm-up, aside too
+    assert _steps_compiled_on_main(compiled[0]) == []  # reported after the warm-up's last chunk
     for lane in range(2):
         rows = [json.loads(x) for x in (tmp_path / "pool" / f"metrics_seed{lane}.jsonl")
                 .read_text().splitlines()]
