@@ -621,22 +621,20 @@ def compile_ahead(fns: CompiledHost, state: TrainState, width: int) -> Callable[
     ``[S, ...]``) and env outputs ``[S, E, width]``, and compiles them on background threads;
     returns the call that waits for them (raising what they raised). Started with the
     warm-up, whose steps need none of them, it hides their compilation behind the warm-up's
-    env steps: the first training chunk finds the executables it would have compiled itself
-    (same numbers)."""
+    env steps: the first training chunk finds the programs it would have compiled itself."""
     packed = jax.eval_shape(fns.pack, state)
     seeds, num_envs = state.env.obs.shape[:2]
     host = np.zeros((seeds, num_envs, width), np.float32)
     # the programs iterate calls: one step, or for its overlapped iterations two
     split = overlapped(fns.overlap, fns.update_period, fns.grad_steps, 0, fns.update_period)
-    jobs = []
+    lowered = []  # traced here, before the warm-up: tracing holds the GIL
     if not all(split):
-        jobs.append(lambda: fns.train_step.lower(packed, host))
+        lowered.append(fns.train_step.lower(packed, host))
     if any(split):
         put = fns.put(host)
         action = jax.eval_shape(fns.train_act, packed, put)[0]
-        jobs += [lambda: fns.train_act.lower(packed, put),
-                 lambda: fns.train_step_given.lower(packed, put, action)]
-    lowered = [job() for job in jobs]  # tracing holds the GIL: here, before the warm-up
+        lowered += [fns.train_act.lower(packed, put),
+                    fns.train_step_given.lower(packed, put, action)]
     pool = ThreadPoolExecutor(len(lowered), thread_name_prefix="cuer_jax-compile")
     futures = [pool.submit(program.compile) for program in lowered]
     pool.shutdown(wait=False)
