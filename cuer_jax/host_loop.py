@@ -725,9 +725,8 @@ def collector(plan: RunPlan, ahead: bool | None = None):
     """The host loop's part of a run (``driver.Collector``): Gymnasium envs stepped on the
     host (over ``env.host_workers`` processes), everything else one jitted call per step.
     ``ahead``: the training programs compiled during the warm-up (:func:`compile_ahead`);
-    None: where the device is
-    not the CPU (there it would take the cores the warm-up steps on, and XLA:CPU compiles
-    these programs in seconds).
+    None: where the device is not the CPU (there it would take the cores the warm-up steps
+    on, and XLA:CPU compiles these programs in seconds).
 
     Each chunk's metrics also carry the host's wall time split, per lane:
     ``host/env_seconds`` (env steps + packing), ``host/device_seconds`` (the jitted calls,

@@ -152,8 +152,9 @@ def test_host_loop_run_is_the_same_with_the_pool_pinned_transfers_and_exact_over
     (env.host_overlap=exact) change where and when things run, not the numbers: the CLI run
     writes the in-process run's rows, its evaluation at 100 steps reported after the next
     chunk (no state there); a lagged overlap acts one update behind once learning starts.
-    The training programs, one step or (overlapped) two, compiled during the warm-up (on a
-    GPU by default: host_loop.compile_ahead) change neither: runs c and pool do so."""
+    Runs c and pool compile their training steps (one, or overlapped two) during the warm-up
+    (host_loop.compile_ahead, on a GPU by default), which changes no number either, and
+    their main thread then compiles none of them."""
     base = ["env=pendulum_v1", "seeds=2", "env.num_envs=2", "warmup_steps=100",
             "log_every=50", "eval_every=50", "total_steps=150", "algo.hidden_sizes=[8,8]",
             "batch_size=16", "buffer_capacity=500", "eval_episodes=2", "progress=false",
@@ -170,10 +171,8 @@ def test_host_loop_run_is_the_same_with_the_pool_pinned_transfers_and_exact_over
     assert not np.array_equal(hist_a[2][0]["reward_mean"], train[0][0]["reward_mean"])
 
     assert env_pool.layout(4, 4, 3, None) == (3, 1)  # 2 workers step, 1 evaluates aside
-    reported = []
+    reported, compiled = [], []  # compiled: len(COMPILES) at each report
     on_chunk = run_writer.RunWriter.on_chunk
-
-    compiled: list[int] = []
 
     def recording(self, state, metrics, *args):
         reported.append((int(metrics["env_steps"][0]), state is not None))
