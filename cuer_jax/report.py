@@ -806,7 +806,9 @@ def algo_section(out: Path, algo: str, runs: list[Run], names: list[str], reps: 
                "interval above 0.5 = a reliable improvement.", "",
                "| X | P(cuer > X) |", "|---|---|"]
         for k, v in p_point.items():
-            md.append(f"| {k.split(',')[1]} | {fmt(v, p_ci[k][0], p_ci[k][1])} |")
+            other = k.split(",")[1]
+            one = min(scores[REFERENCE].shape[0], scores[other].shape[0]) < 2
+            md.append(f"| {other} | {improvement_cell(v, p_ci[k], one)} |")
         md += ["", f"![{algo} probability of improvement]({algo}_improvement.png)", ""]
     else:
         md += [f"(No probability of improvement: no `{REFERENCE}` runs for {algo}.)", ""]
@@ -900,8 +902,17 @@ def efficiency_lines(tasks: Sequence[str], order: Sequence[str], cells: dict,
     return [*md, ""]
 
 
-def verdict(other: str, low: float, high: float) -> str:
-    """What a 95% interval of P(cuer > ``other``) says: ahead of, behind or level with."""
+def improvement_cell(point: float, ci: np.ndarray, one_seed: bool) -> str:
+    """A P(cuer > X) table cell: the point and its interval, or where a side has one seed
+    the point alone (that seed's comparison; a bootstrap over one seed gives no interval)."""
+    return f"{point:.2f} (one seed)" if one_seed else fmt(point, ci[0], ci[1])
+
+
+def verdict(other: str, low: float, high: float, one_seed: bool = False) -> str:
+    """What a 95% interval of P(cuer > ``other``) says: ahead of, behind or level with;
+    nothing where a side has one seed (its bootstrap interval is a point, not a spread)."""
+    if one_seed:
+        return f"one seed: no verdict on {other}"
     if low > 0.5:
         return f"ahead of {other}"
     if high < 0.5:
@@ -940,8 +951,9 @@ def per_task_lines(tasks: Sequence[str], order: Sequence[str], cells: dict,
             parts = []
             for x in others:
                 key = f"{REFERENCE},{x}"
-                row.append(fmt(point[key], ci[key][0], ci[key][1]))
-                parts.append(verdict(x, ci[key][0], ci[key][1]))
+                one = min(values[REFERENCE].shape[0], values[x].shape[0]) < 2
+                row.append(improvement_cell(point[key], ci[key], one))
+                parts.append(verdict(x, ci[key][0], ci[key][1], one))
             said.append(f"{what}: {', '.join(parts)}")
         md.append("| " + " | ".join([*row, "; ".join(said)]) + " |")
     return [*md, ""]

@@ -372,6 +372,10 @@ def test_until_cuts_each_task_at_its_own_step(tmp_path: Path, capsys) -> None:
     # 0.2 x on hopper)
     assert "| uniform | 4.2 | 1.4 |" in text and "| cuer | - | - |" in text
     assert "nan" not in text
+    # nor a bootstrap interval or a verdict of P(cuer > uniform): cuer's one seed
+    assert "final: one seed: no verdict on uniform; AUC: one seed: no verdict on uniform" in text
+    assert not any(f"{v} uniform" in text for v in ("ahead of", "behind", "level with"))
+    assert "| uniform | 0.50 (one seed) |" in text
 
 
 def test_cli_bad_input_gives_one_message(tmp_path: Path, capsys) -> None:
